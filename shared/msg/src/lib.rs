@@ -1,0 +1,220 @@
+//! Message and tensor headers: the bottom of occ's dependency graph.
+//!
+//! Every sample that crosses a process boundary starts with a [`FrameHeader`];
+//! tensor samples add a [`TensorHeader`]. Both are plain `#[repr(C)]` values with
+//! fixed arrays only (no pointers, no `String`, no `Vec`), so they can live in
+//! shared memory and be read in place by another process. Their layouts are
+//! asserted at compile time below; a layout change must bump [`FRAME_HEADER_TYPE`]
+//! or [`TENSOR_HEADER_TYPE`], which are the type names that transport services
+//! advertise.
+
+use core::mem::{align_of, offset_of, size_of};
+
+/// Versioned type name of [`FrameHeader`]; bump the suffix on any layout change.
+pub const FRAME_HEADER_TYPE: &str = "occ.FrameHeader.v1";
+/// Versioned type name of [`TensorHeader`]; bump the suffix on any layout change.
+pub const TENSOR_HEADER_TYPE: &str = "occ.TensorHeader.v1";
+
+/// Maximum tensor rank carried by a [`TensorHeader`].
+pub const MAX_RANK: usize = 4;
+
+/// Tensor payloads are aligned to this many bytes (a cache line, and enough for SIMD loads).
+pub const TENSOR_ALIGN_BYTES: usize = 64;
+
+/// Header carried by every sample.
+///
+/// Times are integer nanoseconds. `sensor_time_ns` is the log (or sensor) time of
+/// the sweep this sample derives from; the two monotonic stamps are read from the
+/// stage's injected clock and let the supervisor rebuild latency chains.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct FrameHeader {
+    /// Per-publisher sequence number, starting at 0 and increasing by one per sample.
+    pub sequence: u64,
+    /// Lineage: the id of the sweep this sample derives from (ingest assigns it).
+    pub sweep_id: u64,
+    /// Sensor (log) time of that sweep, nanoseconds since the log's epoch.
+    pub sensor_time_ns: i64,
+    /// Monotonic time at which ingest published the sweep, nanoseconds.
+    pub ingest_mono_ns: i64,
+    /// Monotonic time at which this sample was published, nanoseconds.
+    pub publish_mono_ns: i64,
+    /// Bit flags, see [`FrameFlags`].
+    pub flags: u32,
+    /// Reserved, zero.
+    pub reserved: u32,
+}
+
+/// Flags of a [`FrameHeader`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameFlags;
+
+impl FrameFlags {
+    /// The sample is the last one of a replayed log.
+    pub const END_OF_LOG: u32 = 1 << 0;
+    /// The history that produced this sample was incomplete (start of a log, or a gap).
+    pub const PARTIAL_HISTORY: u32 = 1 << 1;
+}
+
+/// Element type of a tensor payload.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum DType {
+    /// Unsigned 8-bit integer (binary occupancy).
+    U8 = 1,
+    /// Signed 8-bit integer (three-valued freespace: -1 free, 0 unknown, 1 occupied).
+    I8 = 2,
+    /// 32-bit IEEE float.
+    F32 = 3,
+}
+
+impl DType {
+    /// Size of one element in bytes.
+    pub const fn size_bytes(self) -> usize {
+        match self {
+            DType::U8 | DType::I8 => 1,
+            DType::F32 => 4,
+        }
+    }
+
+    /// Short lowercase name, as used in graph files and service attributes.
+    pub const fn name(self) -> &'static str {
+        match self {
+            DType::U8 => "u8",
+            DType::I8 => "i8",
+            DType::F32 => "f32",
+        }
+    }
+
+    /// The dtype with the given raw tag, if any.
+    pub const fn from_raw(raw: u32) -> Option<DType> {
+        match raw {
+            1 => Some(DType::U8),
+            2 => Some(DType::I8),
+            3 => Some(DType::F32),
+            _ => None,
+        }
+    }
+}
+
+/// Header of a tensor sample; the payload follows at a [`TENSOR_ALIGN_BYTES`] boundary.
+///
+/// `grid_from_sensor` maps a point in the sensor frame (metres) to continuous grid
+/// coordinates (cells): column = x, row = y, and the third row gives the height bin.
+/// It is a row-major 3x4 affine matrix, so `cell = M * [p; 1]`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TensorHeader {
+    /// Frame metadata.
+    pub frame: FrameHeader,
+    /// Raw [`DType`] tag.
+    pub dtype: u32,
+    /// Number of used entries in `shape`.
+    pub rank: u32,
+    /// Shape, outermost first; unused entries are 1.
+    pub shape: [u64; MAX_RANK],
+    /// Affine map from sensor-frame metres to grid cells, row-major 3x4.
+    pub grid_from_sensor: [f32; 12],
+}
+
+impl TensorHeader {
+    /// A header for a tensor of `dtype` with the given shape (at most [`MAX_RANK`] dims).
+    ///
+    /// Returns `None` when the rank exceeds [`MAX_RANK`].
+    pub fn new(
+        frame: FrameHeader,
+        dtype: DType,
+        shape: &[usize],
+        grid_from_sensor: [f32; 12],
+    ) -> Option<Self> {
+        if shape.len() > MAX_RANK {
+            return None;
+        }
+        let mut dims = [1u64; MAX_RANK];
+        for (dst, &src) in dims.iter_mut().zip(shape) {
+            *dst = src as u64;
+        }
+        Some(Self {
+            frame,
+            dtype: dtype as u32,
+            rank: shape.len() as u32,
+            shape: dims,
+            grid_from_sensor,
+        })
+    }
+
+    /// The element type, or `None` for an unknown tag (a peer built from other code).
+    pub fn dtype(&self) -> Option<DType> {
+        DType::from_raw(self.dtype)
+    }
+
+    /// The used part of the shape.
+    pub fn dims(&self) -> &[u64] {
+        let rank = (self.rank as usize).min(MAX_RANK);
+        &self.shape[..rank]
+    }
+
+    /// Number of elements (product of the used dimensions).
+    pub fn numel(&self) -> u64 {
+        self.dims().iter().product()
+    }
+
+    /// Payload size in bytes, or `None` for an unknown dtype or an overflowing shape.
+    pub fn payload_bytes(&self) -> Option<u64> {
+        let elem = self.dtype()?.size_bytes() as u64;
+        self.dims()
+            .iter()
+            .try_fold(elem, |acc, &d| acc.checked_mul(d))
+    }
+}
+
+// Layouts are part of the wire contract between processes: assert them here.
+const _: () = {
+    assert!(size_of::<FrameHeader>() == 48);
+    assert!(align_of::<FrameHeader>() == 8);
+    assert!(offset_of!(FrameHeader, sequence) == 0);
+    assert!(offset_of!(FrameHeader, sweep_id) == 8);
+    assert!(offset_of!(FrameHeader, sensor_time_ns) == 16);
+    assert!(offset_of!(FrameHeader, ingest_mono_ns) == 24);
+    assert!(offset_of!(FrameHeader, publish_mono_ns) == 32);
+    assert!(offset_of!(FrameHeader, flags) == 40);
+    assert!(offset_of!(FrameHeader, reserved) == 44);
+
+    assert!(size_of::<TensorHeader>() == 136);
+    assert!(align_of::<TensorHeader>() == 8);
+    assert!(offset_of!(TensorHeader, frame) == 0);
+    assert!(offset_of!(TensorHeader, dtype) == 48);
+    assert!(offset_of!(TensorHeader, rank) == 52);
+    assert!(offset_of!(TensorHeader, shape) == 56);
+    assert!(offset_of!(TensorHeader, grid_from_sensor) == 88);
+    assert!(size_of::<DType>() == 4);
+};
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tensor_header_reports_shape_and_bytes() {
+        let h = TensorHeader::new(FrameHeader::default(), DType::F32, &[7, 704, 400], [0.0; 12])
+            .unwrap();
+        assert_eq!(h.dims(), &[7, 704, 400]);
+        assert_eq!(h.numel(), 7 * 704 * 400);
+        assert_eq!(h.payload_bytes(), Some(4 * 7 * 704 * 400));
+        assert_eq!(h.dtype(), Some(DType::F32));
+    }
+
+    #[test]
+    fn rank_above_max_is_refused() {
+        assert!(TensorHeader::new(FrameHeader::default(), DType::U8, &[1; 5], [0.0; 12]).is_none());
+    }
+
+    #[test]
+    fn unknown_dtype_tag_is_none() {
+        let mut h =
+            TensorHeader::new(FrameHeader::default(), DType::U8, &[2, 3], [0.0; 12]).unwrap();
+        h.dtype = 99;
+        assert_eq!(h.dtype(), None);
+        assert_eq!(h.payload_bytes(), None);
+    }
+}

@@ -1,0 +1,1 @@
+//! SKELETON: the synthetic world is being written.
