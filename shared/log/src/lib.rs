@@ -1,9 +1,26 @@
 //! MCAP I/O with Foxglove protobuf schemas (DESIGN.md, "Data at the edges").
 //!
-//! SKELETON: the API below is the contract between the reader/writer and their users
-//! (simulator, CLI, ingest). Implementations are being filled in.
+//! [`LogWriter`] writes occ logs (`foxglove.PointCloud` sweeps, `foxglove.FrameTransform`
+//! poses, `foxglove.SceneUpdate` boxes, any other Foxglove message through
+//! [`LogWriter::write_message`]). [`LogReader`] reads them back as [`Sweep`]s with
+//! interpolated, chained poses and world-frame boxes, seeks by time through the MCAP
+//! index, and counts bad input as it skips it ([`SkipCounts`]); [`inspect`] summarises
+//! a log in a [`LogReport`].
+
+mod cloud;
+mod convert;
+mod error;
+mod inspect;
+mod reader;
+mod tf;
+mod writer;
 
 use occ_geom::{ObjectBox, Pose};
+
+pub use error::LogError;
+pub use inspect::{LogReport, PointsStats, inspect};
+pub use reader::{LogReader, MetadataRecord, ReadOptions, SkipCounts, Sweeps, TopicInfo};
+pub use writer::LogWriter;
 
 /// Topic and frame names. The defaults are occ's conventions.
 #[derive(Debug, Clone, PartialEq, Eq)]
