@@ -1,1 +1,62 @@
-//! End-to-end tests live in `tests/`; this crate has no library code.
+//! Support for the end-to-end tests in `tests/tests/`: finding the workspace's
+//! binaries and running them as real processes.
+//!
+//! Cargo sets `CARGO_BIN_EXE_<name>` only for a binary's own package, so these tests
+//! find the binaries next to their own executable (`target/<profile>/deps/..`), the
+//! way `assert_cmd` does. `cargo test --workspace` builds them first, because
+//! `occ-supervisor` has integration tests of its own.
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+/// Path of a workspace binary, e.g. `bin("occ")`.
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap_or_default();
+    // target/<profile>/deps/<test-binary> -> target/<profile>/<name>
+    let dir = exe
+        .parent()
+        .and_then(|deps| deps.parent())
+        .map(PathBuf::from)
+        .unwrap_or_default();
+    let path = dir.join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        path.exists(),
+        "binary {} not found; run the tests with `cargo test --workspace` (or scripts/test) so it is built",
+        path.display()
+    );
+    path
+}
+
+/// Runs `occ` with arguments and returns its output.
+pub fn occ(args: &[&str]) -> Output {
+    let out = Command::new(bin("occ"))
+        .args(args)
+        .env("OCC_LOG", "warn")
+        .output();
+    match out {
+        Ok(o) => o,
+        Err(e) => panic!("could not start occ {args:?}: {e}"),
+    }
+}
+
+/// Stdout and stderr of an output as text, for messages.
+pub fn text(out: &Output) -> (String, String) {
+    (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// Asserts that a failed command said why on stderr and did not panic.
+pub fn assert_clean_failure(out: &Output, expect_in_stderr: &str) {
+    let (stdout, stderr) = text(out);
+    assert!(
+        !out.status.success(),
+        "expected failure; stdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "panicked:\n{stderr}");
+    assert!(
+        stderr.contains(expect_in_stderr),
+        "stderr lacks {expect_in_stderr:?}:\n{stderr}"
+    );
+}

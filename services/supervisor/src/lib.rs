@@ -1,1 +1,53 @@
-//! SKELETON
+//! The `occ` command line: simulate, inspect, benchmark (and, in later issues,
+//! supervise the process graph). Subcommands and JSON keys follow the command-line
+//! contract of DESIGN.md.
+
+mod bench;
+mod cli;
+mod output;
+mod sim;
+
+pub use cli::{Cli, Command, parse_duration_s};
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+/// Parses the command line, sets up logging, runs the command, and turns an error
+/// into a message on stderr and a non-zero exit code.
+pub fn main_entry() -> ExitCode {
+    let cli = Cli::parse();
+    init_tracing(cli.verbose);
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            output::error(&e);
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_tracing(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        2 => "debug",
+        _ => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_env("OCC_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Runs one parsed command.
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Sim(args) => sim::run_sim(&args),
+        Command::Inspect(args) => sim::run_inspect(&args),
+        Command::Demo(args) => sim::run_demo(&args),
+        Command::Bench(args) => bench::run(&args),
+    }
+}

@@ -1,4 +1,5 @@
 //! Criterion benchmark: push + voxelize of 100k-point sweeps with a full history.
+#![allow(clippy::unwrap_used)] // a benchmark aborts on a broken setup
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use occ_geom::{Grid, Pose, Profile, pose_from_xyz_yaw};
@@ -11,8 +12,13 @@ fn voxelize(c: &mut Criterion) {
         let mut v = Voxelizer::new(grid.clone());
         let capacity = (grid.history() - 1) * grid.config().history_stride + 1;
         for k in 0..capacity {
-            v.push(k as u64, 0, pose_from_xyz_yaw(0.0, k as f64, 1.84, 0.0), &sweep)
-                .unwrap();
+            v.push(
+                k as u64,
+                0,
+                pose_from_xyz_yaw(0.0, k as f64, 1.84, 0.0),
+                &sweep,
+            )
+            .unwrap();
         }
         let mut out = vec![0u8; v.input_len()];
         let mut group = c.benchmark_group(format!("voxelize/{}", profile.name()));

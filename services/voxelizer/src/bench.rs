@@ -66,7 +66,9 @@ impl BenchRun {
 pub fn run(grid: &Grid, points_per_sweep: usize, iters: usize) -> Result<BenchRun, VoxelError> {
     let history = grid.history();
     let period_s = grid.config().sweep_period_ms as f64 * 1e-3;
-    let sweeps: Vec<Vec<[f32; 3]>> = (0..8).map(|k| synthetic_sweep(points_per_sweep, k)).collect();
+    let sweeps: Vec<Vec<[f32; 3]>> = (0..8)
+        .map(|k| synthetic_sweep(points_per_sweep, k))
+        .collect();
     let mut v = Voxelizer::new(grid.clone());
     let mut out = vec![0u8; v.input_len()];
     let capacity = (history - 1) * grid.config().history_stride + 1;
@@ -75,7 +77,12 @@ pub fn run(grid: &Grid, points_per_sweep: usize, iters: usize) -> Result<BenchRu
         let t_s = k as f64 * period_s;
         let pose = pose_from_xyz_yaw(0.0, 10.0 * t_s, 1.84, 0.02 * t_s);
         let watch = Stopwatch::start();
-        v.push(k as u64, (t_s * 1e9) as i64, pose, &sweeps[k % sweeps.len()])?;
+        v.push(
+            k as u64,
+            (t_s * 1e9) as i64,
+            pose,
+            &sweeps[k % sweeps.len()],
+        )?;
         v.voxelize_into(&mut out)?;
         if k >= capacity {
             times_s.push(watch.elapsed_s());

@@ -259,12 +259,12 @@ fn filter_points(points: &[[f32; 3]], ego: &EgoBox, out: &mut Vec<[f32; 3]>) -> 
     stats
 }
 
-/// Marks the voxels of `points` in one history slot (`[H, L, W]`). Returns how many
-/// points fell inside the grid.
+/// Marks the voxels of `points` in one history slot (`[H, L, W]`), which is zero.
+/// Returns how many points fell inside the grid.
 ///
 /// One pass with a branch per point measured faster here than a branch-free write
-/// (a chain of read-modify-writes on one cell) and than a two-pass split into an
-/// index buffer (see BENCHMARKS.md).
+/// (a chain of read-modify-writes on one cell), than a two-pass split into an index
+/// buffer, and than marking an L2-resident bitset and expanding it (BENCHMARKS.md).
 #[inline(never)]
 fn scatter(grid: &Grid, a: &GridAffine, points: &[[f32; 3]], block: &mut [u8]) -> usize {
     let (w, l, h) = (grid.width, grid.length, grid.height);
@@ -314,10 +314,16 @@ mod tests {
         let p_world = nalgebra::Point3::new(3.3, 20.1, 0.5);
         let mut poses = Vec::new();
         for k in 0..3 {
-            let world_from_sensor = pose_from_xyz_yaw(0.1 * k as f64, 2.0 * k as f64, 1.84, 0.05 * k as f64);
+            let world_from_sensor =
+                pose_from_xyz_yaw(0.1 * k as f64, 2.0 * k as f64, 1.84, 0.05 * k as f64);
             let p = world_from_sensor.inverse_transform_point(&p_world);
-            v.push(k, k as i64 * 100, world_from_sensor, &[[p.x as f32, p.y as f32, p.z as f32]])
-                .unwrap();
+            v.push(
+                k,
+                k as i64 * 100,
+                world_from_sensor,
+                &[[p.x as f32, p.y as f32, p.z as f32]],
+            )
+            .unwrap();
             poses.push(world_from_sensor);
         }
         let mut out = vec![7u8; v.input_len()];
@@ -338,7 +344,8 @@ mod tests {
         let mut v = Voxelizer::new(g.clone());
         // Sweep k has one point at x = k metres, sensor fixed at the origin.
         for k in 0..5u64 {
-            v.push(k, 0, Pose::identity(), &[[k as f32 + 0.5, 10.0, 0.0]]).unwrap();
+            v.push(k, 0, Pose::identity(), &[[k as f32 + 0.5, 10.0, 0.0]])
+                .unwrap();
         }
         let mut out = vec![0u8; v.input_len()];
         v.voxelize_into(&mut out).unwrap();
@@ -380,7 +387,14 @@ mod tests {
                 ],
             )
             .unwrap();
-        assert_eq!(stats, PushStats { kept: 2, dropped_nonfinite: 2, dropped_ego: 2 });
+        assert_eq!(
+            stats,
+            PushStats {
+                kept: 2,
+                dropped_nonfinite: 2,
+                dropped_ego: 2
+            }
+        );
         let mut out = vec![0u8; v.input_len()];
         let vs = v.voxelize_into(&mut out).unwrap();
         assert_eq!((vs.points_in_grid, vs.points_outside), (1, 1));
@@ -399,7 +413,10 @@ mod tests {
         ));
         let mut bad = Pose::identity();
         bad.translation.vector.x = f64::NAN;
-        assert_eq!(v.push(1, 0, bad, &[]), Err(VoxelError::BadPose { sweep_id: 1 }));
+        assert_eq!(
+            v.push(1, 0, bad, &[]),
+            Err(VoxelError::BadPose { sweep_id: 1 })
+        );
     }
 
     #[test]

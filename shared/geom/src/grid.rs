@@ -507,7 +507,10 @@ mod tests {
         c.horizons_ms = vec![0, 250];
         assert!(matches!(
             Grid::new(c),
-            Err(GridError::HorizonOffSweep { horizon_ms: 250, .. })
+            Err(GridError::HorizonOffSweep {
+                horizon_ms: 250,
+                ..
+            })
         ));
         let mut c = GridConfig::cpu();
         c.history = 0;
@@ -523,7 +526,11 @@ mod tests {
         // The minimum corner is cell 0.
         assert_eq!(
             g.cell_of([-40.0, -70.4, -2.0]),
-            Some(CellIndex { col: 0, row: 0, bin: 0 })
+            Some(CellIndex {
+                col: 0,
+                row: 0,
+                bin: 0
+            })
         );
         // Just below the minimum is dropped, not truncated into cell 0 (the fix).
         assert_eq!(g.cell_of([-40.05, 0.0, 0.0]), None);
@@ -531,11 +538,19 @@ mod tests {
         assert_eq!(g.cell_of([0.0, 0.0, -2.1]), None);
         // The maximum is excluded (half-open).
         assert_eq!(g.cell_of([40.0, 0.0, 0.0]), None);
-        assert_eq!(g.cell_of([39.99, 70.39, 3.39]).map(|c| (c.col, c.row, c.bin)), Some((399, 703, 26)));
+        assert_eq!(
+            g.cell_of([39.99, 70.39, 3.39])
+                .map(|c| (c.col, c.row, c.bin)),
+            Some((399, 703, 26))
+        );
         // Origin lands in the cell right of and ahead of the centre line.
         assert_eq!(
             g.cell_of([0.0, 0.0, 0.0]),
-            Some(CellIndex { col: 200, row: 352, bin: 10 })
+            Some(CellIndex {
+                col: 200,
+                row: 352,
+                bin: 10
+            })
         );
         assert_eq!(g.cell_of([f64::NAN, 0.0, 0.0]), None);
         assert_eq!(g.cell_of([f64::INFINITY, 0.0, 0.0]), None);

@@ -10,6 +10,4 @@ mod pose;
 
 pub use grid::{CellIndex, EgoBox, Grid, GridConfig, GridError, Profile};
 pub use object::ObjectBox;
-pub use pose::{
-    Pose, interpolate_pose, pose_from_xyz_yaw, ref_from_sweep, yaw_of, yaw_rotation,
-};
+pub use pose::{Pose, interpolate_pose, pose_from_xyz_yaw, ref_from_sweep, yaw_of, yaw_rotation};

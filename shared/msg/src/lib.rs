@@ -196,8 +196,13 @@ mod tests {
 
     #[test]
     fn tensor_header_reports_shape_and_bytes() {
-        let h = TensorHeader::new(FrameHeader::default(), DType::F32, &[7, 704, 400], [0.0; 12])
-            .unwrap();
+        let h = TensorHeader::new(
+            FrameHeader::default(),
+            DType::F32,
+            &[7, 704, 400],
+            [0.0; 12],
+        )
+        .unwrap();
         assert_eq!(h.dims(), &[7, 704, 400]);
         assert_eq!(h.numel(), 7 * 704 * 400);
         assert_eq!(h.payload_bytes(), Some(4 * 7 * 704 * 400));

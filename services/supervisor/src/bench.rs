@@ -1,0 +1,47 @@
+//! `occ bench ...`: one JSON object per line, keys as in DESIGN.md's contract.
+
+use anyhow::{Context, bail};
+use occ_geom::{Grid, Profile};
+use serde_json::json;
+
+use crate::cli::{BenchArgs, BenchWhich, VoxelizeBenchArgs};
+use crate::output;
+
+/// Runs a benchmark.
+pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
+    match &args.which {
+        BenchWhich::Voxelize(a) => voxelize(a),
+        BenchWhich::Sim(a) => crate::sim::bench_sim(a),
+    }
+}
+
+fn voxelize(args: &VoxelizeBenchArgs) -> anyhow::Result<()> {
+    if args.threads != 1 {
+        bail!(
+            "--threads {}: the voxelizer runs on one thread per graph",
+            args.threads
+        );
+    }
+    if args.iters == 0 || args.points == 0 {
+        bail!("--iters and --points must be at least 1");
+    }
+    let profile = Profile::from_name(&args.profile)?;
+    let grid = Grid::profile(profile);
+    let run =
+        occ_voxelizer::bench::run(&grid, args.points, args.iters).context("voxelizer benchmark")?;
+    let p50 = run.quantile_s(0.5);
+    output::json_line(&json!({
+        "bench": "voxelize",
+        "threads": 1,
+        "profile": profile.name(),
+        "points_per_sweep": run.points_per_sweep,
+        "history": run.history,
+        "input_shape": grid.input_shape(),
+        "iters": run.times_s.len(),
+        "ms_p50": p50 * 1e3,
+        "ms_p99": run.quantile_s(0.99) * 1e3,
+        "sweeps_per_s": 1.0 / p50,
+        "points_per_s": (run.points_per_sweep * run.history) as f64 / p50,
+    }));
+    Ok(())
+}

@@ -1,0 +1,191 @@
+//! Command-line definitions (clap).
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+/// occ: BEV occupancy forecasting from LiDAR with differentiable raycasting, as a
+/// graph of processes exchanging tensors through shared memory.
+#[derive(Debug, Parser)]
+#[command(name = "occ", version, about, long_about = None)]
+pub struct Cli {
+    /// More log output on stderr (-v info, -vv debug, -vvv trace); OCC_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    pub verbose: u8,
+    /// The command.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Generate a synthetic log from a procedural driving scene.
+    Sim(SimArgs),
+    /// Print what a log holds: topics, rates, points, poses, boxes.
+    Inspect(InspectArgs),
+    /// The main job on the embedded default: simulate a log and inspect it.
+    Demo(DemoArgs),
+    /// Benchmarks; each prints one JSON object per line.
+    Bench(BenchArgs),
+}
+
+/// `occ sim`.
+#[derive(Debug, Args)]
+pub struct SimArgs {
+    /// Scenario: highway, urban or parking.
+    #[arg(long, default_value = "urban")]
+    pub scenario: String,
+    /// Seed of the scene and the sensor noise; the same seed gives the same file.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Length of the log, seconds ("20" or "20s").
+    #[arg(long, default_value = "20", value_parser = parse_duration_s)]
+    pub duration: f64,
+    /// Output MCAP file.
+    #[arg(long, default_value = "sim.mcap")]
+    pub out: PathBuf,
+    /// Standard deviation of the range noise, metres.
+    #[arg(long)]
+    pub noise_m: Option<f64>,
+    /// Probability that a return is dropped.
+    #[arg(long)]
+    pub dropout: Option<f64>,
+    /// Number of LiDAR beams.
+    #[arg(long)]
+    pub beams: Option<usize>,
+    /// Azimuth steps per revolution.
+    #[arg(long)]
+    pub azimuth_steps: Option<usize>,
+}
+
+/// `occ inspect`.
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// The MCAP log.
+    pub log: PathBuf,
+    /// Point-cloud topic.
+    #[arg(long, default_value = "/lidar/points")]
+    pub points_topic: String,
+    /// Transform topic.
+    #[arg(long, default_value = "/tf")]
+    pub tf_topic: String,
+    /// Box topic.
+    #[arg(long, default_value = "/annotations/cuboids")]
+    pub boxes_topic: String,
+    /// World frame.
+    #[arg(long, default_value = "world")]
+    pub world_frame: String,
+    /// Sensor frame.
+    #[arg(long, default_value = "lidar")]
+    pub sensor_frame: String,
+}
+
+/// `occ demo`.
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Length of the simulated log, seconds.
+    #[arg(long, default_value = "20", value_parser = parse_duration_s)]
+    pub duration: f64,
+    /// Output folder for the log and reports.
+    #[arg(long, default_value = "occ-demo")]
+    pub out: PathBuf,
+    /// Scenario.
+    #[arg(long, default_value = "urban")]
+    pub scenario: String,
+    /// Seed.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// `occ bench`.
+#[derive(Debug, Args)]
+pub struct BenchArgs {
+    /// Which benchmark.
+    #[command(subcommand)]
+    pub which: BenchWhich,
+}
+
+/// Benchmarks.
+#[derive(Debug, Subcommand)]
+pub enum BenchWhich {
+    /// Voxelizer: sweeps per second with a full history.
+    Voxelize(VoxelizeBenchArgs),
+    /// Simulator: seconds of log generated per second.
+    Sim(SimBenchArgs),
+}
+
+/// `occ bench voxelize`.
+#[derive(Debug, Args)]
+pub struct VoxelizeBenchArgs {
+    /// Grid profile: reference or cpu.
+    #[arg(long, default_value = "reference")]
+    pub profile: String,
+    /// Points per sweep.
+    #[arg(long, default_value_t = 100_000)]
+    pub points: usize,
+    /// Timed frames.
+    #[arg(long, default_value_t = 40)]
+    pub iters: usize,
+    /// Threads (the voxelizer runs on one; other values are refused).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+}
+
+/// `occ bench sim`.
+#[derive(Debug, Args)]
+pub struct SimBenchArgs {
+    /// Scenario.
+    #[arg(long, default_value = "urban")]
+    pub scenario: String,
+    /// Seconds of log to generate.
+    #[arg(long, default_value = "60", value_parser = parse_duration_s)]
+    pub duration: f64,
+    /// Threads (the simulator runs on one; other values are refused).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+}
+
+/// Parses a duration in seconds: `20`, `20s`, `1.5`, `1500ms`.
+pub fn parse_duration_s(text: &str) -> Result<f64, String> {
+    let t = text.trim();
+    let (number, scale) = if let Some(ms) = t.strip_suffix("ms") {
+        (ms, 1e-3)
+    } else if let Some(s) = t.strip_suffix('s') {
+        (s, 1.0)
+    } else if let Some(m) = t.strip_suffix("min") {
+        (m, 60.0)
+    } else {
+        (t, 1.0)
+    };
+    let v: f64 = number
+        .trim()
+        .parse()
+        .map_err(|_| format!("{text:?} is not a duration (examples: 20, 20s, 1500ms)"))?;
+    if !(v.is_finite() && v > 0.0) {
+        return Err(format!("duration {text:?} must be positive"));
+    }
+    Ok(v * scale)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations_parse_with_and_without_units() {
+        assert_eq!(parse_duration_s("20"), Ok(20.0));
+        assert_eq!(parse_duration_s("20s"), Ok(20.0));
+        assert_eq!(parse_duration_s("1500ms"), Ok(1.5));
+        assert_eq!(parse_duration_s("2min"), Ok(120.0));
+        assert!(parse_duration_s("abc").is_err());
+        assert!(parse_duration_s("-3").is_err());
+        assert!(parse_duration_s("0").is_err());
+    }
+
+    #[test]
+    fn cli_definition_is_consistent() {
+        use clap::CommandFactory;
+        Cli::command().debug_assert();
+    }
+}

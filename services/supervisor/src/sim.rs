@@ -1,0 +1,148 @@
+//! `occ sim`, `occ inspect`, `occ demo` and `occ bench sim`.
+
+use std::path::Path;
+
+use anyhow::{Context, bail};
+use indicatif::{ProgressBar, ProgressStyle};
+use occ_clock::Stopwatch;
+use occ_log::LogTopics;
+use occ_sim::{Scenario, SimConfig};
+use serde_json::json;
+
+use crate::cli::{DemoArgs, InspectArgs, SimArgs, SimBenchArgs};
+use crate::output;
+
+fn sim_config(args: &SimArgs) -> anyhow::Result<SimConfig> {
+    let scenario = Scenario::from_name(&args.scenario)?;
+    let mut config = SimConfig::new(scenario, args.seed, args.duration);
+    if let Some(v) = args.noise_m {
+        config.lidar.range_noise_m = v;
+    }
+    if let Some(v) = args.dropout {
+        config.lidar.dropout_prob = v;
+    }
+    if let Some(v) = args.beams {
+        config.lidar.beams = v;
+    }
+    if let Some(v) = args.azimuth_steps {
+        config.lidar.azimuth_steps = v;
+    }
+    Ok(config)
+}
+
+fn progress_bar(total: u64, what: &str) -> ProgressBar {
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{msg} [{elapsed_precise}] {wide_bar} {pos}/{len} sweeps ({per_sec}, eta {eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    bar.set_message(what.to_string());
+    bar
+}
+
+fn simulate(config: &SimConfig, out: &Path) -> anyhow::Result<occ_sim::SimSummary> {
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("creating the output folder {}", dir.display()))?;
+    }
+    let bar = progress_bar(0, "simulating");
+    let watch = Stopwatch::start();
+    let summary = occ_sim::write_log(config, out, &mut |done, total| {
+        bar.set_length(total);
+        bar.set_position(done);
+    })
+    .with_context(|| format!("writing the synthetic log {}", out.display()))?;
+    bar.finish_and_clear();
+    output::line(&format!(
+        "wrote {}: {} scenario, seed {}, {:.1} s, {} sweeps, {} points, in {:.1} s",
+        out.display(),
+        config.scenario.name(),
+        config.seed,
+        summary.duration_s,
+        summary.sweeps,
+        summary.points,
+        watch.elapsed_s()
+    ));
+    Ok(summary)
+}
+
+/// `occ sim`.
+pub fn run_sim(args: &SimArgs) -> anyhow::Result<()> {
+    let config = sim_config(args)?;
+    simulate(&config, &args.out)?;
+    Ok(())
+}
+
+fn inspect_and_print(path: &Path, topics: &LogTopics) -> anyhow::Result<()> {
+    let report =
+        occ_log::inspect(path, topics).with_context(|| format!("inspecting {}", path.display()))?;
+    output::line(&report.to_string());
+    report
+        .check_usable()
+        .with_context(|| format!("{} cannot be used by occ", path.display()))?;
+    Ok(())
+}
+
+/// `occ inspect`.
+pub fn run_inspect(args: &InspectArgs) -> anyhow::Result<()> {
+    let topics = LogTopics {
+        points: args.points_topic.clone(),
+        tf: args.tf_topic.clone(),
+        boxes: args.boxes_topic.clone(),
+        world_frame: args.world_frame.clone(),
+        sensor_frame: args.sensor_frame.clone(),
+    };
+    inspect_and_print(&args.log, &topics)
+}
+
+/// `occ demo`: for now, simulate the embedded default scene and inspect the log.
+pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
+    let scenario = Scenario::from_name(&args.scenario)?;
+    let config = SimConfig::new(scenario, args.seed, args.duration);
+    let log = args
+        .out
+        .join(format!("{}-seed{}.mcap", scenario.name(), args.seed));
+    simulate(&config, &log)?;
+    output::line("");
+    inspect_and_print(&log, &config.topics)
+}
+
+/// `occ bench sim`: seconds of log generated per second of wall time.
+pub fn bench_sim(args: &SimBenchArgs) -> anyhow::Result<()> {
+    if args.threads != 1 {
+        bail!(
+            "--threads {}: the simulator runs on one thread",
+            args.threads
+        );
+    }
+    let scenario = Scenario::from_name(&args.scenario)?;
+    let config = SimConfig::new(scenario, 1, args.duration);
+    let dir = tempfile_dir()?;
+    let path = dir.join("bench-sim.mcap");
+    let watch = Stopwatch::start();
+    let summary = occ_sim::write_log(&config, &path, &mut |_, _| {})?;
+    let wall_s = watch.elapsed_s();
+    let bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+    let _ = std::fs::remove_file(&path);
+    output::json_line(&json!({
+        "bench": "sim",
+        "threads": 1,
+        "scenario": scenario.name(),
+        "log_s": summary.duration_s,
+        "sweeps": summary.sweeps,
+        "points": summary.points,
+        "wall_s": wall_s,
+        "log_s_per_wall_s": summary.duration_s / wall_s,
+        "sweeps_per_s": summary.sweeps as f64 / wall_s,
+        "file_bytes": bytes,
+    }));
+    Ok(())
+}
+
+fn tempfile_dir() -> anyhow::Result<std::path::PathBuf> {
+    let dir = std::env::temp_dir().join(format!("occ-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    Ok(dir)
+}
