@@ -4,7 +4,7 @@ use anyhow::{Context, bail};
 use occ_geom::{Grid, Profile};
 use serde_json::json;
 
-use crate::cli::{BenchArgs, BenchWhich, VoxelizeBenchArgs};
+use crate::cli::{BenchArgs, BenchWhich, RaycastBenchArgs, VoxelizeBenchArgs};
 use crate::output;
 
 /// Runs a benchmark.
@@ -12,6 +12,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     match &args.which {
         BenchWhich::Voxelize(a) => voxelize(a),
         BenchWhich::Sim(a) => crate::sim::bench_sim(a),
+        BenchWhich::Raycast(a) => raycast(a),
     }
 }
 
@@ -43,5 +44,49 @@ fn voxelize(args: &VoxelizeBenchArgs) -> anyhow::Result<()> {
         "sweeps_per_s": 1.0 / p50,
         "points_per_s": (run.points_per_sweep * run.history) as f64 / p50,
     }));
+    Ok(())
+}
+
+fn raycast(args: &RaycastBenchArgs) -> anyhow::Result<()> {
+    if args.iters == 0 || args.points == 0 {
+        bail!("--iters and --points must be at least 1");
+    }
+    let profile = Profile::from_name(&args.profile)?;
+    let grid = Grid::profile(profile);
+    let threads: Vec<usize> = match args.threads {
+        Some(0) => bail!("--threads must be at least 1"),
+        Some(n) => vec![n],
+        None => vec![1, 2],
+    };
+    let only: Vec<&str> = occ_raycast::bench::KERNELS
+        .iter()
+        .copied()
+        .filter(|k| args.only.as_deref().is_none_or(|o| k.contains(o)))
+        .collect();
+    if only.is_empty() {
+        bail!(
+            "--only {:?} matches no kernel (kernels: {})",
+            args.only.as_deref().unwrap_or(""),
+            occ_raycast::bench::KERNELS.join(", ")
+        );
+    }
+    for &t in &threads {
+        let results = occ_raycast::bench::run_kernels(
+            &grid,
+            args.points,
+            grid.horizons(),
+            t,
+            args.iters,
+            &only,
+        )
+        .with_context(|| format!("raycast benchmark with {t} threads"))?;
+        for r in results {
+            let mut v = serde_json::to_value(&r).context("serializing a benchmark result")?;
+            if let Some(obj) = v.as_object_mut() {
+                obj.insert("profile".into(), json!(profile.name()));
+            }
+            output::json_line(&v);
+        }
+    }
     Ok(())
 }

@@ -79,6 +79,12 @@ pub struct InspectArgs {
     /// Sensor frame.
     #[arg(long, default_value = "lidar")]
     pub sensor_frame: String,
+    /// Also draw a bird's-eye view of one sweep with its boxes into this PNG.
+    #[arg(long)]
+    pub png: Option<PathBuf>,
+    /// The sweep to draw (index among the usable sweeps; default: the middle one).
+    #[arg(long)]
+    pub sweep: Option<usize>,
 }
 
 /// `occ demo`.
@@ -113,6 +119,28 @@ pub enum BenchWhich {
     Voxelize(VoxelizeBenchArgs),
     /// Simulator: seconds of log generated per second.
     Sim(SimBenchArgs),
+    /// Raycaster-critic kernels: rays and cell visits per second, the critic step.
+    Raycast(RaycastBenchArgs),
+}
+
+/// `occ bench raycast`.
+#[derive(Debug, Args)]
+pub struct RaycastBenchArgs {
+    /// Grid profile: reference or cpu.
+    #[arg(long, default_value = "reference")]
+    pub profile: String,
+    /// Points per sweep (one sweep per horizon).
+    #[arg(long, default_value_t = 100_000)]
+    pub points: usize,
+    /// Timed calls per kernel.
+    #[arg(long, default_value_t = 7)]
+    pub iters: usize,
+    /// Threads; without it each kernel runs with 1 and then 2 threads.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Only kernels whose name contains this text (e.g. critic_step).
+    #[arg(long)]
+    pub only: Option<String>,
 }
 
 /// `occ bench voxelize`.

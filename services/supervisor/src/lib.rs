@@ -5,6 +5,7 @@
 mod bench;
 mod cli;
 mod output;
+mod render;
 mod sim;
 
 pub use cli::{Cli, Command, parse_duration_s};

@@ -5,6 +5,7 @@ use std::path::Path;
 use anyhow::{Context, bail};
 use indicatif::{ProgressBar, ProgressStyle};
 use occ_clock::Stopwatch;
+use occ_geom::{Grid, Profile};
 use occ_log::LogTopics;
 use occ_sim::{Scenario, SimConfig};
 use serde_json::json;
@@ -75,13 +76,51 @@ pub fn run_sim(args: &SimArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn inspect_and_print(path: &Path, topics: &LogTopics) -> anyhow::Result<()> {
+fn inspect_and_print(path: &Path, topics: &LogTopics) -> anyhow::Result<occ_log::LogReport> {
     let report =
         occ_log::inspect(path, topics).with_context(|| format!("inspecting {}", path.display()))?;
     output::line(&report.to_string());
     report
         .check_usable()
         .with_context(|| format!("{} cannot be used by occ", path.display()))?;
+    Ok(report)
+}
+
+/// Draws sweep `index` (default: the middle usable one) of a log as a BEV PNG.
+fn draw_sweep(
+    log: &Path,
+    topics: &LogTopics,
+    index: Option<usize>,
+    sweeps: usize,
+    png: &Path,
+) -> anyhow::Result<()> {
+    let reader = occ_log::LogReader::open(log, topics)
+        .with_context(|| format!("opening {}", log.display()))?;
+    let want = index.unwrap_or(sweeps / 2);
+    let sweep = reader
+        .sweeps()
+        .filter_map(Result::ok)
+        .nth(want)
+        .with_context(|| {
+            format!(
+                "{} has no usable sweep number {want} ({sweeps} usable)",
+                log.display()
+            )
+        })?;
+    let grid = Grid::profile(Profile::Reference);
+    crate::render::sweep_bev_png(
+        &grid,
+        &sweep.points_sensor,
+        &sweep.world_from_sensor,
+        &sweep.boxes,
+        png,
+    )?;
+    output::line(&format!(
+        "drew sweep {want} ({} points, {} boxes) into {}",
+        sweep.points_sensor.len(),
+        sweep.boxes.len(),
+        png.display()
+    ));
     Ok(())
 }
 
@@ -94,7 +133,17 @@ pub fn run_inspect(args: &InspectArgs) -> anyhow::Result<()> {
         world_frame: args.world_frame.clone(),
         sensor_frame: args.sensor_frame.clone(),
     };
-    inspect_and_print(&args.log, &topics)
+    let report = inspect_and_print(&args.log, &topics)?;
+    if let Some(png) = &args.png {
+        draw_sweep(
+            &args.log,
+            &topics,
+            args.sweep,
+            report.sweep_count as usize,
+            png,
+        )?;
+    }
+    Ok(())
 }
 
 /// `occ demo`: for now, simulate the embedded default scene and inspect the log.
@@ -106,7 +155,15 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
         .join(format!("{}-seed{}.mcap", scenario.name(), args.seed));
     simulate(&config, &log)?;
     output::line("");
-    inspect_and_print(&log, &config.topics)
+    let report = inspect_and_print(&log, &config.topics)?;
+    let png = args.out.join("bev.png");
+    draw_sweep(
+        &log,
+        &config.topics,
+        None,
+        report.sweep_count as usize,
+        &png,
+    )
 }
 
 /// `occ bench sim`: seconds of log generated per second of wall time.
