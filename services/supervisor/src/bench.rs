@@ -4,7 +4,7 @@ use anyhow::{Context, bail};
 use occ_geom::{Grid, Profile};
 use serde_json::json;
 
-use crate::cli::{BenchArgs, BenchWhich, RaycastBenchArgs, VoxelizeBenchArgs};
+use crate::cli::{BenchArgs, BenchWhich, PlanBenchArgs, RaycastBenchArgs, VoxelizeBenchArgs};
 use crate::output;
 
 /// Runs a benchmark.
@@ -13,6 +13,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         BenchWhich::Voxelize(a) => voxelize(a),
         BenchWhich::Sim(a) => crate::sim::bench_sim(a),
         BenchWhich::Raycast(a) => raycast(a),
+        BenchWhich::Plan(a) => plan(a),
     }
 }
 
@@ -88,5 +89,24 @@ fn raycast(args: &RaycastBenchArgs) -> anyhow::Result<()> {
             output::json_line(&v);
         }
     }
+    Ok(())
+}
+
+fn plan(args: &PlanBenchArgs) -> anyhow::Result<()> {
+    if args.threads != 1 {
+        bail!("--threads {}: the planner runs on one thread", args.threads);
+    }
+    if args.iters == 0 || args.candidates == 0 {
+        bail!("--iters and --candidates must be at least 1");
+    }
+    let profile = Profile::from_name(&args.profile)?;
+    let grid = Grid::profile(profile);
+    let result =
+        occ_plan::bench::run(&grid, args.candidates, args.iters).context("planner benchmark")?;
+    let mut v = serde_json::to_value(&result).context("serializing the benchmark result")?;
+    if let Some(obj) = v.as_object_mut() {
+        obj.insert("profile".into(), json!(profile.name()));
+    }
+    output::json_line(&v);
     Ok(())
 }

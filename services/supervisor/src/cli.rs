@@ -26,8 +26,24 @@ pub enum Command {
     Inspect(InspectArgs),
     /// The main job on the embedded default: simulate a log and inspect it.
     Demo(DemoArgs),
+    /// Build the data-driven candidate bank from the expert trajectories of logs.
+    Bank(BankArgs),
     /// Benchmarks; each prints one JSON object per line.
     Bench(BenchArgs),
+}
+
+/// `occ bank`.
+#[derive(Debug, Args)]
+pub struct BankArgs {
+    /// Logs whose ego trajectories become the bank.
+    #[arg(long = "log", required = true, num_args = 1..)]
+    pub logs: Vec<PathBuf>,
+    /// Output bank file (JSON).
+    #[arg(long, default_value = "bank.json")]
+    pub out: PathBuf,
+    /// Grid profile whose horizons the trajectories use.
+    #[arg(long, default_value = "cpu")]
+    pub profile: String,
 }
 
 /// `occ sim`.
@@ -121,6 +137,25 @@ pub enum BenchWhich {
     Sim(SimBenchArgs),
     /// Raycaster-critic kernels: rays and cell visits per second, the critic step.
     Raycast(RaycastBenchArgs),
+    /// Planner: sampling and scoring candidates, milliseconds per frame.
+    Plan(PlanBenchArgs),
+}
+
+/// `occ bench plan`.
+#[derive(Debug, Args)]
+pub struct PlanBenchArgs {
+    /// Grid profile: reference or cpu.
+    #[arg(long, default_value = "cpu")]
+    pub profile: String,
+    /// Candidates per frame.
+    #[arg(long, default_value_t = 2000)]
+    pub candidates: usize,
+    /// Timed frames.
+    #[arg(long, default_value_t = 300)]
+    pub iters: usize,
+    /// Threads (the planner runs on one; other values are refused).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
 }
 
 /// `occ bench raycast`.

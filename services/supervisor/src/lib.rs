@@ -2,6 +2,7 @@
 //! supervise the process graph). Subcommands and JSON keys follow the command-line
 //! contract of DESIGN.md.
 
+mod bank;
 mod bench;
 mod cli;
 mod output;
@@ -49,6 +50,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Sim(args) => sim::run_sim(&args),
         Command::Inspect(args) => sim::run_inspect(&args),
         Command::Demo(args) => sim::run_demo(&args),
+        Command::Bank(args) => bank::run(&args),
         Command::Bench(args) => bench::run(&args),
     }
 }

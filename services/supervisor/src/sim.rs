@@ -183,6 +183,7 @@ pub fn bench_sim(args: &SimBenchArgs) -> anyhow::Result<()> {
     let wall_s = watch.elapsed_s();
     let bytes = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
     let _ = std::fs::remove_file(&path);
+    let _ = std::fs::remove_dir(&dir);
     output::json_line(&json!({
         "bench": "sim",
         "threads": 1,

@@ -5,7 +5,7 @@ use std::sync::atomic::{AtomicU8, Ordering};
 
 use rayon::prelude::*;
 
-use crate::traverse::SharedPath;
+use crate::traverse::PathRecord;
 use crate::{GridDims, RaycastError, Rays, Traversal, TraversalStats, check_rays, check_tensor};
 
 /// A cell some ray crossed without meeting an obstacle.
@@ -47,9 +47,12 @@ impl FreespaceWorkspace {
 /// endpoint without meeting the endpoint's stopper cell (possible only when the
 /// endpoint lies on a cell boundary), it ends there all the same.
 ///
-/// A ray whose walk is proven to cross the same cells as the previous walked ray,
-/// up to where that one stopped (a stopper or the edge), is not walked: its marks are
-/// a subset of that ray's (see `FreespaceWorkspace::walk_every_ray`).
+/// Rays of one origin share the leading cells of their walks with the rays walked
+/// before them in the same chunk: a ray proven to follow recorded cells (all of them
+/// reached already) is walked only from the first unproven step decision on (with its
+/// own endpoint rule applied from there), and not at all when it follows the whole
+/// record up to where it ended at a stopper or the grid edge, or ends within the
+/// recorded cells (see `FreespaceWorkspace::walk_every_ray`).
 ///
 /// Occupied wins over free (the fix of the reference's write race) by construction:
 /// a stopper cell ends every ray that reaches it, so no ray ever marks it free. The
@@ -144,7 +147,6 @@ fn walk_chunk(
     sharing: bool,
 ) -> TraversalStats {
     let mut st = TraversalStats::default();
-    let mut shared: Option<SharedPath> = None;
     let (Some(ox), Some(oy), Some(ex), Some(ey), Some(obs)) = (
         r.ox.get(lo..hi),
         r.oy.get(lo..hi),
@@ -154,13 +156,13 @@ fn walk_chunk(
     ) else {
         return st;
     };
-    for i in 0..ox.len() {
+    let mut rec = PathRecord::new(dims);
+    for ((((&ox, &oy), &ex), &ey), &obstacle) in ox.iter().zip(oy).zip(ex).zip(ey).zip(obs) {
         st.rays += 1;
-        let (Some(&ox), Some(&oy), Some(&ex), Some(&ey), Some(&obstacle)) =
-            (ox.get(i), oy.get(i), ex.get(i), ey.get(i), obs.get(i))
-        else {
+        if sharing && rec.covers_ray(ox, oy, ex, ey) {
+            st.rays_shared += 1;
             continue;
-        };
+        }
         let mut tr = match Traversal::new(dims, ox, oy, ex, ey) {
             Ok(t) => t,
             Err(crate::NoTraversal::Invalid) => {
@@ -172,17 +174,40 @@ fn walk_chunk(
                 continue;
             }
         };
-        if shared.is_some_and(|s| s.covers(&tr, ox, oy)) {
+        // Obstacle rays end once a cell starts beyond their endpoint.
+        let len = if obstacle { tr.len_fixed() } else { i64::MAX };
+        let d = if sharing {
+            rec.shared_decisions(&tr, ox, oy)
+        } else {
+            0
+        };
+        let n = rec.len();
+        // Every recorded cell is reached already, and the record ends where a ray
+        // sharing all of it ends too (grid exit or stopper) when it is terminal.
+        if d > 0 && d == n && rec.terminal {
             st.rays_shared += 1;
             continue;
         }
-        // Obstacle rays end once a cell starts beyond their endpoint.
-        let len = if obstacle { tr.len_fixed() } else { i64::MAX };
         let mut prev_exit = i64::MIN;
-        let mut passed_endpoint = false;
-        let (visits, min_gap) = tr.walk_tracking(|v| {
+        if d == 0 {
+            rec.begin(&tr, ox, oy);
+        } else {
+            // Resume at recorded cell k (the last one when all decisions are shared).
+            let k = d.min(n - 1);
+            prev_exit = rec.jump(&mut tr, k);
             if prev_exit > len {
-                passed_endpoint = true;
+                // It ends within the recorded cells: nothing new to mark.
+                st.rays_shared += 1;
+                continue;
+            }
+            rec.adopt(&tr, k);
+            st.rays_shared_prefix += 1;
+        }
+        let mut terminal = true;
+        let mut w = rec.writer();
+        let visits = tr.walk_gap(|v, gap| {
+            if prev_exit > len {
+                terminal = false;
                 return ControlFlow::Break(());
             }
             prev_exit = v.t_exit_fixed;
@@ -193,19 +218,19 @@ fn walk_chunk(
             if x & REACHED == 0 {
                 f.store(x | REACHED, Ordering::Relaxed);
             }
+            if sharing {
+                w.push(v, gap, 0.0, 0);
+            }
             if x & STOPPER != 0 {
                 ControlFlow::Break(())
             } else {
                 ControlFlow::Continue(())
             }
         });
+        let (n, m) = (w.n, w.cur_min);
+        rec.finish(n, m);
+        rec.terminal = terminal;
         st.cell_visits += visits;
-        // A walk cut short by the endpoint rule cannot vouch for later rays.
-        shared = if sharing && !passed_endpoint {
-            SharedPath::new(&tr, ox, oy, min_gap)
-        } else {
-            None
-        };
     }
     st
 }

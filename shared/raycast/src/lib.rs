@@ -17,6 +17,7 @@
 //! and give bit-identical results whatever the thread count.
 
 pub mod bench;
+pub mod evaluate;
 mod freespace;
 mod raymax;
 mod rays;
@@ -38,10 +39,15 @@ pub struct TraversalStats {
     pub rays_invalid: u64,
     /// Valid rays whose line (from the origin on) never enters the grid.
     pub rays_missed: u64,
-    /// Valid rays not walked because their cell path was proven identical to the
-    /// previous walked ray's (see the kernels' `walk_every_ray`); their effect on the
-    /// result is already there, and their cells are not counted in `cell_visits`.
+    /// Valid rays not walked at all because their cells were proven to be already
+    /// recorded by the previously walked rays of the same origin (see the kernels'
+    /// `walk_every_ray`); their effect on the result is already there, and their cells
+    /// are not counted in `cell_visits`.
     pub rays_shared: u64,
+    /// Valid rays walked only from the point where they leave a proven common prefix
+    /// with the previously walked rays of the same origin (see the kernels'
+    /// `walk_every_ray`); the cells of the prefix are not counted in `cell_visits`.
+    pub rays_shared_prefix: u64,
     /// Cells visited, summed over the rays walked (the throughput unit of the benchmarks).
     pub cell_visits: u64,
 }
@@ -54,6 +60,7 @@ impl TraversalStats {
             rays_invalid: self.rays_invalid + o.rays_invalid,
             rays_missed: self.rays_missed + o.rays_missed,
             rays_shared: self.rays_shared + o.rays_shared,
+            rays_shared_prefix: self.rays_shared_prefix + o.rays_shared_prefix,
             cell_visits: self.cell_visits + o.cell_visits,
         }
     }

@@ -4,7 +4,7 @@ use std::ops::ControlFlow;
 
 use rayon::prelude::*;
 
-use crate::traverse::SharedPath;
+use crate::traverse::PathRecord;
 use crate::{
     FREE, GridDims, RaycastError, Rays, Traversal, TraversalStats, check_rays, check_tensor,
 };
@@ -24,10 +24,13 @@ pub const NOT_TRAVERSED: u32 = u32::MAX;
 /// count: rays are split into chunks, each chunk records first claims in ray order
 /// in its own buffer, and the chunks are merged in ray order.
 ///
-/// **Shared paths.** A ray whose cell sequence is proven identical to the previous
-/// walked ray's (same origin, a direction within the bound of the traversal module's
-/// shared-path proof) is not walked: every cell on it is already claimed by a lower
-/// ray, so skipping it changes nothing. Set `walk_every_ray` to walk every ray anyway.
+/// **Shared prefixes.** Rays of one origin share the leading cells of their walks with
+/// the rays walked before them in the same chunk (the traversal module's `PathRecord`
+/// proves, per step decision, how far a ray follows the recorded path). A ray is
+/// walked only from the first unproven decision on, resuming with the running maximum
+/// recorded there, and not at all when it follows the whole record: every recorded
+/// cell is already claimed by a lower ray, so this changes nothing. Set
+/// `walk_every_ray` to walk every ray from its origin anyway.
 ///
 /// Cells no ray traverses are masked out (`mask` false, logit 0, argmax
 /// [`NOT_TRAVERSED`]) and take no part in the loss (the fix of §4.2).
@@ -232,9 +235,13 @@ fn forward_chunk(
     ) else {
         return st;
     };
-    let mut shared: Option<SharedPath> = None;
+    let mut rec = PathRecord::new(dims);
     for (((&ox, &oy), &ex), &ey) in ox.iter().zip(oy).zip(ex).zip(ey) {
         st.rays += 1;
+        if sharing && rec.covers_ray(ox, oy, ex, ey) {
+            st.rays_shared += 1;
+            continue;
+        }
         let mut tr = match Traversal::new(dims, ox, oy, ex, ey) {
             Ok(t) => t,
             Err(crate::NoTraversal::Invalid) => {
@@ -246,13 +253,31 @@ fn forward_chunk(
                 continue;
             }
         };
-        if shared.is_some_and(|s| s.covers(&tr, ox, oy)) {
+        let d = if sharing {
+            rec.shared_decisions(&tr, ox, oy)
+        } else {
+            0
+        };
+        // Every recorded cell is claimed already (by the recording ray or earlier).
+        if d > 0 && d == rec.len() {
             st.rays_shared += 1;
             continue;
         }
-        let mut best = f32::NEG_INFINITY;
-        let mut best_index = tr.first_index() as u32;
-        let (visits, min_gap) = tr.walk_tracking(|v| {
+        let (mut best, mut best_index) = (f32::NEG_INFINITY, tr.first_index() as u32);
+        if d == 0 {
+            rec.begin(&tr, ox, oy);
+        } else {
+            // Resume at recorded cell d with the running maximum after cell d - 1.
+            if let (Some(&b), Some(&bi)) = (rec.best.get(d - 1), rec.best_idx.get(d - 1)) {
+                best = b;
+                best_index = bi;
+            }
+            rec.jump(&mut tr, d);
+            rec.adopt(&tr, d);
+            st.rays_shared_prefix += 1;
+        }
+        let mut w = rec.writer();
+        let visits = tr.walk_gap(|v, gap| {
             let (Some(&x), Some(c)) = (o.get(v.index), claim.get_mut(v.index)) else {
                 return ControlFlow::Break(());
             };
@@ -263,14 +288,15 @@ fn forward_chunk(
             if *c == NOT_TRAVERSED {
                 *c = best_index;
             }
+            if sharing {
+                w.push(v, gap, best, best_index);
+            }
             ControlFlow::Continue(())
         });
+        let (n, m) = (w.n, w.cur_min);
+        rec.finish(n, m);
+        rec.terminal = true;
         st.cell_visits += visits;
-        shared = if sharing {
-            SharedPath::new(&tr, ox, oy, min_gap)
-        } else {
-            None
-        };
     }
     st
 }

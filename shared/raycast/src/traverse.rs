@@ -272,133 +272,405 @@ impl Traversal {
     /// or the ray leaves the grid. Returns the number of cells visited.
     #[inline(always)]
     pub fn walk<F: FnMut(&CellVisit) -> ControlFlow<()>>(&mut self, visit: F) -> u64 {
-        self.walk_impl::<F, false>(visit).0
+        let mut visit = visit;
+        self.walk_impl(|v, _| visit(v))
     }
 
-    /// [`Traversal::walk`] that also returns the smallest gap `|t_next_col - t_next_row|`
-    /// (fixed point) over the step decisions it made, for [`SharedPath`].
+    /// [`Traversal::walk`] whose visitor also gets the decision gap
+    /// `|t_next_col - t_next_row|` (fixed point) of the cell, for [`PathRecord`].
     #[inline(always)]
-    pub(crate) fn walk_tracking<F: FnMut(&CellVisit) -> ControlFlow<()>>(
+    pub(crate) fn walk_gap<F: FnMut(&CellVisit, i64) -> ControlFlow<()>>(
         &mut self,
         visit: F,
-    ) -> (u64, i64) {
-        self.walk_impl::<F, true>(visit)
+    ) -> u64 {
+        self.walk_impl(visit)
     }
 
     #[inline(always)]
-    fn walk_impl<F: FnMut(&CellVisit) -> ControlFlow<()>, const TRACK: bool>(
-        &mut self,
-        mut visit: F,
-    ) -> (u64, i64) {
-        let mut n = 0u64;
-        let mut min_gap = i64::MAX;
+    fn walk_impl<F: FnMut(&CellVisit, i64) -> ControlFlow<()>>(&mut self, mut visit: F) -> u64 {
         if self.done {
-            return (0, min_gap);
+            return 0;
         }
+        // The state lives in locals (registers) during the walk: the visitor's writes
+        // through its own references cannot alias them. Written back on exit.
+        let (mut col, mut row, mut index) = (self.col, self.row, self.index);
+        let (mut t_next_col, mut t_next_row) = (self.t_next_col, self.t_next_row);
+        let (step_col, step_row, step_index_row) =
+            (self.step_col, self.step_row, self.step_index_row);
+        let (t_delta_col, t_delta_row) = (self.t_delta_col, self.t_delta_row);
+        let (width, length, len_fixed) = (self.width, self.length, self.len_fixed);
+        let mut n = 0u64;
         loop {
-            if TRACK {
-                min_gap = min_gap.min((self.t_next_col - self.t_next_row).abs());
-            }
-            let step_x = self.t_next_col < self.t_next_row;
-            let t_exit = if step_x {
-                self.t_next_col
-            } else {
-                self.t_next_row
-            };
+            let gap = (t_next_col - t_next_row).abs();
+            let step_x = t_next_col < t_next_row;
+            let t_exit = if step_x { t_next_col } else { t_next_row };
             let v = CellVisit {
-                col: self.col as u32,
-                row: self.row as u32,
-                index: self.index as usize,
+                col: col as u32,
+                row: row as u32,
+                index: index as usize,
                 t_exit_fixed: t_exit,
-                past_endpoint: t_exit >= self.len_fixed,
+                past_endpoint: t_exit >= len_fixed,
             };
             n += 1;
-            if visit(&v).is_break() {
-                self.advance(step_x);
-                return (n, min_gap);
-            }
-            if self.advance(step_x) {
-                return (n, min_gap);
+            let stop = visit(&v, gap).is_break();
+            // Negative values wrap to huge unsigned ones: one compare per bound.
+            let out = if step_x {
+                col += step_col;
+                index += step_col;
+                t_next_col += t_delta_col;
+                (col as u64) >= width
+            } else {
+                row += step_row;
+                index += step_index_row;
+                t_next_row += t_delta_row;
+                (row as u64) >= length
+            };
+            if stop || out {
+                self.col = col;
+                self.row = row;
+                self.index = index;
+                self.t_next_col = t_next_col;
+                self.t_next_row = t_next_row;
+                self.done = out;
+                return n;
             }
         }
     }
 
-    /// One step; returns whether the ray has left the grid.
-    #[inline(always)]
-    fn advance(&mut self, step_x: bool) -> bool {
-        if step_x {
-            self.col += self.step_col;
-            self.index += self.step_col;
-            self.t_next_col += self.t_delta_col;
-            // Negative values wrap to huge unsigned ones: one compare per bound.
-            self.done = (self.col as u64) >= self.width;
-        } else {
-            self.row += self.step_row;
-            self.index += self.step_index_row;
-            self.t_next_row += self.t_delta_row;
-            self.done = (self.row as u64) >= self.length;
+    /// Moves a not yet walked traversal to the cell `(col, row)` of its own path, as if
+    /// it had stepped there: `t_next = t_first + n * t_delta` per axis is exactly what
+    /// the walk accumulates. The cell must lie on the ray's path (see [`PathRecord`]).
+    #[inline]
+    pub(crate) fn jump_to(&mut self, col: i64, row: i64) {
+        let n_col = (col - self.col) * self.step_col;
+        let n_row = (row - self.row) * self.step_row;
+        if n_col > 0 {
+            self.t_next_col += n_col * self.t_delta_col;
         }
-        self.done
+        if n_row > 0 {
+            self.t_next_row += n_row * self.t_delta_row;
+        }
+        self.col = col;
+        self.row = row;
+        self.index = row * self.width as i64 + col;
     }
 }
 
-/// Proof that later rays walk exactly the cells of an already walked reference ray.
+/// Shared prefixes: reuse of an already walked ray's cells by later rays of the same origin.
 ///
-/// Rays from one origin whose directions differ by a tiny angle (the beams of one
-/// LiDAR azimuth) cross the same cells unless a cell corner lies between them. Each
-/// step decision of the reference (column or row next) is a side test of the
-/// current cell's far corner V; its perpendicular distance from the reference is
-/// `|ux uy| |t_next_col - t_next_row|` and `|OV| <= t_exit + 2`. A second ray from the
-/// same origin, in the same quadrant, turned by an angle delta with
-/// `sin(delta) < |ux uy| (min_gap - margin) / (t_exit + 2)` keeps every such corner on
-/// the same side with a margin of 1e-5 cell in `t`, far above the fixed-point error
-/// (< 1e-6 cell), so its walk makes the same decisions in the same cells: the same
-/// cell sequence, step for step, up to where the reference stopped. Kernels that
-/// only depend on the cell sequence (not on the exit distances) skip such rays.
-/// Exact: tests check that results are bit-identical with and without it.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct SharedPath {
+/// **Proof.** For two rays from one origin `O` that step in the same quadrant (same
+/// signs of `step_col`, `step_row`), every step decision in a cell is a side test of the
+/// cell's far corner `V`: `t_next_col - t_next_row = cross(V - O, u) / (ux uy)`, so the
+/// decision (column first or row first) is the sign of `cross(V - O, u)`, the same sign
+/// convention for both rays. For the recorded ray `u_r` this cross product has magnitude
+/// `|ux uy| gap` with `gap = |t_next_col - t_next_row|`, and `|V - O| <= t_exit + 2`. A
+/// second ray turned by delta keeps the sign when `tan(delta) < |ux uy| gap / (t_exit + 2)`
+/// (write `V - O = a u_r + b n_r`: its cross product with `u` is `b cos(delta) - a sin(delta)`).
+/// Each recorded decision k stores that bound with `gap` reduced by a margin of
+/// `1e-5 + (k + 2) 2^-30` cells (far above the fixed-point error of both rays after k
+/// steps), and the kernels compare it with `tan(delta)` rounded up; `tan(delta)` is also
+/// capped at `|ux uy| / 2` so both rays' fixed-point gaps keep the margin's order of size.
+/// By induction both rays are in the same cell after every shared decision: the second
+/// ray walks the recorded cells, step for step, up to the first decision that cannot be
+/// proven, and its integer state there (`t_next = t_first + n * t_delta`, exactly what its
+/// own walk would have accumulated) is rebuilt by [`Traversal::jump_to`], so its walk
+/// resumes bit for bit as if it had walked from the origin.
+///
+/// The record is a stack of segments: cells `start..` of a segment were recorded by the
+/// ray whose direction the segment holds; a ray that resumes at cell k truncates the
+/// record there and pushes its own segment. Per segment, the bounds are kept as a prefix
+/// minimum, so the first unproven decision is found by binary search.
+#[derive(Debug, Default)]
+pub(crate) struct PathRecord {
+    active: bool,
     ox_bits: u32,
     oy_bits: u32,
     step_col: i64,
     step_row: i64,
+    width: i64,
+    /// Whether a ray that shares every recorded decision ends where the record ends
+    /// (grid exit or a stopper), rather than walking on.
+    pub(crate) terminal: bool,
+    /// Recorded cells (the buffers below have a fixed length, the longest path).
+    n: usize,
+    /// Flat cell indices of the recorded path.
+    pub(crate) idx: Vec<u32>,
+    /// Per recorded cell, the prefix minimum (within its segment) of the decision
+    /// bounds, divided by the segment's `|ux uy|`.
+    th: Vec<f32>,
+    /// Per recorded cell, the running maximum after it (raymax), and its cell.
+    pub(crate) best: Vec<f32>,
+    pub(crate) best_idx: Vec<u32>,
+    segs: Vec<RecSeg>,
+    /// The running minimum of the current segment (see [`RecWriter::push`]).
+    cur_min: f32,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct RecSeg {
+    start: usize,
     ux: f64,
     uy: f64,
-    max_sin: f64,
+    cap: f64,
+    kuv: f64,
 }
 
 /// Gap margin, cells of `t`, kept on both sides of every decision.
-const SHARED_GAP_MARGIN_CELLS: f64 = 1e-5;
+const SHARED_GAP_MARGIN_CELLS: f32 = 1e-5;
+const INV_T_FIXED_ONE_F32: f32 = 1.0 / 4_294_967_296.0;
+/// Fixed-point error allowance per step, cells (2^-30, four times the truncation).
+const STEP_ERR_CELLS: f32 = 1.0 / 1_073_741_824.0;
 
-impl SharedPath {
-    /// The proof for the reference `tr` (as it was before its walk) from the origin
-    /// `(ox, oy)`, given the `min_gap` its walk returned; None when it cannot serve.
-    #[inline]
-    pub(crate) fn new(tr: &Traversal, ox: f32, oy: f32, min_gap: i64) -> Option<SharedPath> {
-        if tr.t_enter_cells != 0.0 || tr.step_col == 0 || tr.step_row == 0 {
-            return None;
+impl PathRecord {
+    /// A record with room for the longest path over `dims`.
+    pub(crate) fn new(dims: &GridDims) -> PathRecord {
+        let cap = dims.width + dims.length + 4;
+        PathRecord {
+            idx: vec![0; cap],
+            th: vec![0.0; cap],
+            best: vec![0.0; cap],
+            best_idx: vec![0; cap],
+            ..PathRecord::default()
         }
-        let gap = min_gap as f64 * INV_T_FIXED_ONE - SHARED_GAP_MARGIN_CELLS;
-        let max_sin = (tr.ux * tr.uy).abs() * gap / (tr.t_exit_cells + 2.0);
-        (max_sin > 0.0).then_some(SharedPath {
-            ox_bits: ox.to_bits(),
-            oy_bits: oy.to_bits(),
-            step_col: tr.step_col,
-            step_row: tr.step_row,
-            ux: tr.ux,
-            uy: tr.uy,
-            max_sin,
-        })
     }
 
-    /// Whether the ray `tr` from `(ox, oy)` walks the reference's cells.
+    /// Forgets the record (no later ray shares anything with it).
+    pub(crate) fn clear(&mut self) {
+        self.active = false;
+        self.n = 0;
+        self.segs.clear();
+    }
+
+    /// Recorded cells.
     #[inline]
-    pub(crate) fn covers(&self, tr: &Traversal, ox: f32, oy: f32) -> bool {
-        ox.to_bits() == self.ox_bits
-            && oy.to_bits() == self.oy_bits
-            && tr.step_col == self.step_col
-            && tr.step_row == self.step_row
-            && (self.ux * tr.uy - self.uy * tr.ux).abs() < self.max_sin
+    pub(crate) fn len(&self) -> usize {
+        self.n
+    }
+
+    /// How many leading decisions of `tr` (from origin `(ox, oy)`, not yet walked) are
+    /// proven to be the recorded ones: `d` means the ray visits the recorded cells
+    /// `0..=d` (all of them, and then makes the last recorded decision too, when
+    /// `d == len()`). 0 when nothing can be shared.
+    #[inline]
+    pub(crate) fn shared_decisions(&self, tr: &Traversal, ox: f32, oy: f32) -> usize {
+        if tr.t_enter_cells != 0.0 {
+            return 0;
+        }
+        self.shared_dir(ox, oy, tr.ux, tr.uy, tr.step_col, tr.step_row)
+    }
+
+    /// Whether the ray from `(ox, oy)` through `(ex, ey)` is proven to walk every
+    /// recorded cell and end where the record ends, computed without a full
+    /// [`Traversal::new`]: its direction is computed exactly as there, and a record
+    /// is only kept for an origin strictly inside the grid (so the ray enters at
+    /// `t = 0` and cannot miss). False when unsure.
+    #[inline]
+    pub(crate) fn covers_ray(&self, ox: f32, oy: f32, ex: f32, ey: f32) -> bool {
+        if !(self.active && self.terminal && self.n > 0) {
+            return false;
+        }
+        let (dx, dy) = (f64::from(ex) - f64::from(ox), f64::from(ey) - f64::from(oy));
+        let len = (dx * dx + dy * dy).sqrt();
+        if !(len.is_finite() && len > 0.0) {
+            return false;
+        }
+        let inv_len = 1.0 / len;
+        let (ux, uy) = (dx * inv_len, dy * inv_len);
+        let sign = |u: f64| -> i64 {
+            if u > 0.0 {
+                1
+            } else if u < 0.0 {
+                -1
+            } else {
+                0
+            }
+        };
+        self.shared_dir(ox, oy, ux, uy, sign(ux), sign(uy)) == self.n
+    }
+
+    #[inline]
+    fn shared_dir(
+        &self,
+        ox: f32,
+        oy: f32,
+        ux: f64,
+        uy: f64,
+        step_col: i64,
+        step_row: i64,
+    ) -> usize {
+        if !self.active
+            || ox.to_bits() != self.ox_bits
+            || oy.to_bits() != self.oy_bits
+            || step_col != self.step_col
+            || step_row != self.step_row
+        {
+            return 0;
+        }
+        let tr = (ux, uy);
+        let n = self.n;
+        for (j, seg) in self.segs.iter().enumerate() {
+            let end = self.segs.get(j + 1).map_or(n, |s| s.start);
+            // Rounded up: a relative 1e-9 and an absolute 1e-15 cover the f64 errors.
+            let s = (seg.ux * tr.1 - seg.uy * tr.0).abs() * (1.0 + 1e-9) + 1e-15;
+            let c = (seg.ux * tr.0 + seg.uy * tr.1) * (1.0 - 1e-9);
+            // tan(delta) = s / c < cap, without a division.
+            if !(c > 0.5 && s < seg.cap * c) {
+                return seg.start;
+            }
+            // The whole segment passes when its last prefix minimum does.
+            if end > seg.start
+                && self
+                    .th
+                    .get(end - 1)
+                    .is_some_and(|&b| f64::from(b) * seg.kuv * (1.0 - 1e-7) * c > s)
+            {
+                continue;
+            }
+            let tan = s / (c * seg.kuv);
+            // f64 to f32 rounds to nearest: lift by 1e-6 (relative) to stay above.
+            let tan32 = (tan * (1.0 + 1e-6)) as f32;
+            let Some(th) = self.th.get(seg.start..end) else {
+                return seg.start;
+            };
+            let p = th.partition_point(|&b| b > tan32);
+            if p < th.len() {
+                return seg.start + p;
+            }
+        }
+        n
+    }
+
+    /// Starts recording `tr` (not yet walked) from scratch.
+    pub(crate) fn begin(&mut self, tr: &Traversal, ox: f32, oy: f32) {
+        self.clear();
+        let (w, l) = (tr.width as f64, tr.length as f64);
+        let (x, y) = (f64::from(ox), f64::from(oy));
+        // Strictly inside, on a grid whose exits lie well within the fixed-point range:
+        // every ray from it enters at t = 0 and none is refused as a miss.
+        let inside = x > 0.0 && x < w && y > 0.0 && y < l && w + l < 67_108_864.0;
+        let shareable = inside && tr.step_col != 0 && tr.step_row != 0;
+        self.active = shareable;
+        self.ox_bits = ox.to_bits();
+        self.oy_bits = oy.to_bits();
+        self.step_col = tr.step_col;
+        self.step_row = tr.step_row;
+        self.width = tr.width as i64;
+        self.push_segment(tr, 0);
+    }
+
+    /// Moves `tr` to recorded cell k; `tr` must have been proven (by
+    /// [`PathRecord::shared_decisions`] >= k) to reach it. Returns the ray's exit
+    /// distance of cell `k - 1` (fixed point; `i64::MIN` for k = 0).
+    pub(crate) fn jump(&self, tr: &mut Traversal, k: usize) -> i64 {
+        let Some(&cell) = self.idx.get(k).filter(|_| k < self.n) else {
+            return i64::MIN;
+        };
+        let w = self.width.max(1);
+        tr.jump_to(i64::from(cell) % w, i64::from(cell) / w);
+        if k == 0 {
+            i64::MIN
+        } else {
+            (tr.t_next_col - tr.t_delta_col).max(tr.t_next_row - tr.t_delta_row)
+        }
+    }
+
+    /// Keeps the recorded cells `0..k` and records `tr` (moved to cell k by
+    /// [`PathRecord::jump`]) from cell k on.
+    pub(crate) fn adopt(&mut self, tr: &Traversal, k: usize) {
+        self.n = self.n.min(k);
+        while self.segs.last().is_some_and(|s| s.start >= k) {
+            self.segs.pop();
+        }
+        self.push_segment(tr, k);
+    }
+
+    /// [`PathRecord::jump`] then [`PathRecord::adopt`].
+    #[cfg(test)]
+    pub(crate) fn resume(&mut self, tr: &mut Traversal, k: usize) -> i64 {
+        let prev = self.jump(tr, k);
+        self.adopt(tr, k);
+        prev
+    }
+
+    fn push_segment(&mut self, tr: &Traversal, start: usize) {
+        let kuv = (tr.ux * tr.uy).abs();
+        self.segs.push(RecSeg {
+            start,
+            ux: tr.ux,
+            uy: tr.uy,
+            cap: 0.5 * kuv,
+            kuv,
+        });
+        self.cur_min = f32::INFINITY;
+    }
+
+    /// A writer that appends visits after the recorded cells; hand it back with
+    /// [`PathRecord::finish`]. Its counters are locals of the walk (registers).
+    #[inline(always)]
+    pub(crate) fn writer(&mut self) -> RecWriter<'_> {
+        RecWriter {
+            n: self.n,
+            cur_min: self.cur_min,
+            idx: &mut self.idx,
+            th: &mut self.th,
+            best: &mut self.best,
+            best_idx: &mut self.best_idx,
+        }
+    }
+
+    /// Takes back what a writer appended.
+    #[inline(always)]
+    pub(crate) fn finish(&mut self, n: usize, cur_min: f32) {
+        self.n = n;
+        self.cur_min = cur_min;
+    }
+}
+
+/// See [`PathRecord::writer`].
+#[derive(Debug)]
+pub(crate) struct RecWriter<'a> {
+    pub(crate) n: usize,
+    pub(crate) cur_min: f32,
+    idx: &'a mut [u32],
+    th: &'a mut [f32],
+    best: &'a mut [f32],
+    best_idx: &'a mut [u32],
+}
+
+impl RecWriter<'_> {
+    /// Records the visit of one cell with its decision gap (fixed point) and exit
+    /// distance, and the raymax running maximum after it.
+    #[inline(always)]
+    pub(crate) fn push(&mut self, v: &CellVisit, gap: i64, best: f32, best_idx: u32) {
+        let k = self.n;
+        let margin = SHARED_GAP_MARGIN_CELLS + (k as f32 + 2.0) * STEP_ERR_CELLS;
+        let g = gap as f32 * INV_T_FIXED_ONE_F32;
+        let t = v.t_exit_fixed as f32 * INV_T_FIXED_ONE_F32;
+        // The bound is `|ux uy| * q` with `q = (gap - margin) / (t + 2)`; the prefix
+        // minimum of q is kept (scaled down by 1e-4 for the f32 rounding), dividing
+        // only when the compare (biased towards dividing) says q may be a new minimum.
+        // A corner at the origin itself (both crossings at t = 0, exactly, for every
+        // ray of the quadrant) gives every such ray the same (tie) decision: no bound.
+        let (num, den) = (g - margin, t + 2.0);
+        if !(gap == 0 && v.t_exit_fixed == 0) && num < self.cur_min * den * (1.0 + 1e-5) {
+            let q = num / den * (1.0 - 1e-4);
+            if q < self.cur_min {
+                self.cur_min = q;
+            }
+        }
+        // A walk visits at most W + L - 1 cells: the buffers always have room.
+        if let (Some(i), Some(th), Some(be), Some(bi)) = (
+            self.idx.get_mut(k),
+            self.th.get_mut(k),
+            self.best.get_mut(k),
+            self.best_idx.get_mut(k),
+        ) {
+            *i = v.index as u32;
+            *th = self.cur_min;
+            *be = best;
+            *bi = best_idx;
+            self.n = k + 1;
+        }
     }
 }
 
@@ -597,12 +869,12 @@ mod tests {
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(3000))]
 
-        /// Whenever the shared-path proof accepts a ray, it walks exactly the
-        /// reference's cells.
+        /// Whenever the record proves d shared decisions, the new ray walks the recorded
+        /// cells 0..=d, and after the jump its walk is bit-identical to its own full walk.
         #[test]
-        fn shared_path_proof_implies_identical_cells(
+        fn shared_prefix_proof_implies_identical_cells(
             ox in coord(0.0, 40.0), oy in coord(0.0, 30.0), ang in 0.0f64..std::f64::consts::TAU,
-            log_turn in -9.0f64..-2.0, sign in any::<bool>(), r1 in 0.5f64..60.0, r2 in 0.5f64..60.0,
+            log_turn in -9.0f64..-1.0, sign in any::<bool>(), r1 in 0.5f64..60.0, r2 in 0.5f64..60.0,
         ) {
             let dims = GridDims::new(40, 30, 0.2).unwrap();
             let turn = if sign { 10f64.powf(log_turn) } else { -(10f64.powf(log_turn)) };
@@ -612,20 +884,40 @@ mod tests {
             let (Ok(mut t1), Ok(t2)) = (Traversal::new(&dims, ox, oy, e1.0, e1.1), Traversal::new(&dims, ox, oy, e2.0, e2.1)) else {
                 return Ok(());
             };
-            let mut c1 = Vec::new();
-            let (_, gap) = t1.walk_tracking(|v| { c1.push(v.index); ControlFlow::Continue(()) });
-            if SharedPath::new(&t1, ox, oy, gap).is_some_and(|sp| sp.covers(&t2, ox, oy)) {
-                let c2: Vec<usize> = t2.map(|v| v.index).collect();
-                prop_assert_eq!(c1, c2);
+            let mut rec = PathRecord::new(&dims);
+            rec.begin(&t1, ox, oy);
+            let mut w = rec.writer();
+            t1.walk_gap(|v, gap| { w.push(v, gap, 0.0, 0); ControlFlow::Continue(()) });
+            let (n, m) = (w.n, w.cur_min);
+            rec.finish(n, m);
+            let d = rec.shared_decisions(&t2, ox, oy);
+            let full: Vec<CellVisit> = t2.clone().collect();
+            let n = rec.len();
+            let upto = (d + 1).min(n);
+            prop_assert!(full.len() >= upto);
+            let got: Vec<u32> = full[..upto].iter().map(|v| v.index as u32).collect();
+            prop_assert_eq!(&got[..], &rec.idx[..upto]);
+            if d == n {
+                prop_assert_eq!(full.len(), n);
+            }
+            if d > 0 {
+                let k = d.min(n - 1);
+                let mut t3 = t2.clone();
+                let prev = rec.resume(&mut t3, k);
+                let rest: Vec<CellVisit> = t3.collect();
+                prop_assert_eq!(&rest[..], &full[k..]);
+                if k > 0 {
+                    prop_assert_eq!(prev, full[k - 1].t_exit_fixed);
+                }
             }
         }
     }
 
     #[test]
-    fn shared_path_proof_accepts_near_collinear_beams() {
+    fn shared_prefix_covers_near_collinear_beams() {
         let dims = GridDims::new(400, 704, 0.2).unwrap();
         let (ox, oy) = (200.3f32, 352.7f32);
-        let mut accepted = 0;
+        let (mut full, mut total) = (0, 0);
         for k in 0..200 {
             let ang = 0.0314 * k as f64 + 0.01;
             let e1 = (
@@ -638,12 +930,21 @@ mod tests {
             );
             let mut t1 = Traversal::new(&dims, ox, oy, e1.0, e1.1).unwrap();
             let t2 = Traversal::new(&dims, ox, oy, e2.0, e2.1).unwrap();
-            let (_, gap) = t1.walk_tracking(|_| ControlFlow::Continue(()));
-            if SharedPath::new(&t1, ox, oy, gap).is_some_and(|s| s.covers(&t2, ox, oy)) {
-                accepted += 1;
-            }
+            let mut rec = PathRecord::new(&dims);
+            rec.begin(&t1, ox, oy);
+            let mut w = rec.writer();
+            t1.walk_gap(|v, gap| {
+                w.push(v, gap, 0.0, 0);
+                ControlFlow::Continue(())
+            });
+            let (n, m) = (w.n, w.cur_min);
+            rec.finish(n, m);
+            let d = rec.shared_decisions(&t2, ox, oy);
+            full += usize::from(d == rec.len());
+            total += d;
         }
-        assert!(accepted > 100, "{accepted}");
+        assert!(full > 100, "{full}");
+        assert!(total > 200 * 150, "{total}");
     }
 
     #[test]

@@ -1,0 +1,243 @@
+//! Evaluation of one forecast against the future sweeps (ALGORITHMS.md §5): ground-truth
+//! freespace, raymax freespace, the classification metrics in both variants, and the
+//! abs-rel distance of the rendered rays, fed into an [`occ_metrics::MetricsAccumulator`].
+//!
+//! Conventions:
+//! - Freespace is the positive class. A cell's label is `free` when the ground-truth
+//!   cast marks it free; occupied and unknown cells are `not free`.
+//! - The score of a traversed cell is `1 - sigmoid(raymax logit)`. In the all-cells
+//!   variant an untraversed cell is scored from its own occupancy logit,
+//!   `1 - sigmoid(o)`, which is a ray of zero length starting in the cell (the
+//!   published code gathers cell (0, 0) instead, a defect).
+//! - abs-rel is taken over the obstacle rays whose endpoint cell the ground truth marks
+//!   occupied (rays that end on the freespace contour). Densities are the raymaxed
+//!   probability sharpened as `p' = sigmoid(3 * logit)`, `s = -ln(1 - p') =
+//!   softplus(3 * logit)`; the measured distance is the origin-to-endpoint length.
+
+use occ_metrics::{MetricsAccumulator, MetricsError, SampleInput, SampleMetrics};
+
+use crate::{
+    DistanceLoss, FREE, FreespaceWorkspace, GridDims, OCCUPIED, RaycastError, Raymax, Rays,
+    RenderWorkspace, gt_freespace_with, render_distance,
+};
+
+/// Why an evaluation failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EvaluateError {
+    /// A kernel refused its input (shapes).
+    #[error(transparent)]
+    Raycast(#[from] RaycastError),
+    /// The metrics refused their input (for example a NaN forecast).
+    #[error("metrics: {0}")]
+    Metrics(#[from] MetricsError),
+    /// The accumulator was made for another number of horizons.
+    #[error("accumulator has {accumulator} horizons, the forecast {forecast}")]
+    Horizons {
+        /// The accumulator's horizons.
+        accumulator: usize,
+        /// The forecast's horizons.
+        forecast: usize,
+    },
+}
+
+/// Reusable buffers for [`ForecastEvaluator::evaluate`].
+#[derive(Debug, Default)]
+pub struct ForecastEvaluator {
+    raymax: Raymax,
+    gt_ws: FreespaceWorkspace,
+    render_ws: RenderWorkspace,
+    gt: Vec<i8>,
+    densities: Vec<f32>,
+    contour: Vec<Rays>,
+    labels: Vec<bool>,
+    scores: Vec<f32>,
+    measured_m: Vec<f32>,
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+fn softplus(x: f32) -> f32 {
+    // ln(1 + e^x) without overflow.
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+impl ForecastEvaluator {
+    /// Empty; buffers grow on first use.
+    pub fn new() -> ForecastEvaluator {
+        ForecastEvaluator::default()
+    }
+
+    /// The ground-truth freespace `[T, L, W]` of the last evaluation.
+    pub fn gt_freespace(&self) -> &[i8] {
+        &self.gt
+    }
+
+    /// The raymax state (freespace logits, mask) of the last evaluation.
+    pub fn raymax(&self) -> &Raymax {
+        &self.raymax
+    }
+
+    /// Evaluates occupancy logits `[T, L, W]` against `rays[t]`, the rays of the sweep
+    /// at each forecast time, and adds one sample per horizon to `acc`. Returns the
+    /// per-horizon metrics of this sample.
+    pub fn evaluate(
+        &mut self,
+        dims: &GridDims,
+        occ_logits: &[f32],
+        rays: &[Rays],
+        acc: &mut MetricsAccumulator,
+    ) -> Result<Vec<SampleMetrics>, EvaluateError> {
+        let horizons = rays.len();
+        if acc.horizons() != horizons {
+            return Err(EvaluateError::Horizons {
+                accumulator: acc.horizons(),
+                forecast: horizons,
+            });
+        }
+        let cells = dims.cells();
+        self.gt.resize(cells * horizons, 0);
+        gt_freespace_with(dims, rays, &mut self.gt_ws, &mut self.gt)?;
+        self.raymax.forward(dims, occ_logits, rays)?;
+
+        // Sharpened densities for the renderer.
+        self.densities.clear();
+        self.densities.extend(
+            self.raymax
+                .freespace_logits
+                .iter()
+                .zip(&self.raymax.mask)
+                .zip(occ_logits)
+                .map(|((&f, &m), &o)| softplus(3.0 * if m { f } else { o })),
+        );
+        // Rays ending on the freespace contour.
+        self.contour.resize_with(horizons, Rays::new);
+        for (t, (r, out)) in rays.iter().zip(self.contour.iter_mut()).enumerate() {
+            out.clear();
+            let gt_t = &self.gt[t * cells..(t + 1) * cells];
+            for i in 0..r.len() {
+                if !r.obstacle[i] {
+                    continue;
+                }
+                let (ex, ey) = (r.ex[i].floor(), r.ey[i].floor());
+                let inside = ex >= 0.0
+                    && ey >= 0.0
+                    && (ex as usize) < dims.width
+                    && (ey as usize) < dims.length;
+                if inside && gt_t.get(ey as usize * dims.width + ex as usize) == Some(&OCCUPIED) {
+                    out.push((r.ox[i], r.oy[i]), (r.ex[i], r.ey[i]), true);
+                }
+            }
+        }
+        let rendered = render_distance(
+            dims,
+            &self.densities,
+            &self.contour,
+            DistanceLoss::AbsRel,
+            &mut self.render_ws,
+            None,
+        )?;
+
+        let mut samples = Vec::with_capacity(horizons);
+        for t in 0..horizons {
+            let range = t * cells..(t + 1) * cells;
+            self.labels.clear();
+            self.labels
+                .extend(self.gt[range.clone()].iter().map(|&g| g == FREE));
+            self.scores.clear();
+            self.scores.extend(
+                self.raymax.freespace_logits[range.clone()]
+                    .iter()
+                    .zip(&self.raymax.mask[range.clone()])
+                    .zip(&occ_logits[range.clone()])
+                    .map(|((&f, &m), &o)| 1.0 - sigmoid(if m { f } else { o })),
+            );
+            let r = &self.contour[t];
+            self.measured_m.clear();
+            self.measured_m.extend((0..r.len()).map(|i| {
+                ((r.ex[i] - r.ox[i]).hypot(r.ey[i] - r.oy[i]) as f64 * dims.cell_m) as f32
+            }));
+            let empty = Vec::new();
+            let predicted = rendered.distance_m.get(t).unwrap_or(&empty);
+            let sample = acc.add(
+                t,
+                &SampleInput {
+                    labels_free: &self.labels,
+                    scores_free: &self.scores,
+                    traversed: &self.raymax.mask[range],
+                    predicted_distance_m: predicted,
+                    measured_distance_m: &self.measured_m,
+                },
+            )?;
+            samples.push(sample);
+        }
+        Ok(samples)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// One horizon, a 20 x 20 grid, rays fanning out from the centre; a wall of
+    /// obstacle endpoints at column 15.
+    fn scene() -> (GridDims, Vec<Rays>) {
+        let dims = GridDims::new(20, 20, 0.5).unwrap();
+        let mut rays = Rays::new();
+        for k in 0..40 {
+            let ey = 2.0 + k as f32 * 0.4;
+            rays.push((10.2, 10.3), (15.5, ey), true);
+            rays.push((10.2, 10.3), (4.5, ey), false);
+        }
+        (dims, vec![rays])
+    }
+
+    #[test]
+    fn a_forecast_that_matches_the_world_scores_high() {
+        let (dims, rays) = scene();
+        let cells = dims.cells();
+        // Occupancy logits: high at the wall, low elsewhere.
+        let mut good = vec![-6.0f32; cells];
+        for row in 0..20 {
+            good[row * 20 + 15] = 6.0;
+        }
+        let bad = vec![6.0f32; cells];
+        let mut ev = ForecastEvaluator::new();
+        let mut acc_good = MetricsAccumulator::new(1).unwrap();
+        let mut acc_bad = MetricsAccumulator::new(1).unwrap();
+        let g = ev.evaluate(&dims, &good, &rays, &mut acc_good).unwrap();
+        let b = ev.evaluate(&dims, &bad, &rays, &mut acc_bad).unwrap();
+        assert!(g[0].traversed.f1 > 0.95, "{:?}", g[0]);
+        assert!(g[0].traversed.ap > 0.95, "{:?}", g[0]);
+        assert!(b[0].traversed.f1 < 0.05, "{:?}", b[0]);
+        assert!(g[0].traversed.bce < b[0].traversed.bce);
+        // The wall is at about the measured distance when the forecast puts it there.
+        let abs_rel = g[0].abs_rel.mean.unwrap();
+        assert!(abs_rel < 0.15, "abs-rel {abs_rel}");
+        assert!(g[0].abs_rel.rays_used > 0);
+        let bad_rel = b[0].abs_rel.mean.unwrap();
+        assert!(bad_rel > abs_rel, "{bad_rel} vs {abs_rel}");
+        let report = acc_good.report();
+        assert_eq!(report.per_horizon[0].samples, 1);
+    }
+
+    #[test]
+    fn shape_and_horizon_mismatches_are_errors() {
+        let (dims, rays) = scene();
+        let mut ev = ForecastEvaluator::new();
+        let mut acc = MetricsAccumulator::new(2).unwrap();
+        let logits = vec![0.0; dims.cells()];
+        assert!(matches!(
+            ev.evaluate(&dims, &logits, &rays, &mut acc),
+            Err(EvaluateError::Horizons { .. })
+        ));
+        let mut acc = MetricsAccumulator::new(1).unwrap();
+        assert!(matches!(
+            ev.evaluate(&dims, &logits[1..], &rays, &mut acc),
+            Err(EvaluateError::Raycast(_))
+        ));
+        let nan = vec![f32::NAN; dims.cells()];
+        assert!(ev.evaluate(&dims, &nan, &rays, &mut acc).is_err());
+    }
+}
