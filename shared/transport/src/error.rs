@@ -102,7 +102,9 @@ pub enum TransportError {
         cause: String,
     },
     /// A loan asked for more payload bytes than the service was sized for.
-    #[error("service {service:?}: payload of {requested} bytes exceeds the service maximum of {max} bytes")]
+    #[error(
+        "service {service:?}: payload of {requested} bytes exceeds the service maximum of {max} bytes"
+    )]
     PayloadTooLarge {
         /// Service name.
         service: String,

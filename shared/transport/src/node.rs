@@ -165,3 +165,30 @@ pub fn cleanup_dead_nodes(config: &TransportConfig) -> Result<CleanupReport, Tra
     }
     Ok(report)
 }
+
+/// Remove what iceoryx2 keeps per prefix even when no node is left: its global management
+/// segment (a 16-byte node counter in `/dev/shm`). For the supervisor after a clean stop, so that
+/// nothing of the graph stays in shared memory. Returns whether something was removed.
+///
+/// Refuses (with [`TransportError::Cleanup`]) while any node under the prefix is alive; the
+/// caller must also ensure that no process starts a node under this prefix meanwhile (the
+/// supervisor, having reaped its stages, is the one that starts them). Dead nodes are cleaned
+/// first. Uses iceoryx2 0.10's `testing::remove_global_mgmt_segment`, which is `doc(hidden)`:
+/// re-check it when upgrading iceoryx2.
+pub fn remove_graph_remnants(config: &TransportConfig) -> Result<bool, TransportError> {
+    let report = cleanup_dead_nodes(config)?;
+    if report.alive > 0 || report.failed > 0 || report.inaccessible > 0 {
+        return Err(TransportError::Cleanup {
+            prefix: config.prefix.clone(),
+            cause: format!("nodes remain under the prefix: {report:?}"),
+        });
+    }
+    let ice = config.iceoryx_config()?;
+    // SAFETY: iceoryx2 requires that no other process uses this prefix ("domain") meanwhile;
+    // no node under it is alive (checked just above) and the caller guarantees none starts.
+    let removed = unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&ice) };
+    removed.map_err(|e| TransportError::Cleanup {
+        prefix: config.prefix.clone(),
+        cause: format!("{e:?}"),
+    })
+}

@@ -7,8 +7,8 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher as IcePublisher;
 use iceoryx2::port::subscriber::Subscriber as IceSubscriber;
 use iceoryx2::prelude::{
-    Alignment, AllocationStrategy, AttributeVerifier, BackpressureStrategy,
-    PortFactory as _, ServiceName, ipc,
+    Alignment, AllocationStrategy, AttributeVerifier, BackpressureStrategy, PortFactory as _,
+    ServiceName, ipc,
 };
 use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut::SampleMut;
@@ -109,17 +109,18 @@ fn service_name(spec: &ServiceSpec) -> Result<ServiceName, TransportError> {
     })
 }
 
-fn payload_alignment() -> Alignment {
-    // PAYLOAD_ALIGN is a power of two (64); Alignment::new only refuses other values.
-    Alignment::new(PAYLOAD_ALIGN).unwrap_or(Alignment::new(8).unwrap_or_else(|| unreachable_align()))
-}
-
-fn unreachable_align() -> Alignment {
-    Alignment::new(1).unwrap_or_else(unreachable_align)
+fn payload_alignment(service: &str) -> Result<Alignment, TransportError> {
+    Alignment::new(PAYLOAD_ALIGN).ok_or_else(|| TransportError::InvalidQos {
+        service: service.to_string(),
+        reason: format!("payload alignment {PAYLOAD_ALIGN} is not a power of two"),
+    })
 }
 
 /// The first attribute of ours whose value differs in `found`.
-fn first_mismatch<H: WireHeader>(spec: &ServiceSpec, found: &AttributeSet) -> Option<TransportError> {
+fn first_mismatch<H: WireHeader>(
+    spec: &ServiceSpec,
+    found: &AttributeSet,
+) -> Option<TransportError> {
     for (k, expected) in spec.attributes::<H>() {
         let Ok(ak) = AttributeKey::try_from(k) else {
             continue;
@@ -151,15 +152,17 @@ fn requested_qos(spec: &ServiceSpec) -> String {
 fn builder<H: WireHeader>(
     transport: &Transport,
     spec: &ServiceSpec,
-) -> Result<iceoryx2::service::builder::publish_subscribe::Builder<[Line], Envelope<H>, ipc::Service>, TransportError>
-{
+) -> Result<
+    iceoryx2::service::builder::publish_subscribe::Builder<[Line], Envelope<H>, ipc::Service>,
+    TransportError,
+> {
     let name = service_name(spec)?;
     Ok(transport
         .node
         .service_builder(&name)
         .publish_subscribe::<[Line]>()
         .user_header::<Envelope<H>>()
-        .payload_alignment(payload_alignment()))
+        .payload_alignment(payload_alignment(&spec.name)?))
 }
 
 /// Opens the service, or creates it with the spec's attributes and QoS; maps mismatches into
@@ -194,7 +197,11 @@ fn open_or_create<H: WireHeader>(
         Err(PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(e)) => {
             Err(diagnose_open_error::<H>(transport, spec, e))
         }
-        Err(e) => Err(ice_err(&spec.name, "open or create publish-subscribe service", e)),
+        Err(e) => Err(ice_err(
+            &spec.name,
+            "open or create publish-subscribe service",
+            e,
+        )),
     }
 }
 
@@ -205,7 +212,9 @@ fn diagnose_open_error<H: WireHeader>(
     spec: &ServiceSpec,
     e: PublishSubscribeOpenError,
 ) -> TransportError {
-    let existing = builder::<H>(transport, spec).ok().and_then(|b| b.open().ok());
+    let existing = builder::<H>(transport, spec)
+        .ok()
+        .and_then(|b| b.open().ok());
     match e {
         PublishSubscribeOpenError::IncompatibleAttributes => {
             if let Some(factory) = &existing
@@ -257,7 +266,7 @@ fn diagnose_open_error<H: WireHeader>(
     }
 }
 
-fn event_service(
+fn event_service<H: WireHeader>(
     transport: &Transport,
     spec: &ServiceSpec,
     verifier: &AttributeVerifier,
@@ -278,7 +287,7 @@ fn event_service(
             ) => TransportError::AttributeMismatch {
                 service: format!("{} (event)", spec.name),
                 key: "<unknown>".to_string(),
-                expected: format!("{:?}", spec.attributes::<Line>()),
+                expected: format!("{:?}", spec.attributes::<H>()),
                 found: "<unreadable>".to_string(),
             },
             other => ice_err(&spec.name, "open or create event service", other),
@@ -306,7 +315,7 @@ impl Transport {
             .backpressure_strategy(backpressure)
             .create()
             .map_err(|e| ice_err(&spec.name, "create publisher", e))?;
-        let events = event_service(self, spec, &verifier::<H>(spec)?)?;
+        let events = event_service::<H>(self, spec, &verifier::<H>(spec)?)?;
         let notifier = events
             .notifier_builder()
             .create()
@@ -334,7 +343,7 @@ impl Transport {
             .history_request(q.history)
             .create()
             .map_err(|e| ice_err(&spec.name, "create subscriber", e))?;
-        let events = event_service(self, spec, &verifier::<H>(spec)?)?;
+        let events = event_service::<H>(self, spec, &verifier::<H>(spec)?)?;
         let listener = events
             .listener_builder()
             .create()
@@ -349,7 +358,7 @@ impl Transport {
 }
 
 fn check_aligned(service: &str, addr: usize) -> Result<(), TransportError> {
-    if addr % PAYLOAD_ALIGN == 0 {
+    if addr.is_multiple_of(PAYLOAD_ALIGN) {
         Ok(())
     } else {
         Err(TransportError::Misaligned {
@@ -367,7 +376,11 @@ fn effective_dtype(service_dtype: DType, header_tag: Option<u32>) -> Result<DTyp
     }
 }
 
-fn as_f32(service: &str, dtype: Result<DType, String>, bytes: &[u8]) -> Result<&[f32], TransportError> {
+fn as_f32<'a>(
+    service: &str,
+    dtype: Result<DType, String>,
+    bytes: &'a [u8],
+) -> Result<&'a [f32], TransportError> {
     let mismatch = |found: String| TransportError::DTypeMismatch {
         service: service.to_string(),
         expected: "f32",
@@ -395,11 +408,11 @@ fn as_f32(service: &str, dtype: Result<DType, String>, bytes: &[u8]) -> Result<&
     Ok(floats)
 }
 
-fn as_f32_mut(
+fn as_f32_mut<'a>(
     service: &str,
     dtype: Result<DType, String>,
-    bytes: &mut [u8],
-) -> Result<&mut [f32], TransportError> {
+    bytes: &'a mut [u8],
+) -> Result<&'a mut [f32], TransportError> {
     let len = bytes.len();
     let addr = bytes.as_ptr() as usize;
     let mismatch = |found: String| TransportError::DTypeMismatch {
@@ -478,8 +491,11 @@ impl<H: WireHeader> Publisher<H> {
         F: FnOnce(&mut H, &mut [u8]),
     {
         let mut loan = self.loan(payload_bytes)?;
-        let (header, payload) = loan.parts_mut();
-        fill(header, payload);
+        // The header is small plain data: fill a copy, then store it; the payload is written
+        // where it lies.
+        let mut header = H::empty();
+        fill(&mut header, loan.payload_mut());
+        *loan.header_mut() = header;
         loan.send()
     }
 }
@@ -503,19 +519,6 @@ impl<H: WireHeader> Loan<'_, H> {
     /// The payload, writable in place in shared memory.
     pub fn payload_mut(&mut self) -> &mut [u8] {
         &mut self.sample.payload_mut().as_flattened_mut()[..self.payload_bytes]
-    }
-
-    /// Header and payload, both writable at once.
-    pub fn parts_mut(&mut self) -> (&mut H, &mut [u8]) {
-        let n = self.payload_bytes;
-        // SampleMut hands out header and payload through separate calls; copy the header out,
-        // hand both to the caller through a split borrow of the sample's memory.
-        let payload: *mut [u8] = &mut self.sample.payload_mut().as_flattened_mut()[..n];
-        let header = &mut self.sample.user_header_mut().header;
-        // SAFETY: the user header and the payload are disjoint regions of the sample's chunk
-        // (iceoryx2 lays them out one after the other), so the two mutable borrows never alias;
-        // both live as long as `self` is mutably borrowed.
-        (header, unsafe { &mut *payload })
     }
 
     /// The payload as `f32`s, writable in place. The element type is the header's dtype for
@@ -578,7 +581,10 @@ impl<H: WireHeader> Subscriber<H> {
 
     /// The next sample, blocking on the service's event (no polling) for at most `timeout`.
     /// `Ok(None)` when nothing arrived in time.
-    pub fn receive_timeout(&self, timeout: Duration) -> Result<Option<Received<H>>, TransportError> {
+    pub fn receive_timeout(
+        &self,
+        timeout: Duration,
+    ) -> Result<Option<Received<H>>, TransportError> {
         let watch = Stopwatch::start();
         loop {
             if let Some(sample) = self.try_receive()? {
