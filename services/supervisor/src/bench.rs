@@ -4,7 +4,9 @@ use anyhow::{Context, bail};
 use occ_geom::{Grid, Profile};
 use serde_json::json;
 
-use crate::cli::{BenchArgs, BenchWhich, PlanBenchArgs, RaycastBenchArgs, VoxelizeBenchArgs};
+use crate::cli::{
+    BenchArgs, BenchWhich, PlanBenchArgs, RaycastBenchArgs, TransportBenchArgs, VoxelizeBenchArgs,
+};
 use crate::output;
 
 /// Runs a benchmark.
@@ -14,6 +16,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         BenchWhich::Sim(a) => crate::sim::bench_sim(a),
         BenchWhich::Raycast(a) => raycast(a),
         BenchWhich::Plan(a) => plan(a),
+        BenchWhich::Transport(a) => transport(a),
     }
 }
 
@@ -108,5 +111,33 @@ fn plan(args: &PlanBenchArgs) -> anyhow::Result<()> {
         obj.insert("profile".into(), json!(profile.name()));
     }
     output::json_line(&v);
+    Ok(())
+}
+
+fn transport(args: &TransportBenchArgs) -> anyhow::Result<()> {
+    if args.threads != 2 {
+        bail!(
+            "--threads {}: the hand-off runs a publisher and a subscriber thread",
+            args.threads
+        );
+    }
+    if args.iters == 0 || args.bytes == 0 {
+        bail!("--iters and --bytes must be at least 1");
+    }
+    // A prefix of this process alone, so a benchmark never meets a running graph.
+    let prefix = format!("occbench{}_", std::process::id());
+    let result = occ_transport::bench_handoff(args.bytes, args.iters, &prefix)
+        .context("transport hand-off benchmark")?;
+    output::json_line(&json!({
+        "bench": "transport",
+        "threads": 2,
+        "bytes": result.bytes,
+        "iters": result.iters,
+        "handoff_us_p50": result.handoff_us_p50,
+        "handoff_us_p99": result.handoff_us_p99,
+        "uds_copy_us_p50": result.uds_copy_us_p50,
+        "uds_copy_us_p99": result.uds_copy_us_p99,
+        "copy_over_handoff_p50": result.uds_copy_us_p50 / result.handoff_us_p50,
+    }));
     Ok(())
 }

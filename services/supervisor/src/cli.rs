@@ -139,6 +139,23 @@ pub enum BenchWhich {
     Raycast(RaycastBenchArgs),
     /// Planner: sampling and scoring candidates, milliseconds per frame.
     Plan(PlanBenchArgs),
+    /// Shared-memory tensor hand-off against a copy through a Unix socket.
+    Transport(TransportBenchArgs),
+}
+
+/// `occ bench transport`.
+#[derive(Debug, Args)]
+pub struct TransportBenchArgs {
+    /// Tensor size in bytes (default: a reference forecast, 2 x 7 x 704 x 400 f32 = 15.8 MB,
+    /// rounded up to the 22.5 MB of the figure).
+    #[arg(long, default_value_t = 22_500_000)]
+    pub bytes: usize,
+    /// Hand-offs timed.
+    #[arg(long, default_value_t = 200)]
+    pub iters: usize,
+    /// Threads (publisher and subscriber are one thread each; other values are refused).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
 }
 
 /// `occ bench plan`.
