@@ -26,10 +26,19 @@ pub enum Command {
     Inspect(InspectArgs),
     /// The main job on the embedded default: simulate a log and inspect it.
     Demo(DemoArgs),
+    /// Validate a graph file: every error with its file, line, node and field.
+    Check(CheckArgs),
     /// Build the data-driven candidate bank from the expert trajectories of logs.
     Bank(BankArgs),
     /// Benchmarks; each prints one JSON object per line.
     Bench(BenchArgs),
+}
+
+/// `occ check`.
+#[derive(Debug, Args)]
+pub struct CheckArgs {
+    /// The graph file (TOML).
+    pub graph: PathBuf,
 }
 
 /// `occ bank`.

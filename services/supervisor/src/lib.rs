@@ -44,12 +44,27 @@ fn init_tracing(verbose: u8) {
         .try_init();
 }
 
+/// `occ check`: prints the report; a graph with errors fails the command.
+fn check(args: &cli::CheckArgs) -> anyhow::Result<()> {
+    let report = occ_graph::check(&args.graph);
+    output::line(&report.to_string());
+    if !report.is_ok() {
+        anyhow::bail!(
+            "{}: {} error(s) in the graph file",
+            args.graph.display(),
+            report.errors.len()
+        );
+    }
+    Ok(())
+}
+
 /// Runs one parsed command.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Sim(args) => sim::run_sim(&args),
         Command::Inspect(args) => sim::run_inspect(&args),
         Command::Demo(args) => sim::run_demo(&args),
+        Command::Check(args) => check(&args),
         Command::Bank(args) => bank::run(&args),
         Command::Bench(args) => bench::run(&args),
     }

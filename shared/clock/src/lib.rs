@@ -3,7 +3,8 @@
 //!
 //! A stage receives a [`Clock`]: onboard it is [`MonotonicClock`], in replay and
 //! training it is a [`LogClock`] that the ingest advances to the log time, so a
-//! replay is deterministic.
+//! replay is deterministic. [`SystemMonotonicClock`] has one epoch for every process on
+//! the host, for stamps that cross processes.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicI64, Ordering};
@@ -42,6 +43,43 @@ impl Clock for MonotonicClock {
     fn now_ns(&self) -> i64 {
         let elapsed = Instant::now().saturating_duration_since(self.origin);
         i64::try_from(elapsed.as_nanos()).unwrap_or(i64::MAX)
+    }
+}
+
+/// `CLOCK_MONOTONIC` in nanoseconds: the same epoch (boot) in every process on the host, so a
+/// `publish_mono_ns` stamped by one stage can be subtracted from the time another stage reads.
+///
+/// [`MonotonicClock`] counts from its own creation, a per-process epoch, which would
+/// make queue waits across processes meaningless; this clock is what the runtime uses for
+/// heartbeats, statistics and `publish_mono_ns`, and what a stage gets as its clock in
+/// `--clock monotonic`. It reads the time with `clock_gettime`, not `Instant::now`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SystemMonotonicClock;
+
+impl SystemMonotonicClock {
+    /// The clock (it has no state).
+    pub fn new() -> Self {
+        Self
+    }
+}
+
+impl Clock for SystemMonotonicClock {
+    fn now_ns(&self) -> i64 {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: `ts` is a valid, writable timespec that lives across the call, and
+        // CLOCK_MONOTONIC is supported on every Unix this crate builds for.
+        let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+        if rc != 0 {
+            // Cannot happen for CLOCK_MONOTONIC with a valid pointer; never run backwards.
+            return 0;
+        }
+        // time_t and c_long are narrower than i64 on 32-bit targets
+        #[allow(clippy::useless_conversion)]
+        let (sec, nsec) = (i64::from(ts.tv_sec), i64::from(ts.tv_nsec));
+        sec.saturating_mul(1_000_000_000).saturating_add(nsec)
     }
 }
 
@@ -111,6 +149,16 @@ mod tests {
             assert!(t >= last);
             last = t;
         }
+    }
+
+    #[test]
+    fn system_monotonic_clock_advances_and_is_positive() {
+        let c = SystemMonotonicClock::new();
+        let a = c.now_ns();
+        std::thread::sleep(std::time::Duration::from_millis(2));
+        let b = c.now_ns();
+        assert!(a > 0);
+        assert!(b >= a + 1_000_000);
     }
 
     #[test]

@@ -1,0 +1,462 @@
+//! The validated graph's parts: modes, node kinds, message types, edges, nodes, chains.
+
+use std::fmt;
+use std::path::PathBuf;
+
+use occ_geom::Grid;
+use occ_msg::DType;
+
+/// How the graph runs (DESIGN.md, "Modes").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Mode {
+    /// Onboard: live or simulated sensor, real time.
+    Run,
+    /// A log at a pace.
+    Replay,
+    /// Lock-step replay training the forecaster through gradient feedback edges.
+    Train,
+    /// Replay with a model, reporting the paper's metrics.
+    Eval,
+    /// Replay at real time with the latency report.
+    Profile,
+}
+
+impl Mode {
+    /// Every mode.
+    pub const ALL: [Mode; 5] = [
+        Mode::Run,
+        Mode::Replay,
+        Mode::Train,
+        Mode::Eval,
+        Mode::Profile,
+    ];
+
+    /// The name as written in graph files.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Mode::Run => "run",
+            Mode::Replay => "replay",
+            Mode::Train => "train",
+            Mode::Eval => "eval",
+            Mode::Profile => "profile",
+        }
+    }
+
+    /// Parses a mode name.
+    pub fn from_name(name: &str) -> Option<Mode> {
+        Mode::ALL.into_iter().find(|m| m.name() == name)
+    }
+}
+
+impl fmt::Display for Mode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// What a node is; its binary defaults to `occ-<kind>`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum NodeKind {
+    /// Sweep ingest: a log or the simulator.
+    Ingest,
+    /// Sweeps to the BEV input tensor.
+    Voxelizer,
+    /// BEV input to forecast.
+    Forecaster,
+    /// Raycaster-critic: freespace, metrics, and in training the occupancy gradient.
+    Critic,
+    /// Trajectory scorer: the plan, and in training the cost gradient.
+    Scorer,
+    /// Writes messages to MCAP.
+    Recorder,
+}
+
+impl NodeKind {
+    /// Every kind.
+    pub const ALL: [NodeKind; 6] = [
+        NodeKind::Ingest,
+        NodeKind::Voxelizer,
+        NodeKind::Forecaster,
+        NodeKind::Critic,
+        NodeKind::Scorer,
+        NodeKind::Recorder,
+    ];
+
+    /// The name as written in graph files.
+    pub const fn name(self) -> &'static str {
+        match self {
+            NodeKind::Ingest => "ingest",
+            NodeKind::Voxelizer => "voxelizer",
+            NodeKind::Forecaster => "forecaster",
+            NodeKind::Critic => "critic",
+            NodeKind::Scorer => "scorer",
+            NodeKind::Recorder => "recorder",
+        }
+    }
+
+    /// Parses a kind name.
+    pub fn from_name(name: &str) -> Option<NodeKind> {
+        NodeKind::ALL.into_iter().find(|k| k.name() == name)
+    }
+
+    /// The default binary, `occ-<kind>`.
+    pub fn default_binary(self) -> String {
+        format!("occ-{}", self.name())
+    }
+}
+
+impl fmt::Display for NodeKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Metrics per horizon in a `metrics` message, in column order.
+pub const METRICS_PER_HORIZON: [&str; 4] = ["bce", "f1", "ap", "abs_rel"];
+
+/// Values per plan waypoint: `x_m`, `y_m`, `heading_rad` (occ-plan's `Waypoint`).
+pub const PLAN_WAYPOINT_VALUES: usize = 3;
+
+/// Values per sweep point: x, y, z in the sensor frame (metres) and intensity.
+pub const SWEEP_POINT_VALUES: usize = 4;
+
+/// The type of message an edge carries. Each fixes the payload's dtype and shape for a grid.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum MessageType {
+    /// Points of one sweep, `[max_points, 4]` f32 (x, y, z, intensity); a maximum, a sample
+    /// carries its own count.
+    Sweep,
+    /// The voxelized history, `[T_in * H, L, W]` u8.
+    BevInput,
+    /// Occupancy logits and residual cost, `[2, T_out, L, W]` f32.
+    Forecast,
+    /// Three-valued freespace (-1 free, 0 unknown, 1 occupied), `[T_out, L, W]` i8.
+    Freespace,
+    /// The best trajectory, one waypoint per horizon, `[T_out, 3]` f32 (x_m, y_m, heading_rad).
+    Plan,
+    /// Critic metrics per horizon, `[T_out, 4]` f32 (bce, f1, ap, abs_rel).
+    Metrics,
+    /// Gradient of the critic's loss w.r.t. the occupancy logits, `[T_out, L, W]` f32 (feedback).
+    GradOcc,
+    /// Gradient of the planner's loss w.r.t. the residual cost, `[T_out, L, W]` f32 (feedback).
+    GradCost,
+}
+
+impl MessageType {
+    /// Every message type.
+    pub const ALL: [MessageType; 8] = [
+        MessageType::Sweep,
+        MessageType::BevInput,
+        MessageType::Forecast,
+        MessageType::Freespace,
+        MessageType::Plan,
+        MessageType::Metrics,
+        MessageType::GradOcc,
+        MessageType::GradCost,
+    ];
+
+    /// The name as written in graph files.
+    pub const fn name(self) -> &'static str {
+        match self {
+            MessageType::Sweep => "sweep",
+            MessageType::BevInput => "bev_input",
+            MessageType::Forecast => "forecast",
+            MessageType::Freespace => "freespace",
+            MessageType::Plan => "plan",
+            MessageType::Metrics => "metrics",
+            MessageType::GradOcc => "grad_occ",
+            MessageType::GradCost => "grad_cost",
+        }
+    }
+
+    /// Parses a message type name.
+    pub fn from_name(name: &str) -> Option<MessageType> {
+        MessageType::ALL.into_iter().find(|m| m.name() == name)
+    }
+
+    /// Gradient messages flow backwards (critic/scorer to forecaster): they may close a loop,
+    /// are left out of the start order, and exist only in train mode.
+    pub const fn is_feedback(self) -> bool {
+        matches!(self, MessageType::GradOcc | MessageType::GradCost)
+    }
+
+    /// The node kinds that may publish this message type.
+    pub const fn producers(self) -> &'static [NodeKind] {
+        match self {
+            MessageType::Sweep => &[NodeKind::Ingest],
+            MessageType::BevInput => &[NodeKind::Voxelizer],
+            MessageType::Forecast => &[NodeKind::Forecaster],
+            MessageType::Freespace | MessageType::GradOcc => &[NodeKind::Critic],
+            MessageType::Plan | MessageType::GradCost => &[NodeKind::Scorer],
+            MessageType::Metrics => &[NodeKind::Critic, NodeKind::Scorer],
+        }
+    }
+
+    /// Element type and (maximum) shape of this message's payload on `grid`; `max_points`
+    /// sizes sweeps.
+    pub fn tensor_spec(self, grid: &Grid, max_points: usize) -> TensorSpec {
+        let (l, w, t_out) = (grid.length, grid.width, grid.horizons());
+        let (dtype, shape) = match self {
+            MessageType::Sweep => (DType::F32, vec![max_points, SWEEP_POINT_VALUES]),
+            MessageType::BevInput => (DType::U8, grid.input_shape().to_vec()),
+            MessageType::Forecast => (DType::F32, vec![2, t_out, l, w]),
+            MessageType::Freespace => (DType::I8, vec![t_out, l, w]),
+            MessageType::Plan => (DType::F32, vec![t_out, PLAN_WAYPOINT_VALUES]),
+            MessageType::Metrics => (DType::F32, vec![t_out, METRICS_PER_HORIZON.len()]),
+            MessageType::GradOcc | MessageType::GradCost => (DType::F32, vec![t_out, l, w]),
+        };
+        TensorSpec::new(dtype, shape)
+    }
+}
+
+impl fmt::Display for MessageType {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Element type, shape and size of a payload.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct TensorSpec {
+    /// Element type.
+    pub dtype: DType,
+    /// Shape, outermost first.
+    pub shape: Vec<usize>,
+    /// Size in bytes, `dtype.size_bytes() * product(shape)` (saturating).
+    pub bytes: usize,
+}
+
+impl TensorSpec {
+    /// A spec from dtype and shape; the size is derived.
+    pub fn new(dtype: DType, shape: Vec<usize>) -> TensorSpec {
+        let bytes = shape
+            .iter()
+            .fold(dtype.size_bytes(), |acc, &d| acc.saturating_mul(d));
+        TensorSpec {
+            dtype,
+            shape,
+            bytes,
+        }
+    }
+
+    /// The shape as `u64`, as the transport's service attributes carry it.
+    pub fn shape_u64(&self) -> Vec<u64> {
+        self.shape.iter().map(|&d| d as u64).collect()
+    }
+}
+
+/// One end of an edge as a node declares it: a service name and its message type.
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+pub struct Edge {
+    /// The service name (unique producer per service).
+    pub service: String,
+    /// The message type.
+    pub message: MessageType,
+}
+
+/// Where an ingest node reads sweeps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Source {
+    /// An MCAP log (`log = path`, or `--log` on the command line).
+    Log,
+    /// The simulator as a live sensor.
+    Sim,
+}
+
+impl Source {
+    /// The name as written in graph files.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Source::Log => "log",
+            Source::Sim => "sim",
+        }
+    }
+}
+
+/// How fast an ingest node publishes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pace {
+    /// Log time maps to wall time one to one.
+    Realtime,
+    /// `factor` times real time (`"x2.0"`).
+    Factor(f64),
+    /// As fast as the slowest stage, with back-pressure: nothing is dropped.
+    Lockstep,
+}
+
+impl Pace {
+    /// Parses `"realtime"`, `"lockstep"` or `"x<factor>"` (finite factor > 0).
+    pub fn parse(text: &str) -> Option<Pace> {
+        match text {
+            "realtime" => Some(Pace::Realtime),
+            "lockstep" => Some(Pace::Lockstep),
+            _ => {
+                let factor: f64 = text.strip_prefix('x')?.parse().ok()?;
+                (factor.is_finite() && factor > 0.0).then_some(Pace::Factor(factor))
+            }
+        }
+    }
+}
+
+impl fmt::Display for Pace {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Pace::Realtime => f.write_str("realtime"),
+            Pace::Lockstep => f.write_str("lockstep"),
+            Pace::Factor(x) => write!(f, "x{x:?}"),
+        }
+    }
+}
+
+/// Settings of an ingest node (`[node.ingest]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct IngestConfig {
+    /// Log or simulator (default `sim`).
+    pub source: Source,
+    /// The log to replay; `None` means it comes from the command line (`--log`).
+    pub log: Option<PathBuf>,
+    /// Publishing pace (default `realtime`).
+    pub pace: Pace,
+    /// Simulator scenario (source `sim`), `None` for the simulator's default.
+    pub scenario: Option<String>,
+    /// Simulator seed (source `sim`, default 0).
+    pub seed: u64,
+}
+
+/// The forecaster's implementation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// The last observed occupancy carried forward: a real baseline.
+    Persistence,
+    /// An ONNX model run by tract (`model = path` required).
+    Onnx,
+    /// The trainable network (train mode only); `model` optionally names a checkpoint to resume.
+    Trainable,
+}
+
+impl Backend {
+    /// The name as written in graph files.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Backend::Persistence => "persistence",
+            Backend::Onnx => "onnx",
+            Backend::Trainable => "trainable",
+        }
+    }
+}
+
+/// Settings of a forecaster node (`[node.forecaster]`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct ForecasterConfig {
+    /// Implementation (default `persistence`).
+    pub backend: Backend,
+    /// Model file: ONNX for `onnx`, a checkpoint for `trainable`.
+    pub model: Option<PathBuf>,
+    /// Inference threads (default 1).
+    pub threads: usize,
+}
+
+/// Whether the supervisor restarts a node that exits with a failure.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    /// Never restart; a failure stops the graph.
+    Never,
+    /// Restart after a failure (not after a configuration error), within `max_restarts`.
+    OnFailure,
+}
+
+/// Restart policy and its budget.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RestartPolicy {
+    /// Whether to restart (default `on-failure`).
+    pub restart: Restart,
+    /// Restarts allowed over the graph's life (default 3).
+    pub max_restarts: u32,
+    /// Wait before the first restart, doubling each time (default 100 ms).
+    pub backoff_ms: u64,
+    /// Cap on the wait (default 5000 ms, or `backoff_ms` when that is larger).
+    pub backoff_max_ms: u64,
+}
+
+impl RestartPolicy {
+    /// The wait before restart number `attempt` (0 for the first):
+    /// `min(backoff_ms * 2^attempt, backoff_max_ms)`.
+    pub fn backoff_for_ms(&self, attempt: u32) -> u64 {
+        let factor = 1u64.checked_shl(attempt).unwrap_or(u64::MAX);
+        self.backoff_ms
+            .saturating_mul(factor)
+            .min(self.backoff_max_ms)
+    }
+}
+
+/// One process of the graph, with defaults filled in.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Node {
+    /// Unique name.
+    pub name: String,
+    /// Kind.
+    pub kind: NodeKind,
+    /// Binary to run (default `occ-<kind>`).
+    pub binary: String,
+    /// Extra command-line arguments.
+    pub args: Vec<String>,
+    /// Services consumed.
+    pub inputs: Vec<Edge>,
+    /// Services produced.
+    pub outputs: Vec<Edge>,
+    /// Heartbeat period (default 100 ms).
+    pub heartbeat_ms: u64,
+    /// A node silent for this long is hung (default 10 x `heartbeat_ms`).
+    pub heartbeat_timeout_ms: u64,
+    /// Time allowed from start to ready (default 10 000 ms).
+    pub ready_timeout_ms: u64,
+    /// Time allowed for a cooperative stop before SIGTERM, and again before SIGKILL
+    /// (default 2000 ms).
+    pub stop_timeout_ms: u64,
+    /// Restart policy.
+    pub restart: RestartPolicy,
+    /// Ingest settings; `Some` exactly for ingest nodes.
+    pub ingest: Option<IngestConfig>,
+    /// Forecaster settings; `Some` exactly for forecaster nodes.
+    pub forecaster: Option<ForecasterConfig>,
+}
+
+/// A latency budget from one node's input to another's output, rebuilt from lineage stamps.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Chain {
+    /// Unique name, as in the latency report.
+    pub name: String,
+    /// First node.
+    pub from: String,
+    /// Last node (downstream of `from` along forward edges).
+    pub to: String,
+    /// Budget; a frame over it is a miss.
+    pub budget_ms: u64,
+}
+
+/// `[transport]`: how the transport isolates this graph.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct TransportConfig {
+    /// The iceoryx2 prefix; `None` derives `occ_<hash8>_` from the graph hash.
+    pub prefix: Option<String>,
+    /// The iceoryx2 root path; `None` for iceoryx2's default.
+    pub root: Option<PathBuf>,
+}
+
+/// A service of the graph: one producer, its consumers and its payload.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Service {
+    /// Service name.
+    pub name: String,
+    /// Message type.
+    pub message: MessageType,
+    /// Payload dtype, shape and size on this graph's grid.
+    pub tensor: TensorSpec,
+    /// The producing node.
+    pub producer: String,
+    /// The consuming nodes, in file order.
+    pub consumers: Vec<String>,
+}

@@ -1,0 +1,627 @@
+//! The stage lifecycle, its context, and the one entry point: [`run_stage`].
+
+use std::ffi::OsString;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use clap::{Args, Parser, ValueEnum};
+use occ_clock::{Clock, LogClock};
+use occ_msg::FrameHeader;
+use occ_transport::{
+    Publisher, Received, Subscriber, Transport, TransportConfig, TransportError, WireHeader,
+};
+
+use crate::clock::SystemMonotonicClock;
+use crate::error::{ErrorClass, StageError};
+use crate::signal;
+use crate::stats::{InputId, StageStats, StatsSnapshot};
+use crate::status::{StageState, StageStatus, status_spec};
+
+/// Exit code of a clean stop (a stop request or `Step::Done`, then `stop` succeeded).
+pub const EXIT_OK: u8 = 0;
+/// Exit code of a runtime failure: the supervisor may restart the stage by policy.
+pub const EXIT_FAILURE: u8 = 1;
+/// Exit code of a configuration error (`EX_CONFIG` of `sysexits.h`): bad arguments, an `init`
+/// that returned [`ErrorClass::Config`]. The supervisor must never restart it.
+pub const EXIT_CONFIG: u8 = 78;
+
+/// How a stage run ended, and the exit code that says so.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum StageExit {
+    /// Clean stop: exit code [`EXIT_OK`].
+    Clean,
+    /// Runtime failure: exit code [`EXIT_FAILURE`]; restartable.
+    Failure,
+    /// Configuration error: exit code [`EXIT_CONFIG`]; never restarted.
+    Config,
+}
+
+impl StageExit {
+    /// The process exit code.
+    pub const fn code(self) -> u8 {
+        match self {
+            Self::Clean => EXIT_OK,
+            Self::Failure => EXIT_FAILURE,
+            Self::Config => EXIT_CONFIG,
+        }
+    }
+
+    /// How an exit code reads (for the supervisor); any code other than 0 and 78 is a failure.
+    pub const fn from_code(code: i32) -> Self {
+        match code {
+            0 => Self::Clean,
+            78 => Self::Config,
+            _ => Self::Failure,
+        }
+    }
+
+    /// Whether a supervisor may restart a stage that ended this way (after a failure only).
+    pub const fn is_restartable(self) -> bool {
+        matches!(self, Self::Failure)
+    }
+
+    fn of(error: &StageError) -> Self {
+        match error.class() {
+            ErrorClass::Config => Self::Config,
+            ErrorClass::Runtime => Self::Failure,
+        }
+    }
+}
+
+impl From<StageExit> for ExitCode {
+    fn from(exit: StageExit) -> Self {
+        ExitCode::from(exit.code())
+    }
+}
+
+/// Which clock the stage gets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ValueEnum)]
+pub enum ClockMode {
+    /// Onboard: host-monotonic time ([`SystemMonotonicClock`]).
+    #[default]
+    Monotonic,
+    /// Replay: a [`LogClock`] that the runtime advances to the `sensor_time_ns` of every input
+    /// the stage records (and that ingest may advance itself).
+    Log,
+}
+
+/// The arguments every stage binary takes (the supervisor passes them).
+#[derive(Debug, Clone, PartialEq, Eq, Args)]
+pub struct StageArgs {
+    /// Transport prefix of the graph (iceoryx2 resource prefix), e.g. `occ_1234abcd_`.
+    #[arg(long)]
+    pub prefix: String,
+    /// This node's name in the graph; its status service is `<node>/status`.
+    #[arg(long)]
+    pub node: String,
+    /// Hash of the graph file; services opened with another hash are refused.
+    #[arg(long, default_value = "none")]
+    pub graph_hash: String,
+    /// Heartbeat period in milliseconds.
+    #[arg(long, default_value_t = 100)]
+    pub heartbeat_ms: u64,
+    /// Clock: `monotonic` onboard, `log` in replay.
+    #[arg(long, value_enum, default_value_t = ClockMode::Monotonic)]
+    pub clock: ClockMode,
+    /// iceoryx2 root path for node and service files (default: iceoryx2's own).
+    #[arg(long)]
+    pub iceoryx_root: Option<PathBuf>,
+}
+
+impl StageArgs {
+    /// Arguments with default heartbeat, graph hash and clock.
+    pub fn new(prefix: impl Into<String>, node: impl Into<String>) -> Self {
+        Self {
+            prefix: prefix.into(),
+            node: node.into(),
+            graph_hash: "none".to_string(),
+            heartbeat_ms: 100,
+            clock: ClockMode::Monotonic,
+            iceoryx_root: None,
+        }
+    }
+
+    /// The transport configuration these arguments name.
+    pub fn transport_config(&self) -> TransportConfig {
+        let config = TransportConfig::new(self.prefix.clone());
+        match &self.iceoryx_root {
+            Some(root) => config.with_root_path(root),
+            None => config,
+        }
+    }
+
+    fn validate(&self) -> Result<(), StageError> {
+        if self.node.is_empty() || self.node.contains('/') {
+            return Err(StageError::config(
+                "--node",
+                format!("{:?} must be non-empty and contain no '/'", self.node),
+            ));
+        }
+        if self.prefix.is_empty() {
+            return Err(StageError::config("--prefix", "must be non-empty"));
+        }
+        if self.heartbeat_ms == 0 || self.heartbeat_ms > 60_000 {
+            return Err(StageError::config(
+                "--heartbeat-ms",
+                format!("{} is outside 1..=60000", self.heartbeat_ms),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// A stage without arguments of its own.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Args)]
+pub struct NoArgs {}
+
+/// What one `process` step did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Step {
+    /// One unit of work was done: counted as processed, its processing time recorded.
+    Continue,
+    /// Nothing to do (the wait for input timed out): counted as idle.
+    Idle,
+    /// The stage is finished (end of log, source exhausted); no work is counted for this step.
+    /// The runtime stops it and exits with code 0.
+    Done,
+}
+
+/// A stage: ordinary Rust behind a lifecycle. The runtime calls `init` once, then `process`
+/// until a stop is requested or it returns [`Step::Done`], then `stop` once (also after a
+/// failed `process`).
+///
+/// Ports are opened in `init` from [`StageContext::transport`] and owned by the stage. The
+/// runtime publishes heartbeats between steps, so `process` must not block for long: wait for
+/// input with [`StageContext::receive`] (bounded by the time to the next heartbeat) or with a
+/// timeout of at most [`StageContext::wait_budget`].
+pub trait Stage: Sized {
+    /// The stage's own command-line arguments (after the common [`StageArgs`]).
+    type Args: Args + std::fmt::Debug;
+
+    /// Open ports, load models, validate configuration. A [`StageError::Config`] (or a transport
+    /// attribute/type/QoS mismatch) exits with [`EXIT_CONFIG`] and is never restarted.
+    fn init(ctx: &mut StageContext, args: Self::Args) -> Result<Self, StageError>;
+
+    /// One unit of work: wait (bounded) for input, produce output.
+    fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError>;
+
+    /// Release resources, flush outputs. The default does nothing.
+    fn stop(&mut self, ctx: &mut StageContext) -> Result<(), StageError> {
+        let _ = ctx;
+        Ok(())
+    }
+}
+
+/// What a stage gets from the runtime: its name and arguments, the transport, the clock, the
+/// statistics and the stop flag.
+#[derive(Debug)]
+pub struct StageContext {
+    args: StageArgs,
+    transport: Transport,
+    clock: Arc<dyn Clock>,
+    log_clock: Option<LogClock>,
+    mono: SystemMonotonicClock,
+    stats: StageStats,
+    stop: Arc<AtomicBool>,
+    heartbeat_period_ns: i64,
+    next_heartbeat_mono_ns: i64,
+    step_input_mono_ns: Option<i64>,
+}
+
+impl StageContext {
+    fn new(args: StageArgs, stop: Arc<AtomicBool>) -> Result<Self, StageError> {
+        args.validate()?;
+        let transport = Transport::new(&args.transport_config(), &args.node)?;
+        let (clock, log_clock): (Arc<dyn Clock>, _) = match args.clock {
+            ClockMode::Monotonic => (Arc::new(SystemMonotonicClock), None),
+            ClockMode::Log => {
+                let log = LogClock::new(0);
+                (Arc::new(log.clone()), Some(log))
+            }
+        };
+        let heartbeat_period_ns = i64::try_from(args.heartbeat_ms)
+            .unwrap_or(i64::MAX / 1_000_000)
+            .saturating_mul(1_000_000);
+        Ok(Self {
+            args,
+            transport,
+            clock,
+            log_clock,
+            mono: SystemMonotonicClock,
+            stats: StageStats::default(),
+            stop,
+            heartbeat_period_ns,
+            next_heartbeat_mono_ns: 0,
+            step_input_mono_ns: None,
+        })
+    }
+
+    /// This node's name.
+    pub fn node(&self) -> &str {
+        &self.args.node
+    }
+
+    /// The common arguments.
+    pub fn args(&self) -> &StageArgs {
+        &self.args
+    }
+
+    /// The transport node (open publishers and subscribers from it in `init`).
+    pub fn transport(&self) -> &Transport {
+        &self.transport
+    }
+
+    /// The injected clock: host-monotonic onboard, log time in replay.
+    pub fn clock(&self) -> &Arc<dyn Clock> {
+        &self.clock
+    }
+
+    /// The injected clock's time, nanoseconds.
+    pub fn now_ns(&self) -> i64 {
+        self.clock.now_ns()
+    }
+
+    /// The log clock in `--clock log` (for ingest, which advances it), else `None`.
+    pub fn log_clock(&self) -> Option<&LogClock> {
+        self.log_clock.as_ref()
+    }
+
+    /// Host-monotonic time in nanoseconds: what `publish_mono_ns` and `ingest_mono_ns` carry.
+    /// Use it for latency stamps, never for the stage's logic (that is [`Self::now_ns`]).
+    pub fn mono_now_ns(&self) -> i64 {
+        self.mono.now_ns()
+    }
+
+    /// Stamp a frame about to be published: `publish_mono_ns` = now (host-monotonic).
+    pub fn stamp_publish(&self, frame: &mut FrameHeader) {
+        frame.publish_mono_ns = self.mono_now_ns();
+    }
+
+    /// Whether a stop was requested (SIGTERM, SIGINT, or [`Self::request_stop`]). A long
+    /// `process` should check it and return.
+    pub fn stop_requested(&self) -> bool {
+        self.stop.load(Ordering::Acquire) || signal::stop_signalled()
+    }
+
+    /// Request a cooperative stop: the loop ends after this step.
+    pub fn request_stop(&self) {
+        self.stop.store(true, Ordering::Release);
+    }
+
+    /// Register an input for drop accounting (call once per input port, in `init`).
+    pub fn input(&mut self) -> InputId {
+        self.stats.add_input()
+    }
+
+    /// Account for an input sample as its processing starts: sequence gaps count as drops, the
+    /// queue wait (`publish_mono_ns` to now) is recorded, the step's processing time is measured
+    /// from now, and in `--clock log` the clock advances to its `sensor_time_ns`.
+    /// [`Self::receive`] calls it for you.
+    pub fn record_input(&mut self, input: InputId, frame: &FrameHeader) {
+        let now = self.mono_now_ns();
+        let dropped = self.stats.record_sequence(input, frame.sequence);
+        if dropped > 0 {
+            tracing::debug!(
+                input = input.0,
+                sequence = frame.sequence,
+                dropped,
+                "input sequence gap"
+            );
+        }
+        if frame.publish_mono_ns > 0 {
+            self.stats
+                .record_queue_wait(now.saturating_sub(frame.publish_mono_ns));
+        }
+        if let Some(log) = &self.log_clock {
+            log.advance_to(frame.sensor_time_ns);
+        }
+        self.step_input_mono_ns.get_or_insert(now);
+    }
+
+    /// How long `process` may block before the next heartbeat is due (at least 1 ms).
+    pub fn wait_budget(&self) -> Duration {
+        let left_ns = self
+            .next_heartbeat_mono_ns
+            .saturating_sub(self.mono_now_ns())
+            .clamp(1_000_000, self.heartbeat_period_ns.max(1_000_000));
+        Duration::from_nanos(u64::try_from(left_ns).unwrap_or(1_000_000))
+    }
+
+    /// Wait for the next sample on `subscriber`, for at most `timeout` and at most the
+    /// [`Self::wait_budget`], and record it as `input` ([`Self::record_input`]). `Ok(None)` on
+    /// timeout, a stop request, or a signal that interrupted the wait.
+    pub fn receive<H: WireHeader>(
+        &mut self,
+        subscriber: &Subscriber<H>,
+        input: InputId,
+        timeout: Duration,
+    ) -> Result<Option<Received<H>>, StageError> {
+        if self.stop_requested() {
+            return Ok(None);
+        }
+        match subscriber.receive_timeout(timeout.min(self.wait_budget())) {
+            Ok(Some(sample)) => {
+                let frame = *sample.header().frame();
+                self.record_input(input, &frame);
+                Ok(Some(sample))
+            }
+            Ok(None) | Err(TransportError::Interrupted { .. }) => Ok(None),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// The statistics so far.
+    pub fn stats(&mut self) -> StatsSnapshot {
+        self.stats.snapshot()
+    }
+}
+
+/// How a run ended: the exit, the final statistics, and the error if there was one.
+#[derive(Debug)]
+pub struct StageOutcome {
+    /// Clean, failure or configuration error.
+    pub exit: StageExit,
+    /// The statistics at the end of the run.
+    pub stats: StatsSnapshot,
+    /// The error that ended the run, if any.
+    pub error: Option<StageError>,
+}
+
+impl StageOutcome {
+    fn failed(error: StageError, stats: StatsSnapshot) -> Self {
+        Self {
+            exit: StageExit::of(&error),
+            stats,
+            error: Some(error),
+        }
+    }
+}
+
+/// Publishes the stage's status on `<node>/status`.
+#[derive(Debug)]
+struct StatusPublisher {
+    publisher: Publisher<StageStatus>,
+    template: StageStatus,
+    sequence: u64,
+}
+
+impl StatusPublisher {
+    fn new(ctx: &StageContext) -> Result<Self, StageError> {
+        let spec = status_spec(&ctx.args.node, &ctx.args.graph_hash);
+        let publisher = ctx.transport.publisher::<StageStatus>(&spec)?;
+        let mut template = StageStatus::for_node(&ctx.args.node);
+        template.heartbeat_period_ns = ctx.heartbeat_period_ns;
+        Ok(Self {
+            publisher,
+            template,
+            sequence: 0,
+        })
+    }
+
+    fn publish(&mut self, ctx: &mut StageContext, state: StageState) -> Result<(), StageError> {
+        let stats = ctx.stats.snapshot();
+        let mono_ns = ctx.mono_now_ns();
+        let mut status = self.template;
+        status.frame.sequence = self.sequence;
+        status.frame.publish_mono_ns = mono_ns;
+        status.frame.sensor_time_ns = ctx.now_ns();
+        status.state = state as u32;
+        status.processed = stats.processed;
+        status.idle_steps = stats.idle_steps;
+        status.inputs = stats.inputs;
+        status.drops = stats.drops;
+        status.last_processing_ns = stats.last_processing_ns;
+        status.processing_p50_ns = stats.processing_p50_ns;
+        status.processing_p99_ns = stats.processing_p99_ns;
+        status.processing_max_ns = stats.processing_max_ns;
+        status.queue_wait_p50_ns = stats.queue_wait_p50_ns;
+        status.queue_wait_p99_ns = stats.queue_wait_p99_ns;
+        status.queue_wait_max_ns = stats.queue_wait_max_ns;
+        status.mono_ns = mono_ns;
+        status.clock_ns = status.frame.sensor_time_ns;
+        self.publisher
+            .publish_with(0, |header, _| *header = status)?;
+        self.sequence += 1;
+        ctx.next_heartbeat_mono_ns = mono_ns.saturating_add(ctx.heartbeat_period_ns);
+        tracing::trace!(sequence = status.frame.sequence, ?state, "status");
+        Ok(())
+    }
+
+    /// Publish a final state; a failure here is logged, not returned (the run's outcome wins).
+    fn publish_final(&mut self, ctx: &mut StageContext, state: StageState) {
+        if let Err(e) = self.publish(ctx, state) {
+            tracing::warn!(error = %e, ?state, "cannot publish the final status");
+        }
+    }
+}
+
+/// Run stage `S` in this process with already-parsed arguments, until `stop` is set, a stop
+/// signal arrives (if handlers are installed), or the stage is done. For tests and benchmarks
+/// that drive a stage in-process; binaries call [`run_stage`].
+pub fn run_stage_with<S: Stage>(
+    args: StageArgs,
+    stage_args: S::Args,
+    stop: Arc<AtomicBool>,
+) -> StageOutcome {
+    let mut ctx = match StageContext::new(args, stop) {
+        Ok(ctx) => ctx,
+        Err(e) => return StageOutcome::failed(e, StatsSnapshot::default()),
+    };
+    let mut status = match StatusPublisher::new(&ctx) {
+        Ok(status) => status,
+        Err(e) => return StageOutcome::failed(e, StatsSnapshot::default()),
+    };
+    let outcome = run_lifecycle::<S>(&mut ctx, &mut status, stage_args);
+    // ports before the node that made them
+    drop(status);
+    drop(ctx);
+    outcome
+}
+
+fn run_lifecycle<S: Stage>(
+    ctx: &mut StageContext,
+    status: &mut StatusPublisher,
+    stage_args: S::Args,
+) -> StageOutcome {
+    if let Err(e) = status.publish(ctx, StageState::Init) {
+        return StageOutcome::failed(e, ctx.stats());
+    }
+    let mut stage = match S::init(ctx, stage_args) {
+        Ok(stage) => stage,
+        Err(e) => {
+            status.publish_final(ctx, StageState::Failed);
+            return StageOutcome::failed(e, ctx.stats());
+        }
+    };
+    if let Err(e) = status.publish(ctx, StageState::Ready) {
+        drop(stage);
+        return StageOutcome::failed(e, ctx.stats());
+    }
+    tracing::info!(heartbeat_ms = ctx.args.heartbeat_ms, clock = ?ctx.args.clock, "ready");
+
+    let mut failure = process_loop(&mut stage, ctx, status).err();
+    match (&failure, signal::last_stop_signal()) {
+        (Some(_), _) => tracing::info!("process failed; stopping"),
+        (None, Some(sig)) => tracing::info!(signal = sig, "stop requested by signal"),
+        (None, None) => tracing::info!("stopping"),
+    }
+    status.publish_final(ctx, StageState::Stopping);
+    if let Err(e) = stage.stop(ctx) {
+        match &failure {
+            // the process error is the one returned; this one is only logged
+            Some(_) => tracing::error!(error = %e, "stop failed after a process failure"),
+            None => failure = Some(e),
+        }
+    }
+    drop(stage);
+    let stats = ctx.stats();
+    match failure {
+        Some(e) => {
+            status.publish_final(ctx, StageState::Failed);
+            StageOutcome::failed(e, stats)
+        }
+        None => {
+            status.publish_final(ctx, StageState::Stopped);
+            tracing::info!(
+                processed = stats.processed,
+                drops = stats.drops,
+                processing_p50_ns = stats.processing_p50_ns,
+                processing_p99_ns = stats.processing_p99_ns,
+                queue_wait_p99_ns = stats.queue_wait_p99_ns,
+                "stopped"
+            );
+            StageOutcome {
+                exit: StageExit::Clean,
+                stats,
+                error: None,
+            }
+        }
+    }
+}
+
+fn process_loop<S: Stage>(
+    stage: &mut S,
+    ctx: &mut StageContext,
+    status: &mut StatusPublisher,
+) -> Result<(), StageError> {
+    loop {
+        if ctx.stop_requested() {
+            return Ok(());
+        }
+        if ctx.mono_now_ns() >= ctx.next_heartbeat_mono_ns {
+            status.publish(ctx, StageState::Running)?;
+        }
+        ctx.step_input_mono_ns = None;
+        let start_ns = ctx.mono_now_ns();
+        let step = match stage.process(ctx) {
+            Ok(step) => step,
+            Err(e) if e.is_interrupted() => Step::Idle,
+            Err(e) => return Err(e),
+        };
+        match step {
+            Step::Continue => {
+                let from_ns = ctx.step_input_mono_ns.unwrap_or(start_ns);
+                let processing_ns = ctx.mono_now_ns().saturating_sub(from_ns);
+                ctx.stats.record_processed(processing_ns);
+            }
+            Step::Idle => ctx.stats.record_idle(),
+            Step::Done => {
+                tracing::info!("stage is done");
+                return Ok(());
+            }
+        }
+    }
+}
+
+#[derive(Debug, Parser)]
+#[command(about = "An occ stage process (started by the occ supervisor)")]
+struct Cli<A: Args> {
+    #[command(flatten)]
+    common: StageArgs,
+    #[command(flatten)]
+    stage: A,
+}
+
+fn init_tracing() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    // A second initialisation (a test driving two stages) keeps the first subscriber.
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// The one entry point of a stage binary: `fn main() -> ExitCode { run_stage::<MyStage>(std::env::args_os()) }`.
+///
+/// Parses [`StageArgs`] and `S::Args` from `args` (the first item is the program name), sets up
+/// `tracing` (`RUST_LOG`, default `info`, to stderr), asks for SIGTERM when the parent dies
+/// (`PR_SET_PDEATHSIG`), installs SIGTERM/SIGINT handlers that request a cooperative stop, and
+/// runs the lifecycle: status `Init`, `init`, status `Ready`, `process` in a loop with a
+/// `Running` heartbeat every `--heartbeat-ms`, then status `Stopping`, `stop`, and status
+/// `Stopped` (or `Failed`).
+///
+/// Exit codes: [`EXIT_OK`] (0) after a clean stop; [`EXIT_FAILURE`] (1) after a runtime
+/// failure (restartable); [`EXIT_CONFIG`] (78, `EX_CONFIG`) for bad arguments or a
+/// configuration error in `init` (never restart). `--help` exits with 0.
+pub fn run_stage<S: Stage>(
+    args: impl IntoIterator<Item = impl Into<OsString> + Clone>,
+) -> ExitCode {
+    run_stage_exit::<S>(args).into()
+}
+
+/// [`run_stage`], returning the [`StageExit`] instead of the process exit code.
+pub fn run_stage_exit<S: Stage>(
+    args: impl IntoIterator<Item = impl Into<OsString> + Clone>,
+) -> StageExit {
+    let cli = match Cli::<S::Args>::try_parse_from(args) {
+        Ok(cli) => cli,
+        Err(e) => {
+            let _ = e.print();
+            return match e.kind() {
+                clap::error::ErrorKind::DisplayHelp | clap::error::ErrorKind::DisplayVersion => {
+                    StageExit::Clean
+                }
+                _ => StageExit::Config,
+            };
+        }
+    };
+    init_tracing();
+    let span = tracing::info_span!("stage", node = %cli.common.node);
+    let _entered = span.enter();
+    if let Err(e) = signal::set_parent_death_signal() {
+        tracing::warn!(error = %e, "cannot ask to die with the parent");
+    }
+    if let Err(e) = signal::install_stop_handlers() {
+        tracing::error!(error = %e, "cannot install signal handlers");
+        return StageExit::Failure;
+    }
+    let outcome = run_stage_with::<S>(cli.common, cli.stage, Arc::new(AtomicBool::new(false)));
+    if let Some(e) = &outcome.error {
+        tracing::error!(error = %e, exit_code = outcome.exit.code(), "stage ended with an error");
+    }
+    outcome.exit
+}
