@@ -5,7 +5,8 @@ use occ_geom::{Grid, Profile};
 use serde_json::json;
 
 use crate::cli::{
-    BenchArgs, BenchWhich, PlanBenchArgs, RaycastBenchArgs, TransportBenchArgs, VoxelizeBenchArgs,
+    BenchArgs, BenchWhich, ForecastBenchArgs, PlanBenchArgs, RaycastBenchArgs, TransportBenchArgs,
+    VoxelizeBenchArgs,
 };
 use crate::output;
 
@@ -17,6 +18,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         BenchWhich::Raycast(a) => raycast(a),
         BenchWhich::Plan(a) => plan(a),
         BenchWhich::Transport(a) => transport(a),
+        BenchWhich::Forecast(a) => forecast(a),
     }
 }
 
@@ -138,6 +140,40 @@ fn transport(args: &TransportBenchArgs) -> anyhow::Result<()> {
         "uds_copy_us_p50": result.uds_copy_us_p50,
         "uds_copy_us_p99": result.uds_copy_us_p99,
         "copy_over_handoff_p50": result.uds_copy_us_p50 / result.handoff_us_p50,
+    }));
+    Ok(())
+}
+
+fn forecast(args: &ForecastBenchArgs) -> anyhow::Result<()> {
+    if args.iters == 0 || args.threads == 0 {
+        bail!("--iters and --threads must be at least 1");
+    }
+    let profile = Profile::from_name(&args.profile)?;
+    let grid = Grid::profile(profile);
+    let (backend_name, ms_p50) = match &args.model {
+        Some(model) => {
+            let mut backend = occ_forecaster::OnnxForecaster::load(model, &grid, args.threads)
+                .with_context(|| format!("loading {}", model.display()))?;
+            (
+                "onnx",
+                occ_forecaster::bench(&mut backend, &grid, args.iters)?,
+            )
+        }
+        None => {
+            let mut backend = occ_forecaster::Persistence::new(&grid);
+            (
+                "persistence",
+                occ_forecaster::bench(&mut backend, &grid, args.iters)?,
+            )
+        }
+    };
+    output::json_line(&json!({
+        "bench": format!("forecast.{backend_name}"),
+        "threads": if args.model.is_some() { args.threads } else { 1 },
+        "profile": profile.name(),
+        "input_shape": grid.input_shape(),
+        "iters": args.iters,
+        "ms_p50": ms_p50,
     }));
     Ok(())
 }

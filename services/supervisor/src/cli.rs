@@ -150,6 +150,25 @@ pub enum BenchWhich {
     Plan(PlanBenchArgs),
     /// Shared-memory tensor hand-off against a copy through a Unix socket.
     Transport(TransportBenchArgs),
+    /// Forecaster backends: milliseconds per forecast.
+    Forecast(ForecastBenchArgs),
+}
+
+/// `occ bench forecast`.
+#[derive(Debug, Args)]
+pub struct ForecastBenchArgs {
+    /// Grid profile: reference or cpu.
+    #[arg(long, default_value = "cpu")]
+    pub profile: String,
+    /// An ONNX model to time with tract; without it the persistence baseline is timed.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Timed forecasts.
+    #[arg(long, default_value_t = 20)]
+    pub iters: usize,
+    /// tract threads (ONNX only).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
 }
 
 /// `occ bench transport`.

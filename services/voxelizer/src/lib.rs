@@ -467,3 +467,4 @@ mod tests {
 }
 
 pub mod bench;
+pub mod stage;

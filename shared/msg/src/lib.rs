@@ -14,6 +14,11 @@ use core::mem::{align_of, offset_of, size_of};
 pub const FRAME_HEADER_TYPE: &str = "occ.FrameHeader.v1";
 /// Versioned type name of [`TensorHeader`]; bump the suffix on any layout change.
 pub const TENSOR_HEADER_TYPE: &str = "occ.TensorHeader.v1";
+/// Versioned type name of [`SweepHeader`]; bump the suffix on any layout change.
+pub const SWEEP_HEADER_TYPE: &str = "occ.SweepHeader.v1";
+
+/// Values per point of a sweep payload: x, y, z (sensor frame, metres), intensity.
+pub const SWEEP_POINT_VALUES: usize = 4;
 
 /// Maximum tensor rank carried by a [`TensorHeader`].
 pub const MAX_RANK: usize = 4;
@@ -168,6 +173,50 @@ impl TensorHeader {
     }
 }
 
+/// Header of a sweep sample (the `sweep` edge). The payload is an `f32` tensor of shape
+/// `[max_points, 4]` whose first [`SweepHeader::points`] rows are valid: x, y, z in the
+/// sensor frame (metres) and intensity (0 to 255, or 0 when the source has none).
+///
+/// The sensor pose in the world frame at `frame.sensor_time_ns` is carried as a translation
+/// (metres) and a unit quaternion `[x, y, z, w]`, both `f64`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SweepHeader {
+    /// Frame metadata; `frame.sweep_id` is this sweep's id.
+    pub frame: FrameHeader,
+    /// Translation of `world_from_sensor`, metres.
+    pub world_from_sensor_translation_m: [f64; 3],
+    /// Rotation of `world_from_sensor`, unit quaternion `[x, y, z, w]`.
+    pub world_from_sensor_rotation_xyzw: [f64; 4],
+    /// Valid rows of the `[max_points, 4]` payload.
+    pub points: u32,
+    /// Points of the source sweep beyond `max_points`, not carried.
+    pub dropped_points: u32,
+    /// Reserved, zero.
+    pub reserved: [u32; 4],
+}
+
+impl Default for SweepHeader {
+    /// An empty sweep at the identity pose.
+    fn default() -> Self {
+        Self {
+            frame: FrameHeader::default(),
+            world_from_sensor_translation_m: [0.0; 3],
+            world_from_sensor_rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+            points: 0,
+            dropped_points: 0,
+            reserved: [0; 4],
+        }
+    }
+}
+
+impl SweepHeader {
+    /// Payload bytes of the valid rows: `points * 4 * size_of::<f32>()`.
+    pub fn payload_bytes(&self) -> usize {
+        (self.points as usize).saturating_mul(SWEEP_POINT_VALUES * size_of::<f32>())
+    }
+}
+
 // Layouts are part of the wire contract between processes: assert them here.
 const _: () = {
     assert!(size_of::<FrameHeader>() == 48);
@@ -188,6 +237,15 @@ const _: () = {
     assert!(offset_of!(TensorHeader, shape) == 56);
     assert!(offset_of!(TensorHeader, grid_from_sensor) == 88);
     assert!(size_of::<DType>() == 4);
+
+    assert!(size_of::<SweepHeader>() == 128);
+    assert!(align_of::<SweepHeader>() == 8);
+    assert!(offset_of!(SweepHeader, frame) == 0);
+    assert!(offset_of!(SweepHeader, world_from_sensor_translation_m) == 48);
+    assert!(offset_of!(SweepHeader, world_from_sensor_rotation_xyzw) == 72);
+    assert!(offset_of!(SweepHeader, points) == 104);
+    assert!(offset_of!(SweepHeader, dropped_points) == 108);
+    assert!(offset_of!(SweepHeader, reserved) == 112);
 };
 
 #[cfg(test)]
@@ -207,6 +265,16 @@ mod tests {
         assert_eq!(h.numel(), 7 * 704 * 400);
         assert_eq!(h.payload_bytes(), Some(4 * 7 * 704 * 400));
         assert_eq!(h.dtype(), Some(DType::F32));
+    }
+
+    #[test]
+    fn sweep_header_payload_is_the_valid_rows() {
+        let h = SweepHeader {
+            points: 10,
+            ..SweepHeader::default()
+        };
+        assert_eq!(h.payload_bytes(), 160);
+        assert_eq!(h.world_from_sensor_rotation_xyzw, [0.0, 0.0, 0.0, 1.0]);
     }
 
     #[test]

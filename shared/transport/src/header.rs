@@ -3,7 +3,7 @@
 use core::fmt::Debug;
 
 use iceoryx2::prelude::ZeroCopySend;
-use occ_msg::{FrameHeader, TensorHeader};
+use occ_msg::{FrameHeader, SweepHeader, TensorHeader};
 
 /// Payload alignment in bytes: every payload starts at a multiple of this in shared memory.
 pub const PAYLOAD_ALIGN: usize = occ_msg::TENSOR_ALIGN_BYTES;
@@ -92,6 +92,26 @@ unsafe impl WireHeader for TensorHeader {
     }
 }
 
+// SAFETY: SweepHeader is #[repr(C)] plain data of integers and f64s (layout asserted in
+// occ_msg, no implicit padding), so every bit pattern is a valid value; the name carries
+// occ_msg's versioned type name.
+unsafe impl WireHeader for SweepHeader {
+    const WIRE_TYPE_NAME: &'static str = "occ.transport.Envelope.v1<occ.SweepHeader.v1>";
+    const HEADER_TYPE_NAME: &'static str = occ_msg::SWEEP_HEADER_TYPE;
+
+    fn empty() -> Self {
+        SweepHeader::default()
+    }
+
+    fn frame(&self) -> &FrameHeader {
+        &self.frame
+    }
+
+    fn frame_mut(&mut self) -> &mut FrameHeader {
+        &mut self.frame
+    }
+}
+
 /// What iceoryx2 carries as the user header: the caller's header plus the exact payload length
 /// in bytes (the payload itself is a whole number of 64-byte lines).
 #[repr(C)]
@@ -126,6 +146,7 @@ mod tests {
     fn wire_names_embed_the_versioned_header_names() {
         assert!(FrameHeader::WIRE_TYPE_NAME.contains(occ_msg::FRAME_HEADER_TYPE));
         assert!(TensorHeader::WIRE_TYPE_NAME.contains(occ_msg::TENSOR_HEADER_TYPE));
+        assert!(SweepHeader::WIRE_TYPE_NAME.contains(occ_msg::SWEEP_HEADER_TYPE));
         assert_eq!(core::mem::size_of::<Line>(), PAYLOAD_ALIGN);
     }
 }

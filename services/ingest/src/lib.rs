@@ -1,0 +1,486 @@
+//! Sweep ingest: the source stage of occ's graph (DESIGN.md, "The graph").
+//!
+//! [`IngestStage`] reads sweeps from an MCAP log (`--source log --log FILE`, replay) or from
+//! the simulator as a live sensor (`--source sim --scenario NAME --seed N --duration S`), and
+//! publishes each on the sweep service (`--service sweep`): it loans a sample, writes a
+//! [`SweepHeader`] and the points (`[max_points, 4]` f32 rows x, y, z, intensity) in place,
+//! and sends. Sweeps with more than `--max-points` points are truncated; the header counts
+//! what was cut (`dropped_points`).
+//!
+//! - `sweep_id` = `sequence`, from 0; `ingest_mono_ns` and `publish_mono_ns` are host-monotonic
+//!   stamps; the last sweep of a log carries [`FrameFlags::END_OF_LOG`], after which the stage
+//!   is done (exit code 0).
+//! - Pace (`--pace`): `realtime` publishes each sweep when its log-time offset from the first
+//!   sweep has elapsed on the host-monotonic clock; `x<N>` does so N times faster;
+//!   `lockstep` is, for now, *as fast as possible* (no credits from downstream yet; with the
+//!   drop-oldest QoS a slow consumer may miss sweeps).
+//! - In `--clock log` the stage's log clock is advanced to each sweep's time as it is published.
+//!
+//! Reading (decompressing a log, raycasting the simulator) runs on a source thread that hands
+//! sweeps over through a bounded channel, so the stage loop keeps its heartbeats.
+
+use std::path::PathBuf;
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use occ_geom::Pose;
+use occ_graph::{DEFAULT_MAX_POINTS, MAX_POINTS_LIMIT, MessageType, Pace};
+use occ_msg::{FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader};
+use occ_stage::{Stage, StageContext, StageError, Step};
+use occ_transport::{Overflow, Publisher, QosSpec, ServiceSpec};
+
+/// Subscribers every graph edge's service admits by default: the sweep edge has three
+/// consumers in the full graph (voxelizer, critic, scorer), plus one for a tool or a test.
+pub const DEFAULT_EDGE_SUBSCRIBERS: usize = 4;
+
+/// Sweeps the source thread may read ahead of the publisher.
+const READ_AHEAD_SWEEPS: usize = 2;
+
+/// The QoS of a graph edge with at most `subscribers` subscribers: one publisher, a two-deep
+/// queue per subscriber, no history, one loan, one borrow, the oldest sample overwritten when a
+/// queue is full (real time: the newest data wins). Producer and consumers of an edge must
+/// agree on it.
+pub fn edge_qos(subscribers: usize) -> QosSpec {
+    QosSpec {
+        publishers: 1,
+        subscribers: subscribers.max(1),
+        buffer: 2,
+        history: 0,
+        loans: 1,
+        borrows: 1,
+        overflow: Overflow::DropOldest,
+    }
+}
+
+/// The sweep service: `[max_points, 4]` f32 as the graph sizes it, [`edge_qos`].
+pub fn sweep_spec(
+    service: &str,
+    max_points: usize,
+    graph_hash: &str,
+    subscribers: usize,
+) -> ServiceSpec {
+    let grid = occ_geom::Grid::profile(occ_geom::Profile::Cpu);
+    let tensor = MessageType::Sweep.tensor_spec(&grid, max_points);
+    ServiceSpec::tensor(
+        service,
+        tensor.dtype,
+        &tensor.shape_u64(),
+        graph_hash,
+        edge_qos(subscribers),
+    )
+}
+
+/// Where sweeps come from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SourceKind {
+    /// An MCAP log (`--log`).
+    Log,
+    /// The simulator as a live sensor (`--scenario`, `--seed`, `--duration`).
+    Sim,
+}
+
+/// Parses a duration in seconds: `20`, `2.5` or `20s`.
+pub fn parse_seconds(text: &str) -> Result<f64, String> {
+    let number = text.strip_suffix('s').unwrap_or(text);
+    let seconds: f64 = number
+        .parse()
+        .map_err(|_| format!("{text:?} is not a duration in seconds (20, 2.5 or 20s)"))?;
+    if seconds.is_finite() && seconds > 0.0 {
+        Ok(seconds)
+    } else {
+        Err(format!("{text:?} must be a finite duration > 0"))
+    }
+}
+
+fn parse_pace(text: &str) -> Result<Pace, String> {
+    Pace::parse(text).ok_or_else(|| format!("{text:?} is not a pace (realtime, lockstep, x<N>)"))
+}
+
+/// The ingest stage's own arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct IngestArgs {
+    /// Where sweeps come from.
+    #[arg(long, value_enum, default_value_t = SourceKind::Log)]
+    pub source: SourceKind,
+    /// The MCAP log to replay (`--source log`).
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+    /// Simulator scenario (`--source sim`): highway, urban, parking.
+    #[arg(long, default_value = "urban")]
+    pub scenario: String,
+    /// Simulator seed (`--source sim`).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Simulated duration in seconds (`--source sim`); `20` or `20s`.
+    #[arg(long = "duration", default_value = "60", value_parser = parse_seconds)]
+    pub duration_s: f64,
+    /// Pace: realtime, x<N> (N times real time), lockstep (for now as fast as possible).
+    #[arg(long, default_value = "realtime", value_parser = parse_pace)]
+    pub pace: Pace,
+    /// Rows of the sweep payload; points beyond are dropped and counted.
+    #[arg(long, default_value_t = DEFAULT_MAX_POINTS as usize)]
+    pub max_points: usize,
+    /// The sweep service to publish on.
+    #[arg(long, default_value = "sweep")]
+    pub service: String,
+    /// Subscribers the sweep service admits (must agree with its consumers).
+    #[arg(long, default_value_t = DEFAULT_EDGE_SUBSCRIBERS)]
+    pub subscribers: usize,
+}
+
+/// A sweep as a source yields it.
+#[derive(Debug, Clone)]
+struct SourceSweep {
+    time_ns: i64,
+    points_sensor: Vec<[f32; 3]>,
+    intensity: Option<Vec<f32>>,
+    world_from_sensor: Pose,
+}
+
+/// What the source thread hands over.
+#[derive(Debug)]
+enum SourceItem {
+    /// A sweep; `last` when the source has no more.
+    Sweep { sweep: SourceSweep, last: bool },
+    /// The source failed; nothing follows.
+    Failed(String),
+}
+
+/// Hands sweeps to the stage one behind the source, so that the last one can be marked.
+#[derive(Debug)]
+struct Emitter {
+    tx: SyncSender<SourceItem>,
+    previous: Option<SourceSweep>,
+}
+
+impl Emitter {
+    /// Passes on a sweep (or a failure); `false` when the stage no longer listens.
+    fn emit(&mut self, item: Result<SourceSweep, String>) -> bool {
+        match item {
+            Ok(sweep) => match self.previous.replace(sweep) {
+                Some(p) => self
+                    .tx
+                    .send(SourceItem::Sweep {
+                        sweep: p,
+                        last: false,
+                    })
+                    .is_ok(),
+                None => true,
+            },
+            Err(reason) => {
+                if let Some(p) = self.previous.take() {
+                    let _ = self.tx.send(SourceItem::Sweep {
+                        sweep: p,
+                        last: false,
+                    });
+                }
+                let _ = self.tx.send(SourceItem::Failed(reason));
+                false
+            }
+        }
+    }
+
+    /// The source is exhausted: the held sweep goes out as the last one.
+    fn finish(mut self) {
+        if let Some(p) = self.previous.take() {
+            let _ = self.tx.send(SourceItem::Sweep {
+                sweep: p,
+                last: true,
+            });
+        }
+    }
+}
+
+/// Runs a source on its own thread; `produce` calls the emitter per sweep and stops when it
+/// returns `false`.
+fn spawn_source(
+    name: &str,
+    produce: impl FnOnce(&mut Emitter) + Send + 'static,
+    tx: SyncSender<SourceItem>,
+) -> Result<JoinHandle<()>, StageError> {
+    std::thread::Builder::new()
+        .name(format!("occ-ingest-{name}"))
+        .spawn(move || {
+            let mut emitter = Emitter { tx, previous: None };
+            produce(&mut emitter);
+            emitter.finish();
+        })
+        .map_err(|e| StageError::Io {
+            op: "spawn the source thread",
+            source: e,
+        })
+}
+
+/// Maps log time to host-monotonic publish times for a pace.
+#[derive(Debug, Clone, Copy)]
+struct Pacer {
+    /// `None`: as fast as possible.
+    factor: Option<f64>,
+    /// (log time, host-monotonic time) of the first sweep.
+    origin: Option<(i64, i64)>,
+}
+
+impl Pacer {
+    fn new(pace: Pace) -> Self {
+        let factor = match pace {
+            Pace::Realtime => Some(1.0),
+            Pace::Factor(x) => Some(x),
+            Pace::Lockstep => None,
+        };
+        Self {
+            factor,
+            origin: None,
+        }
+    }
+
+    /// The host-monotonic time at which a sweep of log time `time_ns` is due (`now_mono_ns`
+    /// for the first one and for an unpaced run).
+    fn due_mono_ns(&mut self, time_ns: i64, now_mono_ns: i64) -> i64 {
+        let Some(factor) = self.factor else {
+            return now_mono_ns;
+        };
+        let (t0, m0) = *self.origin.get_or_insert((time_ns, now_mono_ns));
+        let offset_ns = (time_ns.saturating_sub(t0).max(0) as f64 / factor) as i64;
+        m0.saturating_add(offset_ns)
+    }
+}
+
+/// The ingest stage.
+#[derive(Debug)]
+pub struct IngestStage {
+    publisher: Publisher<SweepHeader>,
+    max_points: usize,
+    items: Option<Receiver<SourceItem>>,
+    thread: Option<JoinHandle<()>>,
+    pending: Option<(SourceSweep, bool)>,
+    pacer: Pacer,
+    sequence: u64,
+    dropped_points_total: u64,
+}
+
+fn sim_source(args: &IngestArgs) -> Result<occ_sim::World, StageError> {
+    let scenario = occ_sim::Scenario::from_name(&args.scenario)
+        .map_err(|e| StageError::config("--scenario", e))?;
+    let config = occ_sim::SimConfig::new(scenario, args.seed, args.duration_s);
+    occ_sim::World::new(&config).map_err(|e| StageError::config("--source sim", e))
+}
+
+impl Stage for IngestStage {
+    type Args = IngestArgs;
+
+    fn init(ctx: &mut StageContext, args: IngestArgs) -> Result<Self, StageError> {
+        if args.max_points == 0 || args.max_points as u64 > MAX_POINTS_LIMIT {
+            return Err(StageError::config(
+                "--max-points",
+                format!("{} is outside 1..={MAX_POINTS_LIMIT}", args.max_points),
+            ));
+        }
+        let (tx, rx) = sync_channel(READ_AHEAD_SWEEPS);
+        let thread = match args.source {
+            SourceKind::Log => {
+                let path = args
+                    .log
+                    .clone()
+                    .ok_or_else(|| StageError::config("--log", "required with --source log"))?;
+                let reader = occ_log::LogReader::open(&path, &occ_log::LogTopics::default())
+                    .map_err(|e| StageError::config("--log", e))?;
+                tracing::info!(log = %path.display(), sweeps = reader.cloud_count(), pace = %args.pace, "replaying");
+                spawn_source(
+                    "log",
+                    move |out| {
+                        for item in reader.sweeps() {
+                            if !out.emit(item.map(from_log).map_err(|e| e.to_string())) {
+                                return;
+                            }
+                        }
+                    },
+                    tx,
+                )?
+            }
+            SourceKind::Sim => {
+                let mut world = sim_source(&args)?;
+                tracing::info!(scenario = %args.scenario, seed = args.seed, duration_s = args.duration_s, sweeps = world.total_sweeps(), pace = %args.pace, "simulating");
+                spawn_source(
+                    "sim",
+                    move |out| {
+                        while let Some(s) = world.next_sweep() {
+                            let sweep = SourceSweep {
+                                time_ns: s.time_ns,
+                                points_sensor: s.points_sensor,
+                                intensity: Some(s.intensity),
+                                world_from_sensor: s.world_from_sensor,
+                            };
+                            if !out.emit(Ok(sweep)) {
+                                return;
+                            }
+                        }
+                    },
+                    tx,
+                )?
+            }
+        };
+        let spec = sweep_spec(
+            &args.service,
+            args.max_points,
+            &ctx.args().graph_hash,
+            args.subscribers,
+        );
+        let publisher = ctx.transport().publisher::<SweepHeader>(&spec)?;
+        Ok(Self {
+            publisher,
+            max_points: args.max_points,
+            items: Some(rx),
+            thread: Some(thread),
+            pending: None,
+            pacer: Pacer::new(args.pace),
+            sequence: 0,
+            dropped_points_total: 0,
+        })
+    }
+
+    fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
+        if self.pending.is_none() {
+            let Some(items) = &self.items else {
+                return Ok(Step::Done);
+            };
+            match items.recv_timeout(ctx.wait_budget()) {
+                Ok(SourceItem::Sweep { sweep, last }) => self.pending = Some((sweep, last)),
+                Ok(SourceItem::Failed(reason)) => {
+                    return Err(StageError::runtime("reading the source", reason));
+                }
+                Err(RecvTimeoutError::Timeout) => return Ok(Step::Idle),
+                Err(RecvTimeoutError::Disconnected) => return Ok(Step::Done),
+            }
+        }
+        let Some((sweep, _)) = &self.pending else {
+            return Ok(Step::Idle);
+        };
+        let now = ctx.mono_now_ns();
+        let due = self.pacer.due_mono_ns(sweep.time_ns, now);
+        if now < due {
+            // Waiting is an idle step, so that the processing time measures publishing only.
+            let wait_ns = u64::try_from(due - now).unwrap_or(0);
+            std::thread::sleep(Duration::from_nanos(wait_ns).min(ctx.wait_budget()));
+            return Ok(Step::Idle);
+        }
+        let Some((sweep, last)) = self.pending.take() else {
+            return Ok(Step::Idle);
+        };
+        self.publish(ctx, &sweep, last)?;
+        Ok(if last { Step::Done } else { Step::Continue })
+    }
+
+    fn stop(&mut self, _ctx: &mut StageContext) -> Result<(), StageError> {
+        // Dropping the receiver ends the source thread at its next hand-over.
+        drop(self.items.take());
+        if let Some(thread) = self.thread.take()
+            && thread.join().is_err()
+        {
+            return Err(StageError::runtime(
+                "the source thread",
+                "panicked".to_string(),
+            ));
+        }
+        tracing::info!(
+            sweeps = self.sequence,
+            dropped_points = self.dropped_points_total,
+            "ingest stopped"
+        );
+        Ok(())
+    }
+}
+
+impl IngestStage {
+    /// Loans a sample, writes header and points in place, sends.
+    fn publish(
+        &mut self,
+        ctx: &mut StageContext,
+        sweep: &SourceSweep,
+        last: bool,
+    ) -> Result<(), StageError> {
+        let total = sweep.points_sensor.len();
+        let kept = total.min(self.max_points);
+        let dropped = total - kept;
+        self.dropped_points_total += dropped as u64;
+        let row_bytes = SWEEP_POINT_VALUES * size_of::<f32>();
+        let mut loan = self.publisher.loan(kept * row_bytes)?;
+        {
+            let rows = loan.payload_f32_mut()?;
+            let intensity = sweep.intensity.as_deref().unwrap_or(&[]);
+            for (i, (row, p)) in rows
+                .chunks_exact_mut(SWEEP_POINT_VALUES)
+                .zip(&sweep.points_sensor)
+                .enumerate()
+            {
+                row[..3].copy_from_slice(p);
+                row[3] = intensity.get(i).copied().unwrap_or(0.0);
+            }
+        }
+        if let Some(log) = ctx.log_clock() {
+            log.advance_to(sweep.time_ns);
+        }
+        let ingest_mono_ns = ctx.mono_now_ns();
+        let mut frame = FrameHeader {
+            sequence: self.sequence,
+            sweep_id: self.sequence,
+            sensor_time_ns: sweep.time_ns,
+            ingest_mono_ns,
+            publish_mono_ns: ingest_mono_ns,
+            flags: if last { FrameFlags::END_OF_LOG } else { 0 },
+            reserved: 0,
+        };
+        ctx.stamp_publish(&mut frame);
+        let t = sweep.world_from_sensor.translation.vector;
+        let q = sweep.world_from_sensor.rotation.coords;
+        *loan.header_mut() = SweepHeader {
+            frame,
+            world_from_sensor_translation_m: [t.x, t.y, t.z],
+            world_from_sensor_rotation_xyzw: [q.x, q.y, q.z, q.w],
+            points: u32::try_from(kept).unwrap_or(u32::MAX),
+            dropped_points: u32::try_from(dropped).unwrap_or(u32::MAX),
+            reserved: [0; 4],
+        };
+        loan.send()?;
+        if dropped > 0 {
+            tracing::debug!(sweep_id = self.sequence, dropped, "sweep truncated");
+        }
+        self.sequence += 1;
+        Ok(())
+    }
+}
+
+/// Converts a log sweep into what the source thread hands over.
+fn from_log(sweep: occ_log::Sweep) -> SourceSweep {
+    SourceSweep {
+        time_ns: sweep.time_ns,
+        points_sensor: sweep.points_sensor,
+        intensity: sweep.intensity,
+        world_from_sensor: sweep.world_from_sensor,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seconds_accept_a_suffix() {
+        assert_eq!(parse_seconds("20"), Ok(20.0));
+        assert_eq!(parse_seconds("2.5s"), Ok(2.5));
+        assert!(parse_seconds("-1").is_err());
+        assert!(parse_seconds("abc").is_err());
+    }
+
+    #[test]
+    fn pacer_maps_log_offsets_to_host_time() {
+        let mut p = Pacer::new(Pace::Factor(2.0));
+        assert_eq!(p.due_mono_ns(1_000, 50), 50);
+        assert_eq!(p.due_mono_ns(1_000 + 100_000_000, 60), 50 + 50_000_000);
+        let mut rt = Pacer::new(Pace::Realtime);
+        assert_eq!(rt.due_mono_ns(0, 7), 7);
+        assert_eq!(rt.due_mono_ns(100, 8), 107);
+        let mut fast = Pacer::new(Pace::Lockstep);
+        assert_eq!(fast.due_mono_ns(1_000_000_000, 9), 9);
+    }
+}

@@ -1,0 +1,98 @@
+//! `occ-ingest` as a process: the simulator as a live source, read back through the transport;
+//! and a configuration error's exit code.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::process::Command;
+use std::time::Duration;
+
+use occ_ingest::{DEFAULT_EDGE_SUBSCRIBERS, sweep_spec};
+use occ_msg::{FrameFlags, SweepHeader};
+use occ_transport::{Transport, TransportConfig};
+
+const INGEST: &str = env!("CARGO_BIN_EXE_occ-ingest");
+
+#[test]
+fn simulated_sweeps_arrive_in_order_until_end_of_log() {
+    let prefix = format!("oing_sim_{}_", std::process::id());
+    let max_points = 4096; // below a sweep's size: truncation is exercised
+    let transport = Transport::new(&TransportConfig::new(prefix.clone()), "test").expect("node");
+    let spec = sweep_spec("sweep", max_points, "h1", DEFAULT_EDGE_SUBSCRIBERS);
+    let sub = transport
+        .subscriber::<SweepHeader>(&spec)
+        .expect("subscriber");
+    let mut child = Command::new(INGEST)
+        .args([
+            "--prefix",
+            &prefix,
+            "--node",
+            "ingest",
+            "--graph-hash",
+            "h1",
+        ])
+        .args(["--source", "sim", "--duration", "1s", "--pace", "x4.0"])
+        .args(["--max-points", &max_points.to_string()])
+        .spawn()
+        .expect("spawn occ-ingest");
+    let mut ids = Vec::new();
+    let mut last = false;
+    for _ in 0..300 {
+        let Some(s) = sub
+            .receive_timeout(Duration::from_millis(100))
+            .expect("receive")
+        else {
+            continue;
+        };
+        let h = *s.header();
+        assert_eq!(h.frame.sweep_id, h.frame.sequence);
+        assert_eq!(h.points as usize, max_points);
+        assert!(h.dropped_points > 0, "{h:?}");
+        assert_eq!(s.payload().len(), h.payload_bytes());
+        let rows = s.payload_f32().expect("f32");
+        assert!(rows.iter().all(|v| v.is_finite()));
+        let q = h.world_from_sensor_rotation_xyzw;
+        let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-9, "{q:?}");
+        ids.push(h.frame.sweep_id);
+        if h.frame.flags & FrameFlags::END_OF_LOG != 0 {
+            last = true;
+            break;
+        }
+    }
+    let status = child.wait().expect("wait");
+    assert!(last, "no END_OF_LOG; ids {ids:?}");
+    assert_eq!(status.code(), Some(0));
+    // a two-deep drop-oldest queue: a loaded machine may skip one, never reorder
+    assert!(ids.windows(2).all(|w| w[0] < w[1]), "{ids:?}");
+    assert!(ids.len() >= 5, "{ids:?}");
+    assert_eq!(ids.last().copied(), Some(9));
+    drop(sub);
+    drop(transport);
+    assert_no_remnants(&prefix);
+}
+
+/// Removes the per-prefix segment (as the supervisor does after a stop) and checks that
+/// nothing under the prefix stays in `/dev/shm`.
+fn assert_no_remnants(prefix: &str) {
+    occ_transport::remove_graph_remnants(&TransportConfig::new(prefix)).expect("cleanup");
+    let left: Vec<String> = std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.filter_map(|e| e.ok())
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.contains(prefix))
+                .collect()
+        })
+        .unwrap_or_default();
+    assert_eq!(left, Vec::<String>::new());
+}
+
+#[test]
+fn a_missing_log_is_a_configuration_error() {
+    let prefix = format!("oing_cfg_{}_", std::process::id());
+    let status = Command::new(INGEST)
+        .args(["--prefix", &prefix, "--node", "ingest", "--source", "log"])
+        .status()
+        .expect("run occ-ingest");
+    assert_eq!(status.code(), Some(i32::from(occ_stage::EXIT_CONFIG)));
+    assert_no_remnants(&prefix);
+}

@@ -1,0 +1,165 @@
+//! The voxelizer as a stage process: sweeps in, the BEV input tensor out, in place.
+//!
+//! [`VoxelizerStage`] subscribes to the sweep service (`--input sweep`, [`SweepHeader`] +
+//! `[max_points, 4]` f32), pushes each sweep into a [`Voxelizer`] with the pose from its
+//! header, loans a `bev_input` sample (`--output bev_input`, u8 `[T_in * H, L, W]` of the grid
+//! profile `--profile`), voxelizes straight into the loaned payload (no copy), and sends it
+//! with a [`TensorHeader`]: dtype, shape, the grid's `grid_from_sensor`, and the lineage
+//! (`sweep_id`, `sensor_time_ns`, `ingest_mono_ns`, flags) of the sweep. The flag
+//! [`FrameFlags::PARTIAL_HISTORY`] is added while the history is not yet full.
+
+use std::time::Duration;
+
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use occ_geom::{Grid, Profile};
+use occ_graph::{DEFAULT_MAX_POINTS, MessageType};
+use occ_ingest::{DEFAULT_EDGE_SUBSCRIBERS, edge_qos, sweep_spec};
+use occ_msg::{DType, FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader, TensorHeader};
+use occ_stage::{InputId, Stage, StageContext, StageError, Step};
+use occ_transport::{Publisher, ServiceSpec, Subscriber};
+
+use crate::Voxelizer;
+
+/// The voxelizer stage's own arguments.
+#[derive(Debug, Clone, clap::Args)]
+pub struct VoxelizerArgs {
+    /// Grid profile: cpu or reference.
+    #[arg(long, default_value = "cpu")]
+    pub profile: String,
+    /// Rows of the sweep payload (as the graph's `max_points`).
+    #[arg(long, default_value_t = DEFAULT_MAX_POINTS as usize)]
+    pub max_points: usize,
+    /// The sweep service to read.
+    #[arg(long, default_value = "sweep")]
+    pub input: String,
+    /// The BEV input service to publish on.
+    #[arg(long, default_value = "bev_input")]
+    pub output: String,
+    /// Subscribers each service admits (must agree with the other endpoints).
+    #[arg(long, default_value_t = DEFAULT_EDGE_SUBSCRIBERS)]
+    pub subscribers: usize,
+}
+
+/// The `bev_input` service of `grid`: u8 `[T_in * H, L, W]`, [`edge_qos`].
+pub fn bev_input_spec(
+    service: &str,
+    grid: &Grid,
+    graph_hash: &str,
+    subscribers: usize,
+) -> ServiceSpec {
+    let tensor = MessageType::BevInput.tensor_spec(grid, 0);
+    ServiceSpec::tensor(
+        service,
+        tensor.dtype,
+        &tensor.shape_u64(),
+        graph_hash,
+        edge_qos(subscribers),
+    )
+}
+
+/// The sensor pose a sweep header carries.
+pub fn pose_of(header: &SweepHeader) -> occ_geom::Pose {
+    let [tx, ty, tz] = header.world_from_sensor_translation_m;
+    let [qx, qy, qz, qw] = header.world_from_sensor_rotation_xyzw;
+    Isometry3::from_parts(
+        Translation3::new(tx, ty, tz),
+        UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)),
+    )
+}
+
+/// The voxelizer stage.
+#[derive(Debug)]
+pub struct VoxelizerStage {
+    voxelizer: Voxelizer,
+    input: Subscriber<SweepHeader>,
+    input_id: InputId,
+    output: Publisher<TensorHeader>,
+    shape: [usize; 3],
+    grid_from_sensor: [f32; 12],
+    sequence: u64,
+    points: Vec<[f32; 3]>,
+}
+
+impl Stage for VoxelizerStage {
+    type Args = VoxelizerArgs;
+
+    fn init(ctx: &mut StageContext, args: VoxelizerArgs) -> Result<Self, StageError> {
+        let profile =
+            Profile::from_name(&args.profile).map_err(|e| StageError::config("--profile", e))?;
+        let grid = Grid::profile(profile);
+        let hash = ctx.args().graph_hash.clone();
+        let input_spec = sweep_spec(&args.input, args.max_points, &hash, args.subscribers);
+        let output_spec = bev_input_spec(&args.output, &grid, &hash, args.subscribers);
+        let output = ctx.transport().publisher::<TensorHeader>(&output_spec)?;
+        let input = ctx.transport().subscriber::<SweepHeader>(&input_spec)?;
+        let input_id = ctx.input();
+        let voxelizer = Voxelizer::new(grid);
+        let shape = voxelizer.input_shape();
+        let grid_from_sensor = voxelizer.grid().grid_from_sensor();
+        tracing::info!(profile = %args.profile, ?shape, input = %args.input, output = %args.output, "voxelizer ready");
+        Ok(Self {
+            voxelizer,
+            input,
+            input_id,
+            output,
+            shape,
+            grid_from_sensor,
+            sequence: 0,
+            points: Vec::new(),
+        })
+    }
+
+    fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
+        let timeout = ctx.wait_budget().min(Duration::from_millis(100));
+        let Some(sample) = ctx.receive(&self.input, self.input_id, timeout)? else {
+            return Ok(Step::Idle);
+        };
+        let header = *sample.header();
+        let rows = sample.payload_f32()?;
+        let valid = (header.points as usize).min(rows.len() / SWEEP_POINT_VALUES);
+        self.points.clear();
+        self.points.extend(
+            rows.chunks_exact(SWEEP_POINT_VALUES)
+                .take(valid)
+                .map(|r| [r[0], r[1], r[2]]),
+        );
+        // the sweep's memory goes back to ingest before the output is produced
+        drop(sample);
+        let sweep_id = header.frame.sweep_id;
+        if let Err(e) = self.voxelizer.push(
+            sweep_id,
+            header.frame.sensor_time_ns,
+            pose_of(&header),
+            &self.points,
+        ) {
+            tracing::warn!(sweep_id, error = %e, "sweep skipped");
+            return Ok(Step::Continue);
+        }
+        let mut loan = self.output.loan(self.voxelizer.input_len())?;
+        let stats = self
+            .voxelizer
+            .voxelize_into(loan.payload_mut())
+            .map_err(|e| StageError::runtime("voxelize", e))?;
+        let mut flags = header.frame.flags;
+        if stats.missing_slots > 0 {
+            flags |= FrameFlags::PARTIAL_HISTORY;
+        }
+        let mut frame = FrameHeader {
+            sequence: self.sequence,
+            sweep_id,
+            sensor_time_ns: header.frame.sensor_time_ns,
+            ingest_mono_ns: header.frame.ingest_mono_ns,
+            publish_mono_ns: 0,
+            flags,
+            reserved: 0,
+        };
+        ctx.stamp_publish(&mut frame);
+        let tensor = TensorHeader::new(frame, DType::U8, &self.shape, self.grid_from_sensor)
+            .ok_or_else(|| StageError::runtime("tensor header", "rank above MAX_RANK"))?;
+        *loan.header_mut() = tensor;
+        loan.send()?;
+        self.sequence += 1;
+        tracing::trace!(sweep_id, points_in_grid = stats.points_in_grid, "bev_input");
+        Ok(Step::Continue)
+    }
+}
