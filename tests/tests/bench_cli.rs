@@ -113,3 +113,22 @@ fn bank_is_built_from_a_simulated_log_and_bad_logs_are_refused() {
         "garbage.mcap",
     );
 }
+
+#[test]
+fn bench_forecast_times_the_persistence_baseline() {
+    let lines = json_lines(&["bench", "forecast", "--iters", "3"]);
+    assert_eq!(lines.len(), 1);
+    assert_eq!(lines[0]["bench"], "forecast.persistence");
+    assert!(lines[0]["ms_p50"].as_f64().unwrap() > 0.0);
+    assert_clean_failure(
+        &occ(&[
+            "bench",
+            "forecast",
+            "--model",
+            "/nonexistent/m.onnx",
+            "--iters",
+            "1",
+        ]),
+        "m.onnx",
+    );
+}
