@@ -6,7 +6,7 @@ use std::sync::atomic::{AtomicU8, Ordering};
 use rayon::prelude::*;
 
 use crate::traverse::PathRecord;
-use crate::{GridDims, RaycastError, Rays, Traversal, TraversalStats, check_rays, check_tensor};
+use crate::{GridDims, RaycastError, Rays, TraversalStats, check_rays, check_tensor};
 
 /// A cell some ray crossed without meeting an obstacle.
 pub const FREE: i8 = -1;
@@ -163,16 +163,8 @@ fn walk_chunk(
             st.rays_shared += 1;
             continue;
         }
-        let mut tr = match Traversal::new(dims, ox, oy, ex, ey) {
-            Ok(t) => t,
-            Err(crate::NoTraversal::Invalid) => {
-                st.rays_invalid += 1;
-                continue;
-            }
-            Err(crate::NoTraversal::Missed) => {
-                st.rays_missed += 1;
-                continue;
-            }
+        let Some(mut tr) = st.start(dims, ox, oy, ex, ey) else {
+            continue;
         };
         // Obstacle rays end once a cell starts beyond their endpoint.
         let len = if obstacle { tr.len_fixed() } else { i64::MAX };

@@ -54,6 +54,29 @@ pub struct TraversalStats {
 
 impl TraversalStats {
     /// Element-wise sum.
+    /// Starts the traversal of one ray, counting it as invalid or missed when it has
+    /// none (the shared bookkeeping of every kernel).
+    pub(crate) fn start(
+        &mut self,
+        dims: &GridDims,
+        ox: f32,
+        oy: f32,
+        ex: f32,
+        ey: f32,
+    ) -> Option<Traversal> {
+        match Traversal::new(dims, ox, oy, ex, ey) {
+            Ok(t) => Some(t),
+            Err(NoTraversal::Invalid) => {
+                self.rays_invalid += 1;
+                None
+            }
+            Err(NoTraversal::Missed) => {
+                self.rays_missed += 1;
+                None
+            }
+        }
+    }
+
     pub fn merged(self, o: TraversalStats) -> TraversalStats {
         TraversalStats {
             rays: self.rays + o.rays,

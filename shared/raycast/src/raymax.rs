@@ -5,9 +5,7 @@ use std::ops::ControlFlow;
 use rayon::prelude::*;
 
 use crate::traverse::PathRecord;
-use crate::{
-    FREE, GridDims, RaycastError, Rays, Traversal, TraversalStats, check_rays, check_tensor,
-};
+use crate::{FREE, GridDims, RaycastError, Rays, TraversalStats, check_rays, check_tensor};
 
 /// [`Raymax::argmax`] of a cell that no ray traverses.
 pub const NOT_TRAVERSED: u32 = u32::MAX;
@@ -242,16 +240,8 @@ fn forward_chunk(
             st.rays_shared += 1;
             continue;
         }
-        let mut tr = match Traversal::new(dims, ox, oy, ex, ey) {
-            Ok(t) => t,
-            Err(crate::NoTraversal::Invalid) => {
-                st.rays_invalid += 1;
-                continue;
-            }
-            Err(crate::NoTraversal::Missed) => {
-                st.rays_missed += 1;
-                continue;
-            }
+        let Some(mut tr) = st.start(dims, ox, oy, ex, ey) else {
+            continue;
         };
         let d = if sharing {
             rec.shared_decisions(&tr, ox, oy)
@@ -318,7 +308,7 @@ mod tests {
         let mut arg = vec![None; o.len()];
         for (h, r) in rays.iter().enumerate() {
             for i in 0..r.len() {
-                let Ok(tr) = Traversal::new(dims, r.ox[i], r.oy[i], r.ex[i], r.ey[i]) else {
+                let Ok(tr) = crate::Traversal::new(dims, r.ox[i], r.oy[i], r.ex[i], r.ey[i]) else {
                     continue;
                 };
                 let mut best: Option<usize> = None;

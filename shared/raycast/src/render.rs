@@ -54,9 +54,7 @@ use std::ops::ControlFlow;
 
 use rayon::prelude::*;
 
-use crate::{
-    GridDims, RaycastError, Rays, T_FIXED_ONE, Traversal, TraversalStats, check_rays, check_tensor,
-};
+use crate::{GridDims, RaycastError, Rays, T_FIXED_ONE, TraversalStats, check_rays, check_tensor};
 
 /// Fixed number of ray chunks per horizon. Gradients are summed per chunk in ray order
 /// and the chunks in chunk order, so this constant, not the thread count, fixes the
@@ -333,16 +331,8 @@ fn run_chunk(
         else {
             continue;
         };
-        let mut tr = match Traversal::new(dims, ox, oy, ex, ey) {
-            Ok(t) => t,
-            Err(crate::NoTraversal::Invalid) => {
-                st.rays_invalid += 1;
-                continue;
-            }
-            Err(crate::NoTraversal::Missed) => {
-                st.rays_missed += 1;
-                continue;
-            }
+        let Some(mut tr) = st.start(dims, ox, oy, ex, ey) else {
+            continue;
         };
         let len_cells = tr.len_cells();
         let beyond = tr.endpoint_beyond_grid();
@@ -444,6 +434,7 @@ fn run_chunk(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::Traversal;
 
     /// Independent f64 reference of D for one ray from the traversal and densities.
     fn reference_d(dims: &GridDims, s: &[f64], ox: f32, oy: f32, ex: f32, ey: f32) -> Option<f64> {
