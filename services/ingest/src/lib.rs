@@ -25,51 +25,14 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use occ_geom::Pose;
-use occ_graph::{DEFAULT_MAX_POINTS, MAX_POINTS_LIMIT, MessageType, Pace};
+use occ_graph::{DEFAULT_MAX_POINTS, MAX_POINTS_LIMIT, Pace};
 use occ_msg::{FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader};
+pub use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, edge_qos, sweep_spec};
 use occ_stage::{Stage, StageContext, StageError, Step};
-use occ_transport::{Overflow, Publisher, QosSpec, ServiceSpec};
-
-/// Subscribers every graph edge's service admits by default: the sweep edge has three
-/// consumers in the full graph (voxelizer, critic, scorer), plus one for a tool or a test.
-pub const DEFAULT_EDGE_SUBSCRIBERS: usize = 4;
+use occ_transport::Publisher;
 
 /// Sweeps the source thread may read ahead of the publisher.
 const READ_AHEAD_SWEEPS: usize = 2;
-
-/// The QoS of a graph edge with at most `subscribers` subscribers: one publisher, a two-deep
-/// queue per subscriber, no history, one loan, one borrow, the oldest sample overwritten when a
-/// queue is full (real time: the newest data wins). Producer and consumers of an edge must
-/// agree on it.
-pub fn edge_qos(subscribers: usize) -> QosSpec {
-    QosSpec {
-        publishers: 1,
-        subscribers: subscribers.max(1),
-        buffer: 2,
-        history: 0,
-        loans: 1,
-        borrows: 1,
-        overflow: Overflow::DropOldest,
-    }
-}
-
-/// The sweep service: `[max_points, 4]` f32 as the graph sizes it, [`edge_qos`].
-pub fn sweep_spec(
-    service: &str,
-    max_points: usize,
-    graph_hash: &str,
-    subscribers: usize,
-) -> ServiceSpec {
-    let grid = occ_geom::Grid::profile(occ_geom::Profile::Cpu);
-    let tensor = MessageType::Sweep.tensor_spec(&grid, max_points);
-    ServiceSpec::tensor(
-        service,
-        tensor.dtype,
-        &tensor.shape_u64(),
-        graph_hash,
-        edge_qos(subscribers),
-    )
-}
 
 /// Where sweeps come from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

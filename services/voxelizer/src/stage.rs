@@ -13,8 +13,8 @@ use std::time::Duration;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use occ_geom::{Grid, Profile};
 use occ_graph::{DEFAULT_MAX_POINTS, MessageType};
-use occ_ingest::{DEFAULT_EDGE_SUBSCRIBERS, edge_qos, sweep_spec};
 use occ_msg::{DType, FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader, TensorHeader};
+use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, edge_qos, sweep_spec};
 use occ_stage::{InputId, Stage, StageContext, StageError, Step};
 use occ_transport::{Publisher, ServiceSpec, Subscriber};
 

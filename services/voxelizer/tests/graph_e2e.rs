@@ -12,8 +12,8 @@ use std::time::Duration;
 
 use occ_clock::{Clock, SystemMonotonicClock};
 use occ_geom::{Grid, Profile};
-use occ_ingest::DEFAULT_EDGE_SUBSCRIBERS;
 use occ_msg::{DType, FrameFlags, TensorHeader};
+use occ_stage::edges::DEFAULT_EDGE_SUBSCRIBERS;
 use occ_supervise::{BinaryResolver, ExitInfo, StageRunState, Supervisor};
 use occ_transport::{Transport, TransportConfig};
 use occ_voxelizer::stage::bev_input_spec;

@@ -60,6 +60,7 @@
 //! `Ready` with its own start-up timeout.
 
 mod clock;
+pub mod edges;
 mod error;
 mod notify;
 mod runtime;
