@@ -10,12 +10,13 @@
 //!   honest baseline;
 //! - [`OnnxForecaster`]: an ONNX model run by tract, on a configurable number of threads.
 //!
-//! The process (`main.rs`, transport) is wired elsewhere; this crate is the library.
+//! [`stage::ForecasterStage`] runs a backend as the graph's `forecaster` process (`main.rs`).
 
 mod bench;
 mod error;
 mod onnx;
 mod persistence;
+pub mod stage;
 
 pub use bench::bench;
 pub use error::ForecastError;

@@ -2,7 +2,7 @@
 //!
 //! [`IngestStage`] reads sweeps from an MCAP log (`--source log --log FILE`, replay) or from
 //! the simulator as a live sensor (`--source sim --scenario NAME --seed N --duration S`), and
-//! publishes each on the sweep service (`--service sweep`): it loans a sample, writes a
+//! publishes each on the sweep service (`--sweep sweep`): it loans a sample, writes a
 //! [`SweepHeader`] and the points (`[max_points, 4]` f32 rows x, y, z, intensity) in place,
 //! and sends. Sweeps with more than `--max-points` points are truncated; the header counts
 //! what was cut (`dropped_points`).
@@ -12,8 +12,13 @@
 //!   is done (exit code 0).
 //! - Pace (`--pace`): `realtime` publishes each sweep when its log-time offset from the first
 //!   sweep has elapsed on the host-monotonic clock; `x<N>` does so N times faster;
-//!   `lockstep` is, for now, *as fast as possible* (no credits from downstream yet; with the
-//!   drop-oldest QoS a slow consumer may miss sweeps).
+//!   `lockstep` publishes as fast as the slowest stage allows, with credits: sweep `k` goes
+//!   out only when every node named by `--credit-from` has stamped sweep `k - W` on its
+//!   primary input (`W` = `--credit-window`, default 1; the stamps are the runtime's
+//!   `<node>/stamps`, see `occ_stage::LineageStamp`). With `W` no larger than the edge queues
+//!   (two deep) no queue can overflow, so nothing is dropped. A node silent for
+//!   `--credit-timeout-ms` (it crashed and lost a sweep) is passed over, with a warning and a
+//!   count, so that a restart does not deadlock the replay.
 //! - In `--clock log` the stage's log clock is advanced to each sweep's time as it is published.
 //!
 //! Reading (decompressing a log, raycasting the simulator) runs on a source thread that hands
@@ -28,8 +33,8 @@ use occ_geom::Pose;
 use occ_graph::{DEFAULT_MAX_POINTS, MAX_POINTS_LIMIT, Pace};
 use occ_msg::{FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader};
 pub use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, edge_qos, sweep_spec};
-use occ_stage::{Stage, StageContext, StageError, Step};
-use occ_transport::Publisher;
+use occ_stage::{LineageStamp, Stage, StageContext, StageError, Step, stamps_spec};
+use occ_transport::{Publisher, Subscriber};
 
 /// Sweeps the source thread may read ahead of the publisher.
 const READ_AHEAD_SWEEPS: usize = 2;
@@ -86,10 +91,150 @@ pub struct IngestArgs {
     pub max_points: usize,
     /// The sweep service to publish on.
     #[arg(long, default_value = "sweep")]
-    pub service: String,
+    pub sweep: String,
     /// Subscribers the sweep service admits (must agree with its consumers).
     #[arg(long, default_value_t = DEFAULT_EDGE_SUBSCRIBERS)]
     pub subscribers: usize,
+    /// Lock-step: the nodes whose stamps pace the replay (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    pub credit_from: Vec<String>,
+    /// Lock-step: sweeps that may be in flight ahead of the slowest credit node.
+    #[arg(long, default_value_t = 1)]
+    pub credit_window: u64,
+    /// Lock-step: how long to wait for one credit before passing a silent node over.
+    #[arg(long, default_value_t = 10_000)]
+    pub credit_timeout_ms: u64,
+}
+
+/// Lock-step credits: the highest sweep each credit node has stamped.
+#[derive(Debug)]
+struct Credits {
+    nodes: Vec<CreditNode>,
+    window: u64,
+    timeout_ns: i64,
+    /// Host-monotonic time the current wait began.
+    waiting_since_ns: Option<i64>,
+    /// Credits given up on (a node silent for the timeout).
+    timeouts: u64,
+}
+
+#[derive(Debug)]
+struct CreditNode {
+    name: String,
+    stamps: Subscriber<LineageStamp>,
+    /// Sweeps `< done` are done (the highest stamped `sweep_id` + 1).
+    done: u64,
+}
+
+impl Credits {
+    fn open(ctx: &StageContext, args: &IngestArgs) -> Result<Option<Self>, StageError> {
+        if args.pace != Pace::Lockstep {
+            return Ok(None);
+        }
+        if args.credit_from.is_empty() {
+            tracing::warn!("lock-step without --credit-from: publishing as fast as possible");
+            return Ok(None);
+        }
+        if args.credit_window == 0 {
+            return Err(StageError::config("--credit-window", "must be at least 1"));
+        }
+        let hash = ctx.args().graph_hash.clone();
+        let nodes = args
+            .credit_from
+            .iter()
+            .map(|name| {
+                let stamps = ctx
+                    .transport()
+                    .subscriber::<LineageStamp>(&stamps_spec(name, &hash))?;
+                Ok(CreditNode {
+                    name: name.clone(),
+                    stamps,
+                    done: 0,
+                })
+            })
+            .collect::<Result<Vec<_>, StageError>>()?;
+        Ok(Some(Self {
+            nodes,
+            window: args.credit_window,
+            timeout_ns: i64::try_from(args.credit_timeout_ms)
+                .unwrap_or(i64::MAX / 1_000_000)
+                .saturating_mul(1_000_000),
+            waiting_since_ns: None,
+            timeouts: 0,
+        }))
+    }
+
+    /// What every node's `done` must reach before sweep `sweep_id` goes out.
+    fn needed(&self, sweep_id: u64) -> u64 {
+        if sweep_id < self.window {
+            0
+        } else {
+            sweep_id - self.window + 1
+        }
+    }
+
+    /// Reads every stamp that arrived; `true` when sweep `sweep_id` may go out.
+    fn ready_for(&mut self, sweep_id: u64) -> Result<bool, StageError> {
+        let needed = self.needed(sweep_id);
+        let mut ready = true;
+        for node in &mut self.nodes {
+            while let Some(stamp) = node.stamps.try_receive()? {
+                node.done = node
+                    .done
+                    .max(stamp.header().frame.sweep_id.saturating_add(1));
+            }
+            ready &= node.done >= needed;
+        }
+        Ok(ready)
+    }
+
+    /// Waits (at most `budget`) for sweep `sweep_id`'s credit: `true` when it may go out.
+    fn wait_for(
+        &mut self,
+        sweep_id: u64,
+        now_mono_ns: i64,
+        budget: Duration,
+    ) -> Result<bool, StageError> {
+        if self.ready_for(sweep_id)? {
+            self.waiting_since_ns = None;
+            return Ok(true);
+        }
+        let since = *self.waiting_since_ns.get_or_insert(now_mono_ns);
+        if now_mono_ns.saturating_sub(since) > self.timeout_ns {
+            let needed = self.needed(sweep_id);
+            let behind: Vec<&str> = self
+                .nodes
+                .iter()
+                .filter(|n| n.done < needed)
+                .map(|n| n.name.as_str())
+                .collect();
+            tracing::warn!(
+                sweep_id,
+                ?behind,
+                timeout_ns = self.timeout_ns,
+                "no credit in time; passing silent nodes over"
+            );
+            self.timeouts += 1;
+            let floor = self.needed(sweep_id);
+            for node in &mut self.nodes {
+                node.done = node.done.max(floor);
+            }
+            self.waiting_since_ns = None;
+            return Ok(true);
+        }
+        // block on the node furthest behind; its stamp is the one missing
+        if let Some(lagging) = self.nodes.iter_mut().min_by_key(|n| n.done) {
+            match lagging.stamps.receive_timeout(budget) {
+                Ok(Some(stamp)) => {
+                    let done = stamp.header().frame.sweep_id.saturating_add(1);
+                    lagging.done = lagging.done.max(done);
+                }
+                Ok(None) | Err(occ_transport::TransportError::Interrupted { .. }) => {}
+                Err(e) => return Err(e.into()),
+            }
+        }
+        self.ready_for(sweep_id)
+    }
 }
 
 /// A sweep as a source yields it.
@@ -218,6 +363,7 @@ pub struct IngestStage {
     thread: Option<JoinHandle<()>>,
     pending: Option<(SourceSweep, bool)>,
     pacer: Pacer,
+    credits: Option<Credits>,
     sequence: u64,
     dropped_points_total: u64,
 }
@@ -284,12 +430,16 @@ impl Stage for IngestStage {
             }
         };
         let spec = sweep_spec(
-            &args.service,
+            &args.sweep,
             args.max_points,
             &ctx.args().graph_hash,
             args.subscribers,
         );
         let publisher = ctx.transport().publisher::<SweepHeader>(&spec)?;
+        let credits = Credits::open(ctx, &args)?;
+        if let Some(c) = &credits {
+            tracing::info!(credit_from = ?args.credit_from, window = c.window, "lock-step");
+        }
         Ok(Self {
             publisher,
             max_points: args.max_points,
@@ -297,6 +447,7 @@ impl Stage for IngestStage {
             thread: Some(thread),
             pending: None,
             pacer: Pacer::new(args.pace),
+            credits,
             sequence: 0,
             dropped_points_total: 0,
         })
@@ -327,6 +478,11 @@ impl Stage for IngestStage {
             std::thread::sleep(Duration::from_nanos(wait_ns).min(ctx.wait_budget()));
             return Ok(Step::Idle);
         }
+        if let Some(credits) = &mut self.credits
+            && !credits.wait_for(self.sequence, now, ctx.wait_budget())?
+        {
+            return Ok(Step::Idle);
+        }
         let Some((sweep, last)) = self.pending.take() else {
             return Ok(Step::Idle);
         };
@@ -348,6 +504,7 @@ impl Stage for IngestStage {
         tracing::info!(
             sweeps = self.sequence,
             dropped_points = self.dropped_points_total,
+            credit_timeouts = self.credits.as_ref().map_or(0, |c| c.timeouts),
             "ingest stopped"
         );
         Ok(())
@@ -405,6 +562,7 @@ impl IngestStage {
             reserved: [0; 4],
         };
         loan.send()?;
+        ctx.set_lineage(&frame);
         if dropped > 0 {
             tracing::debug!(sweep_id = self.sequence, dropped, "sweep truncated");
         }

@@ -24,14 +24,47 @@ pub enum Command {
     Sim(SimArgs),
     /// Print what a log holds: topics, rates, points, poses, boxes.
     Inspect(InspectArgs),
-    /// The main job on the embedded default: simulate a log and inspect it.
+    /// The main job: simulate a log, replay it through the whole graph at real time, print
+    /// the latency and critic tables, write the recording and figures.
     Demo(DemoArgs),
     /// Validate a graph file: every error with its file, line, node and field.
     Check(CheckArgs),
+    /// Run a graph onboard: live or simulated sensor, real time, until Ctrl-C or --duration.
+    Run(GraphArgs),
+    /// Replay a log through a graph (its `[mode.replay]` overlay) at its pace.
+    Replay(GraphArgs),
+    /// Replay a log at real time and report latency per stage and chain: table, JSON, plot.
+    Profile(GraphArgs),
     /// Build the data-driven candidate bank from the expert trajectories of logs.
     Bank(BankArgs),
     /// Benchmarks; each prints one JSON object per line.
     Bench(BenchArgs),
+}
+
+/// `occ run | replay | profile`.
+#[derive(Debug, Args)]
+pub struct GraphArgs {
+    /// The graph file (TOML).
+    pub graph: PathBuf,
+    /// The log that ingest replays (sets every log-reading ingest node's `log`).
+    #[arg(long)]
+    pub log: Option<PathBuf>,
+    /// Write the latency report (JSON) here; `occ profile` defaults to latency.json.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Draw latency over time with its histogram here (.png or .svg); `occ profile`
+    /// defaults to latency.svg.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Stop the graph after this long (seconds); default: until the log ends or Ctrl-C.
+    #[arg(long, value_parser = parse_duration_s)]
+    pub duration: Option<f64>,
+    /// Override the ingest pace: realtime, x<N> or lockstep.
+    #[arg(long)]
+    pub pace: Option<String>,
+    /// Folder of the stage binaries (default: next to `occ`).
+    #[arg(long)]
+    pub bin_dir: Option<PathBuf>,
 }
 
 /// `occ check`.
@@ -127,6 +160,12 @@ pub struct DemoArgs {
     /// Seed.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Replay pace: realtime (the default), x<N> or lockstep.
+    #[arg(long, default_value = "realtime")]
+    pub pace: String,
+    /// Folder of the stage binaries (default: next to `occ`).
+    #[arg(long)]
+    pub bin_dir: Option<PathBuf>,
 }
 
 /// `occ bench`.

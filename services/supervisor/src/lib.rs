@@ -5,6 +5,8 @@
 mod bank;
 mod bench;
 mod cli;
+mod critic_table;
+mod graph_run;
 mod output;
 mod render;
 mod sim;
@@ -29,13 +31,27 @@ pub fn main_entry() -> ExitCode {
     }
 }
 
-fn init_tracing(verbose: u8) {
-    let default = match verbose {
+/// The verbosity of `-v` flags, for the stages too.
+static VERBOSITY: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
+
+fn level(verbose: u8) -> &'static str {
+    match verbose {
         0 => "warn",
         1 => "info",
         2 => "debug",
         _ => "trace",
-    };
+    }
+}
+
+/// The `RUST_LOG` filter of the stage processes: `OCC_LOG` when set, else the level of `-v`.
+pub(crate) fn stage_log_filter() -> String {
+    std::env::var("OCC_LOG")
+        .unwrap_or_else(|_| level(VERBOSITY.load(std::sync::atomic::Ordering::Relaxed)).to_string())
+}
+
+fn init_tracing(verbose: u8) {
+    VERBOSITY.store(verbose, std::sync::atomic::Ordering::Relaxed);
+    let default = level(verbose);
     let filter = tracing_subscriber::EnvFilter::try_from_env("OCC_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
     let _ = tracing_subscriber::fmt()
@@ -65,6 +81,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Inspect(args) => sim::run_inspect(&args),
         Command::Demo(args) => sim::run_demo(&args),
         Command::Check(args) => check(&args),
+        Command::Run(args) => graph_run::run_mode(occ_graph::Mode::Run, &args),
+        Command::Replay(args) => graph_run::run_mode(occ_graph::Mode::Replay, &args),
+        Command::Profile(args) => graph_run::run_mode(occ_graph::Mode::Profile, &args),
         Command::Bank(args) => bank::run(&args),
         Command::Bench(args) => bench::run(&args),
     }

@@ -146,7 +146,18 @@ pub fn run_inspect(args: &InspectArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `occ demo`: for now, simulate the embedded default scene and inspect the log.
+/// The graph `occ demo` runs, with `@LOG@`, `@RECORDING@`, `@PREFIX@` and `@PACE@` to fill.
+const DEMO_GRAPH: &str = include_str!("demo_graph.toml");
+
+/// A TOML basic string's contents for `text` (quotes and backslashes escaped).
+fn toml_escape(text: &str) -> String {
+    text.replace('\\', "\\\\").replace('"', "\\\"")
+}
+
+/// `occ demo`: simulate the embedded default scene, inspect the log, replay it at real time
+/// through the whole graph under the supervisor, and print the latency table and the online
+/// critic's metrics. Everything lands in `--out`: the log, `bev.png`, `graph.toml`,
+/// `recording.mcap`, `latency.json` and `latency.svg`.
 pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
     let scenario = Scenario::from_name(&args.scenario)?;
     let config = SimConfig::new(scenario, args.seed, args.duration);
@@ -163,7 +174,66 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
         None,
         report.sweep_count as usize,
         &png,
-    )
+    )?;
+
+    let out = std::path::absolute(&args.out)
+        .with_context(|| format!("resolving {}", args.out.display()))?;
+    let recording = out.join("recording.mcap");
+    let graph_path = out.join("graph.toml");
+    let text = DEMO_GRAPH
+        .replace(
+            "@LOG@",
+            &toml_escape(
+                &out.join(log.file_name().unwrap_or_default())
+                    .to_string_lossy(),
+            ),
+        )
+        .replace("@RECORDING@", &toml_escape(&recording.to_string_lossy()))
+        .replace("@PREFIX@", &format!("occ_demo_{}_", std::process::id()))
+        .replace("@PACE@", &args.pace);
+    std::fs::write(&graph_path, text)
+        .with_context(|| format!("writing {}", graph_path.display()))?;
+    let graph = occ_graph::load(&graph_path).map_err(|errors| {
+        anyhow::anyhow!(
+            "{}: the demo graph is invalid:\n{errors}",
+            graph_path.display()
+        )
+    })?;
+    output::line("");
+    output::line(&format!(
+        "replaying {} through the graph ({}; pace {}):",
+        log.display(),
+        graph_path.display(),
+        args.pace
+    ));
+    let json = out.join("latency.json");
+    let plot = out.join("latency.svg");
+    let outcome = crate::graph_run::run_graph(
+        &graph,
+        None,
+        Some(&json),
+        Some(&plot),
+        crate::graph_run::binaries(args.bin_dir.as_ref()),
+    )?;
+    if !outcome.finished {
+        output::line("the graph was stopped before the end of the log");
+    }
+    let drops: u64 = outcome.report.chains.iter().map(|c| c.drops).sum();
+    let misses: u64 = outcome.report.chains.iter().map(|c| c.misses).sum();
+    output::line(&format!(
+        "chains: {drops} drop(s), {misses} deadline miss(es) over {} sweeps",
+        report.sweep_count
+    ));
+    crate::critic_table::print_recording_metrics(&recording)?;
+    output::line(&format!(
+        "\nwrote {}, {}, {}, {} and {}",
+        log.display(),
+        png.display(),
+        recording.display(),
+        json.display(),
+        plot.display()
+    ));
+    Ok(())
 }
 
 /// `occ bench sim`: seconds of log generated per second of wall time.

@@ -1,12 +1,13 @@
 //! The voxelizer as a stage process: sweeps in, the BEV input tensor out, in place.
 //!
-//! [`VoxelizerStage`] subscribes to the sweep service (`--input sweep`, [`SweepHeader`] +
+//! [`VoxelizerStage`] subscribes to the sweep service (`--sweep sweep`, [`SweepHeader`] +
 //! `[max_points, 4]` f32), pushes each sweep into a [`Voxelizer`] with the pose from its
-//! header, loans a `bev_input` sample (`--output bev_input`, u8 `[T_in * H, L, W]` of the grid
+//! header, loans a `bev_input` sample (`--bev-input bev_input`, u8 `[T_in * H, L, W]` of the grid
 //! profile `--profile`), voxelizes straight into the loaned payload (no copy), and sends it
 //! with a [`TensorHeader`]: dtype, shape, the grid's `grid_from_sensor`, and the lineage
 //! (`sweep_id`, `sensor_time_ns`, `ingest_mono_ns`, flags) of the sweep. The flag
-//! [`FrameFlags::PARTIAL_HISTORY`] is added while the history is not yet full.
+//! [`FrameFlags::PARTIAL_HISTORY`] is added while the history is not yet full. After the sweep
+//! flagged [`FrameFlags::END_OF_LOG`] the stage is done.
 
 use std::time::Duration;
 
@@ -31,10 +32,10 @@ pub struct VoxelizerArgs {
     pub max_points: usize,
     /// The sweep service to read.
     #[arg(long, default_value = "sweep")]
-    pub input: String,
+    pub sweep: String,
     /// The BEV input service to publish on.
     #[arg(long, default_value = "bev_input")]
-    pub output: String,
+    pub bev_input: String,
     /// Subscribers each service admits (must agree with the other endpoints).
     #[arg(long, default_value_t = DEFAULT_EDGE_SUBSCRIBERS)]
     pub subscribers: usize,
@@ -88,15 +89,15 @@ impl Stage for VoxelizerStage {
             Profile::from_name(&args.profile).map_err(|e| StageError::config("--profile", e))?;
         let grid = Grid::profile(profile);
         let hash = ctx.args().graph_hash.clone();
-        let input_spec = sweep_spec(&args.input, args.max_points, &hash, args.subscribers);
-        let output_spec = bev_input_spec(&args.output, &grid, &hash, args.subscribers);
+        let input_spec = sweep_spec(&args.sweep, args.max_points, &hash, args.subscribers);
+        let output_spec = bev_input_spec(&args.bev_input, &grid, &hash, args.subscribers);
         let output = ctx.transport().publisher::<TensorHeader>(&output_spec)?;
         let input = ctx.transport().subscriber::<SweepHeader>(&input_spec)?;
         let input_id = ctx.input();
         let voxelizer = Voxelizer::new(grid);
         let shape = voxelizer.input_shape();
         let grid_from_sensor = voxelizer.grid().grid_from_sensor();
-        tracing::info!(profile = %args.profile, ?shape, input = %args.input, output = %args.output, "voxelizer ready");
+        tracing::info!(profile = %args.profile, ?shape, input = %args.sweep, output = %args.bev_input, "voxelizer ready");
         Ok(Self {
             voxelizer,
             input,
@@ -160,6 +161,10 @@ impl Stage for VoxelizerStage {
         loan.send()?;
         self.sequence += 1;
         tracing::trace!(sweep_id, points_in_grid = stats.points_in_grid, "bev_input");
+        if header.frame.flags & FrameFlags::END_OF_LOG != 0 {
+            tracing::info!(sweep_id, "end of log");
+            return Ok(Step::Done);
+        }
         Ok(Step::Continue)
     }
 }

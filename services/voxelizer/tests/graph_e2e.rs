@@ -138,30 +138,18 @@ fn ingest_to_voxelizer_through_shared_memory() {
     assert_eq!(sweep_ids.last().copied(), Some(summary.sweeps - 1));
     assert!(occupied_max > 100, "occupancy {occupied_max}");
 
-    // ingest finishes by itself (exit 0) after the last sweep
-    let finished = sup
-        .watch_until(Duration::from_secs(10), |s| {
-            s.stage("ingest")
-                .is_some_and(|r| r.last_exit == Some(ExitInfo::Code(0)))
-        })
-        .expect("watch");
-    assert!(finished, "{:?}", sup.stage("ingest"));
-    assert_eq!(
-        sup.stage("voxelizer").map(|r| r.state),
-        Some(StageRunState::Running)
-    );
-
+    // both finish by themselves (exit 0) after the END_OF_LOG sweep
+    sup.watch_until(Duration::from_secs(10), |s| {
+        s.stages()
+            .iter()
+            .all(|r| r.last_exit == Some(ExitInfo::Code(0)))
+    })
+    .expect("watch");
     drop(subscriber);
     drop(transport);
     sup.stop().expect("stop");
     for s in sup.stages() {
-        // ingest had finished by itself; the voxelizer stops cooperatively
-        let expected = if s.name == "ingest" {
-            StageRunState::Finished
-        } else {
-            StageRunState::Stopped
-        };
-        assert_eq!(s.state, expected, "{s:?}");
+        assert_eq!(s.state, StageRunState::Finished, "{s:?}");
         assert_eq!(s.last_exit, Some(ExitInfo::Code(0)), "{s:?}");
     }
     assert_eq!(shm_files(&prefix), Vec::<String>::new());

@@ -8,7 +8,9 @@ use std::sync::Arc;
 use occ_geom::{Grid, Profile};
 
 use crate::error::GraphErrors;
-use crate::model::{Chain, MessageType, Mode, Node, Service, Source, TensorSpec, TransportConfig};
+use crate::model::{
+    Chain, MessageType, Mode, Node, Pace, Service, Source, TensorSpec, TransportConfig,
+};
 use crate::raw::{RawDoc, SourceMap};
 use crate::validate::{forward_successors, kahn, path_between, resolve};
 
@@ -315,6 +317,18 @@ impl Graph {
                 && ing.source == Source::Log
             {
                 ing.log = Some(log.clone());
+            }
+        }
+    }
+}
+
+impl Graph {
+    /// Sets the pace of every ingest node (`--pace` on the command line). The hash does not
+    /// change.
+    pub fn set_ingest_pace(&mut self, pace: Pace) {
+        for n in &mut self.nodes {
+            if let Some(ing) = &mut n.ingest {
+                ing.pace = pace;
             }
         }
     }

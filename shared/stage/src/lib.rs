@@ -65,6 +65,7 @@ mod error;
 mod notify;
 mod runtime;
 mod signal;
+mod stamp;
 mod stats;
 mod status;
 mod watcher;
@@ -77,6 +78,10 @@ pub use runtime::{
     StageExit, StageOutcome, Step, run_stage, run_stage_exit, run_stage_with,
 };
 pub use signal::{install_stop_handlers, set_parent_death_signal, stop_signalled};
+pub use stamp::{
+    LINEAGE_STAMP_TYPE, LineageStamp, STAMP_BUFFER, STAMP_SUBSCRIBERS, stamps_service_name,
+    stamps_spec,
+};
 pub use stats::{DurationWindow, InputId, STATS_WINDOW, StageStats, StatsSnapshot};
 pub use status::{
     NODE_NAME_BYTES, STAGE_STATUS_TYPE, STATUS_SUBSCRIBERS, StageState, StageStatus, node_id_hash,

@@ -17,6 +17,7 @@ use occ_transport::{
 use crate::clock::SystemMonotonicClock;
 use crate::error::{ErrorClass, StageError};
 use crate::signal;
+use crate::stamp::{LineageStamp, stamps_spec};
 use crate::stats::{InputId, StageStats, StatsSnapshot};
 use crate::status::{StageState, StageStatus, status_spec};
 
@@ -209,6 +210,8 @@ pub struct StageContext {
     heartbeat_period_ns: i64,
     next_heartbeat_mono_ns: i64,
     step_input_mono_ns: Option<i64>,
+    /// The lineage of this step's stamp: the primary input's frame and its receive time.
+    step_lineage: Option<(FrameHeader, i64)>,
 }
 
 impl StageContext {
@@ -236,6 +239,7 @@ impl StageContext {
             heartbeat_period_ns,
             next_heartbeat_mono_ns: 0,
             step_input_mono_ns: None,
+            step_lineage: None,
         })
     }
 
@@ -319,6 +323,17 @@ impl StageContext {
             log.advance_to(frame.sensor_time_ns);
         }
         self.step_input_mono_ns.get_or_insert(now);
+        if input == InputId(0) && self.step_lineage.is_none() {
+            self.step_lineage = Some((*frame, now));
+        }
+    }
+
+    /// Name this step's lineage: the frame its stamp on `<node>/stamps` carries (by default the
+    /// first sample of the primary input, the first input registered, recorded in the step).
+    /// A source stage (ingest) calls it with the frame it published; the receive time is now.
+    pub fn set_lineage(&mut self, frame: &FrameHeader) {
+        let now = self.mono_now_ns();
+        self.step_lineage = Some((*frame, now));
     }
 
     /// How long `process` may block before the next heartbeat is due (at least 1 ms).
@@ -438,6 +453,49 @@ impl StatusPublisher {
     }
 }
 
+/// Publishes the stage's lineage stamps on `<node>/stamps`.
+#[derive(Debug)]
+struct StampPublisher {
+    publisher: Publisher<LineageStamp>,
+    sequence: u64,
+}
+
+impl StampPublisher {
+    fn new(ctx: &StageContext) -> Result<Self, StageError> {
+        let spec = stamps_spec(&ctx.args.node, &ctx.args.graph_hash);
+        let publisher = ctx.transport.publisher::<LineageStamp>(&spec)?;
+        Ok(Self {
+            publisher,
+            sequence: 0,
+        })
+    }
+
+    fn publish(
+        &mut self,
+        frame: FrameHeader,
+        received_mono_ns: i64,
+        done_mono_ns: i64,
+    ) -> Result<(), StageError> {
+        let stamp = LineageStamp {
+            frame,
+            received_mono_ns,
+            done_mono_ns,
+            stamp_sequence: self.sequence,
+        };
+        self.publisher
+            .publish_with(0, |header, _| *header = stamp)?;
+        self.sequence += 1;
+        Ok(())
+    }
+}
+
+/// The runtime's own ports: status and stamps.
+#[derive(Debug)]
+struct RuntimePorts {
+    status: StatusPublisher,
+    stamps: StampPublisher,
+}
+
 /// Run stage `S` in this process with already-parsed arguments, until `stop` is set, a stop
 /// signal arrives (if handlers are installed), or the stage is done. For tests and benchmarks
 /// that drive a stage in-process; binaries call [`run_stage`].
@@ -450,22 +508,29 @@ pub fn run_stage_with<S: Stage>(
         Ok(ctx) => ctx,
         Err(e) => return StageOutcome::failed(e, StatsSnapshot::default()),
     };
-    let mut status = match StatusPublisher::new(&ctx) {
-        Ok(status) => status,
+    let ports = StatusPublisher::new(&ctx).and_then(|status| {
+        Ok(RuntimePorts {
+            status,
+            stamps: StampPublisher::new(&ctx)?,
+        })
+    });
+    let mut ports = match ports {
+        Ok(ports) => ports,
         Err(e) => return StageOutcome::failed(e, StatsSnapshot::default()),
     };
-    let outcome = run_lifecycle::<S>(&mut ctx, &mut status, stage_args);
+    let outcome = run_lifecycle::<S>(&mut ctx, &mut ports, stage_args);
     // ports before the node that made them
-    drop(status);
+    drop(ports);
     drop(ctx);
     outcome
 }
 
 fn run_lifecycle<S: Stage>(
     ctx: &mut StageContext,
-    status: &mut StatusPublisher,
+    ports: &mut RuntimePorts,
     stage_args: S::Args,
 ) -> StageOutcome {
+    let RuntimePorts { status, stamps } = ports;
     if let Err(e) = status.publish(ctx, StageState::Init) {
         return StageOutcome::failed(e, ctx.stats());
     }
@@ -482,7 +547,7 @@ fn run_lifecycle<S: Stage>(
     }
     tracing::info!(heartbeat_ms = ctx.args.heartbeat_ms, clock = ?ctx.args.clock, "ready");
 
-    let mut failure = process_loop(&mut stage, ctx, status).err();
+    let mut failure = process_loop(&mut stage, ctx, status, stamps).err();
     match (&failure, signal::last_stop_signal()) {
         (Some(_), _) => tracing::info!("process failed; stopping"),
         (None, Some(sig)) => tracing::info!(signal = sig, "stop requested by signal"),
@@ -526,6 +591,7 @@ fn process_loop<S: Stage>(
     stage: &mut S,
     ctx: &mut StageContext,
     status: &mut StatusPublisher,
+    stamps: &mut StampPublisher,
 ) -> Result<(), StageError> {
     loop {
         if ctx.stop_requested() {
@@ -535,6 +601,7 @@ fn process_loop<S: Stage>(
             status.publish(ctx, StageState::Running)?;
         }
         ctx.step_input_mono_ns = None;
+        ctx.step_lineage = None;
         let start_ns = ctx.mono_now_ns();
         let step = match stage.process(ctx) {
             Ok(step) => step,
@@ -544,11 +611,18 @@ fn process_loop<S: Stage>(
         match step {
             Step::Continue => {
                 let from_ns = ctx.step_input_mono_ns.unwrap_or(start_ns);
-                let processing_ns = ctx.mono_now_ns().saturating_sub(from_ns);
-                ctx.stats.record_processed(processing_ns);
+                let done_ns = ctx.mono_now_ns();
+                ctx.stats.record_processed(done_ns.saturating_sub(from_ns));
+                if let Some((frame, received_ns)) = ctx.step_lineage.take() {
+                    stamps.publish(frame, received_ns, done_ns)?;
+                }
             }
             Step::Idle => ctx.stats.record_idle(),
             Step::Done => {
+                // a last unit of work (an end-of-log sample) still gets its stamp
+                if let Some((frame, received_ns)) = ctx.step_lineage.take() {
+                    stamps.publish(frame, received_ns, ctx.mono_now_ns())?;
+                }
                 tracing::info!("stage is done");
                 return Ok(());
             }

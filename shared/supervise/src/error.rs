@@ -9,6 +9,14 @@ use crate::ExitInfo;
 /// What went wrong while supervising a graph.
 #[derive(Debug, thiserror::Error)]
 pub enum SuperviseError {
+    /// The graph's chains cannot be measured (duplicate or empty chain fields).
+    #[error("graph {graph:?}: latency chains: {reason}")]
+    Latency {
+        /// The graph.
+        graph: String,
+        /// What was wrong.
+        reason: String,
+    },
     /// A transport operation of the supervisor itself failed (cleanup, opening a status
     /// service).
     #[error("transport: {op} (prefix '{prefix}'): {source}")]
@@ -31,7 +39,10 @@ pub enum SuperviseError {
         source: Box<TransportError>,
     },
     /// A stage's binary does not exist.
-    #[error("node '{node}': binary '{binary}' not found at {}", path.display())]
+    #[error(
+        "node '{node}': binary '{binary}' not found at {} (build every stage with `cargo build --release` at the workspace root, or point --bin-dir at them)",
+        path.display()
+    )]
     BinaryNotFound {
         /// The node.
         node: String,

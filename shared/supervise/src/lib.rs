@@ -5,7 +5,8 @@
 //! - [`Supervisor::start`] removes the stale shared memory of dead processes under the graph's
 //!   transport prefix ([`occ_transport::cleanup_dead_nodes`]), then starts every stage in
 //!   topological order with the common stage arguments (`--prefix --node --graph-hash
-//!   --heartbeat-ms --clock [--iceoryx-root]`, then the node's `args`), and waits for each to
+//!   --heartbeat-ms --clock [--iceoryx-root]`, then the flags derived from the graph file for
+//!   occ's own binaries ([`stage_flags`]), then the node's `args`), and waits for each to
 //!   publish `Ready` ([`occ_stage::StatusWatcher::wait_ready`], `ready_timeout_ms`) before the
 //!   next. Every process is spawned from one long-lived thread, because `PR_SET_PDEATHSIG`
 //!   follows the thread that forked; the supervisor also sets it before `exec` and refuses to
@@ -45,10 +46,12 @@
 //! ```
 
 mod error;
+mod flags;
 mod resolve;
 mod spawner;
 mod supervisor;
 
 pub use error::{FailureReason, SuperviseError};
+pub use flags::{service_flag, stage_flags};
 pub use resolve::BinaryResolver;
 pub use supervisor::{ExitInfo, StageReport, StageRunState, StopEscalation, Supervisor, WatchEnd};

@@ -10,9 +10,15 @@ use std::time::Duration;
 use occ_clock::Clock;
 use occ_graph::{Graph, Mode, Node, Restart};
 use occ_stage::{
-    ClockMode, EXIT_CONFIG, Health, SdNotify, StageState, StageStatus, StatusWatcher, sd_notify,
+    ClockMode, EXIT_CONFIG, Health, LineageStamp, SdNotify, StageState, StageStatus, StatusWatcher,
+    sd_notify, stamps_spec,
 };
-use occ_transport::{Transport, TransportConfig, cleanup_dead_nodes, remove_graph_remnants};
+use occ_telemetry::{
+    ChainSpec, LatencyRecorder, LatencyReport, LatencySeries, RecorderConfig, Stamp,
+};
+use occ_transport::{
+    Subscriber, Transport, TransportConfig, cleanup_dead_nodes, remove_graph_remnants,
+};
 
 use crate::error::{FailureReason, SuperviseError};
 use crate::resolve::BinaryResolver;
@@ -130,6 +136,8 @@ pub enum WatchEnd {
 struct Slot {
     node: Node,
     binary: PathBuf,
+    /// Flags derived from the graph file ([`crate::stage_flags`]).
+    flags: Vec<String>,
     child: Option<Child>,
     watcher: Option<StatusWatcher>,
     state: StageRunState,
@@ -160,6 +168,11 @@ pub struct Supervisor {
     transport: Option<Transport>,
     notify: bool,
     spawner: Option<Spawner>,
+    latency: LatencyRecorder,
+    /// `RUST_LOG` for the stages; `None` leaves the environment as it is.
+    stage_log: Option<String>,
+    /// Per slot: the subscriber of `<node>/stamps` (while started).
+    stamps: Vec<Option<Subscriber<LineageStamp>>>,
 }
 
 fn ms_to_ns(ms: u64) -> i64 {
@@ -170,6 +183,19 @@ fn ms_to_ns(ms: u64) -> i64 {
 
 fn ns_to_ms(ns: i64) -> u64 {
     u64::try_from(ns / NS_PER_MS).unwrap_or(0)
+}
+
+/// [`crate::stage_flags`] for occ's own stage binaries: those whose file is named
+/// `occ-<kind>`; a tool or a test double resolved instead gets none.
+fn derived_flags(graph: &Graph, node: &Node, binary: &std::path::Path) -> Vec<String> {
+    let own = binary
+        .file_name()
+        .is_some_and(|f| f.to_string_lossy() == node.kind.default_binary());
+    if own {
+        crate::stage_flags(graph, node)
+    } else {
+        Vec::new()
+    }
 }
 
 impl Supervisor {
@@ -191,6 +217,7 @@ impl Supervisor {
             .map(|node| Slot {
                 node: node.clone(),
                 binary: binaries.resolve(node),
+                flags: derived_flags(graph, node, &binaries.resolve(node)),
                 child: None,
                 watcher: None,
                 state: StageRunState::Pending,
@@ -213,6 +240,21 @@ impl Supervisor {
             Mode::Run | Mode::Profile => ClockMode::Monotonic,
             Mode::Replay | Mode::Train | Mode::Eval => ClockMode::Log,
         };
+        let chains = graph
+            .chains()
+            .iter()
+            .map(|c| ChainSpec::new(&c.name, &c.from, &c.to, c.budget_ms))
+            .collect();
+        let mut latency = LatencyRecorder::new(chains, RecorderConfig::default()).map_err(|e| {
+            SuperviseError::Latency {
+                graph: graph.name().to_string(),
+                reason: e.to_string(),
+            }
+        })?;
+        for slot in &slots {
+            latency.declare_stage(&slot.node.name);
+        }
+        let stamps = slots.iter().map(|_| None).collect();
         let spawner = Spawner::new().map_err(|source| SuperviseError::Spawn {
             node: String::new(),
             path: PathBuf::from("occ-spawner thread"),
@@ -229,7 +271,86 @@ impl Supervisor {
             transport: None,
             notify: true,
             spawner: Some(spawner),
+            latency,
+            stage_log: None,
+            stamps,
         })
+    }
+
+    /// The `RUST_LOG` filter every stage gets (default: the supervisor's environment).
+    pub fn with_stage_log(mut self, filter: impl Into<String>) -> Self {
+        self.stage_log = Some(filter.into());
+        self
+    }
+
+    /// Open every stage's `<node>/stamps` subscriber (before the stages start, so that no
+    /// stamp is missed).
+    fn open_stamps(&mut self) -> Result<(), SuperviseError> {
+        let Some(transport) = &self.transport else {
+            return Ok(());
+        };
+        for (slot, sub) in self.slots.iter().zip(&mut self.stamps) {
+            let spec = stamps_spec(&slot.node.name, &self.graph_hash);
+            let subscriber = transport
+                .subscriber::<LineageStamp>(&spec)
+                .map_err(|source| SuperviseError::Transport {
+                    op: "subscribe to a stage's stamps",
+                    prefix: self.config.prefix.clone(),
+                    source: Box::new(source),
+                })?;
+            *sub = Some(subscriber);
+        }
+        Ok(())
+    }
+
+    /// Feed every stamp that arrived into the latency recorder.
+    fn drain_stamps(&mut self) {
+        for (slot, sub) in self.slots.iter().zip(&self.stamps) {
+            let Some(sub) = sub else { continue };
+            let input = slot.node.inputs.first().map(|e| e.service.as_str());
+            loop {
+                match sub.try_receive() {
+                    Ok(Some(sample)) => {
+                        let s = *sample.header();
+                        self.latency.record(&Stamp {
+                            stage: &slot.node.name,
+                            input,
+                            header: s.frame,
+                            received_mono_ns: s.received_mono_ns,
+                            done_mono_ns: s.done_mono_ns,
+                        });
+                    }
+                    Ok(None) => break,
+                    Err(e) => {
+                        tracing::warn!(node = %slot.node.name, error = %e, "cannot read stamps");
+                        break;
+                    }
+                }
+            }
+        }
+    }
+
+    /// The latency report so far: chains rebuilt from the stages' lineage stamps, per-stage
+    /// processing times and drops, and the restarts. After [`Self::stop`] it is final (every
+    /// sweep that did not complete a chain is a drop); while running, sweeps younger than the
+    /// chain timeout are pending.
+    pub fn latency_report(&mut self) -> LatencyReport {
+        self.drain_stamps();
+        for slot in &self.slots {
+            self.latency
+                .set_restarts(&slot.node.name, u64::from(slot.restarts));
+        }
+        if self.transport.is_some() {
+            self.latency.report_at(self.clock.now_ns())
+        } else {
+            self.latency.report_final()
+        }
+    }
+
+    /// Per-sweep chain latencies over log time, for the latency plot.
+    pub fn latency_series(&mut self) -> LatencySeries {
+        self.drain_stamps();
+        self.latency.series()
     }
 
     /// The clock the stages get (`--clock`); by default `log` in replay, train and eval,
@@ -318,6 +439,10 @@ impl Supervisor {
         let transport = Transport::new(&self.config, "occ-supervisor")
             .map_err(self.transport_err("open the supervisor's node"))?;
         self.transport = Some(transport);
+        if let Err(e) = self.open_stamps() {
+            self.shutdown_after_error();
+            return Err(e);
+        }
         tracing::info!(graph = %self.graph_name, prefix = %self.config.prefix, stages = self.slots.len(), "starting");
         for i in 0..self.slots.len() {
             if let Err(e) = self.start_until_ready(i) {
@@ -450,7 +575,10 @@ impl Supervisor {
         if let Some(root) = &self.config.root_path {
             c.arg("--iceoryx-root").arg(root);
         }
-        c.args(&node.args).stdin(Stdio::null());
+        c.args(&slot.flags).args(&node.args).stdin(Stdio::null());
+        if let Some(filter) = &self.stage_log {
+            c.env("RUST_LOG", filter);
+        }
         let parent = std::process::id();
         let hook = move || {
             #[cfg(target_os = "linux")]
@@ -576,6 +704,7 @@ impl Supervisor {
                 graph: self.graph_name.clone(),
             });
         }
+        self.drain_stamps();
         for i in 0..self.slots.len() {
             self.poll_one(i)?;
         }
@@ -812,6 +941,10 @@ impl Supervisor {
         for slot in &mut self.slots {
             Self::drain_status(slot);
             slot.watcher = None;
+        }
+        self.drain_stamps();
+        for sub in &mut self.stamps {
+            *sub = None;
         }
         // the supervisor's own node goes last, then the prefix's remnants
         self.transport = None;

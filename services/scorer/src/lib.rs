@@ -1,0 +1,30 @@
+//! `occ-scorer`, the trajectory scorer of occ's graph (DESIGN.md; ALGORITHMS.md §6): for every
+//! forecast it publishes the best plan.
+//!
+//! - [`Scorer`]: the core, without transport. [`Scorer::push_pose`] keeps the last
+//!   [`POSE_HISTORY`] sweep poses by sweep id; [`Scorer::ego_state`] estimates speed and
+//!   curvature at a forecast's present sweep by finite differences over up to [`EGO_POSES`]
+//!   poses (fallback at the first sweep: a stationary ego); [`Scorer::plan`] draws candidates
+//!   (the seeded sampler, [`DEFAULT_CANDIDATES`] per frame, or a data-driven [`occ_plan::Bank`])
+//!   with the per-frame seed [`frame_seed`]`(seed, sweep_id)`, scores them on the forecast's
+//!   heads (`clamp(residual + 200 σ(logit), ±1000)` summed over the waypoints' cells) and returns
+//!   the argmin.
+//! - [`ScorerStage`]: the stage process (`--forecast`, `--sweep`, `--plan`, `--bank`,
+//!   `--candidates`, `--seed`, `--profile`, `--max-points`, `--subscribers`).
+//!
+//! Frame of the plan: occ-plan's reference frame, the sensor frame of the forecast's present
+//! sweep: x right, y forward (metres); heading the yaw about +z, 0 facing +y (forward), positive
+//! turning left (radians, in (-π, π]). Plan payload: f32 `[T_out, 3]`, rows (x_m, y_m,
+//! heading_rad) at the grid's horizons (0, 0.5, ..., 3 s).
+
+mod scorer;
+pub mod stage;
+
+pub use scorer::{
+    CandidateSource, DEFAULT_CANDIDATES, EGO_POSES, EgoEstimate, EgoSource, MAX_POSE_SPAN_NS,
+    PLAN_VALUES, POSE_HISTORY, PlanOut, Scorer, ScorerConfig, ScorerError, frame_seed,
+};
+pub use stage::{ScorerArgs, ScorerStage};
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,455 @@
+//! The scorer's core, free of any transport: pose history -> ego state -> candidates ->
+//! scores on the forecast's two heads -> the argmin trajectory.
+
+use std::collections::BTreeMap;
+
+use occ_geom::{Grid, Pose};
+use occ_plan::{
+    Bank, Candidates, CostSource, EgoState, PlanError, Sampler, SamplerConfig, SplitMix64,
+    Trajectory, ego_state_from_poses, horizon_stamps_s,
+};
+
+/// Candidates drawn per frame by default: the paper's test-time count (ALGORITHMS.md §6), the
+/// same as `occ bench plan`'s default (0.69 ms per frame on the cpu profile, BENCHMARKS.md).
+pub const DEFAULT_CANDIDATES: usize = 2000;
+
+/// Poses kept in the history (by sweep id); more than [`EGO_POSES`] so that a forecast that
+/// trails the sweeps by a few frames still finds its own pose.
+pub const POSE_HISTORY: usize = 8;
+
+/// Poses the ego state is estimated from: the present and the two before it (a second-order
+/// backward difference, [`ego_state_from_poses`]).
+pub const EGO_POSES: usize = 3;
+
+/// Older poses than this before the present one are not used for the ego state (a gap in the
+/// sweeps, a restarted source): 1 s.
+pub const MAX_POSE_SPAN_NS: i64 = 1_000_000_000;
+
+/// Values per plan waypoint: x_m, y_m, heading_rad.
+pub const PLAN_VALUES: usize = occ_graph::PLAN_WAYPOINT_VALUES;
+
+/// Why the scorer refused an input or a configuration.
+#[derive(Debug, thiserror::Error)]
+pub enum ScorerError {
+    /// The forecast slice is not `[2, T_out, L, W]` of the scorer's grid.
+    #[error(
+        "forecast: expected {expected} f32 values ([2, {horizons}, {length}, {width}]), got {got}"
+    )]
+    ForecastLength {
+        /// Values the grid's forecast has.
+        expected: usize,
+        /// Values given.
+        got: usize,
+        /// T_out.
+        horizons: usize,
+        /// L (rows along y).
+        length: usize,
+        /// W (columns along x).
+        width: usize,
+    },
+    /// The plan output slice is not `[T_out, 3]`.
+    #[error("plan output: expected {expected} f32 values ([{horizons}, 3]), got {got}")]
+    PlanLength {
+        /// Values a plan has.
+        expected: usize,
+        /// Values given.
+        got: usize,
+        /// T_out.
+        horizons: usize,
+    },
+    /// A sweep pose holds NaN or infinite values; it is not kept.
+    #[error("pose of sweep {sweep_id} is not finite")]
+    NonFinitePose {
+        /// The sweep.
+        sweep_id: u64,
+    },
+    /// The configuration is unusable.
+    #[error("{field}: {reason}")]
+    Config {
+        /// The offending option.
+        field: &'static str,
+        /// Why.
+        reason: String,
+    },
+    /// The planner refused (for example: every candidate's cost is NaN).
+    #[error(transparent)]
+    Plan(#[from] PlanError),
+}
+
+/// Where the candidates come from.
+#[derive(Debug, Clone)]
+pub enum CandidateSource {
+    /// The seeded sampler of ALGORITHMS.md §6 (lines, circles, clothoids), `count` per frame.
+    Sampler {
+        /// Candidates per frame (at least 1).
+        count: usize,
+    },
+    /// A data-driven bank (`occ bank`): `per_query` trajectories of the nearest bucket.
+    Bank(Box<Bank>),
+}
+
+/// The scorer's configuration.
+#[derive(Debug, Clone)]
+pub struct ScorerConfig {
+    /// Candidate source.
+    pub candidates: CandidateSource,
+    /// Base seed; the seed of a frame is [`frame_seed`]`(seed, sweep_id)`.
+    pub seed: u64,
+}
+
+impl Default for ScorerConfig {
+    fn default() -> Self {
+        Self {
+            candidates: CandidateSource::Sampler {
+                count: DEFAULT_CANDIDATES,
+            },
+            seed: 0,
+        }
+    }
+}
+
+/// The seed of the candidates of sweep `sweep_id`: the first SplitMix64 output of
+/// `seed ^ (sweep_id * 0x9E3779B97F4A7C15)`. Keyed by the sweep id, so a replay draws the same
+/// candidates for the same frame whatever the timing, and consecutive frames draw different
+/// sets.
+pub fn frame_seed(seed: u64, sweep_id: u64) -> u64 {
+    SplitMix64::new(seed ^ sweep_id.wrapping_mul(0x9E37_79B9_7F4A_7C15)).next_u64()
+}
+
+/// How the ego state of a frame was obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EgoSource {
+    /// Finite differences over `poses` (2 or 3) sweep poses.
+    Poses {
+        /// Poses used.
+        poses: usize,
+    },
+    /// Fewer than two usable poses (the first sweep of a log, or no pose at all): the
+    /// documented fallback, a stationary ego (speed 0, curvature 0).
+    Stationary,
+}
+
+/// The ego state of a frame and how it was obtained.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EgoEstimate {
+    /// Speed and curvature handed to the candidate source.
+    pub state: EgoState,
+    /// Finite differences or the fallback.
+    pub source: EgoSource,
+    /// The frame's own sweep pose was not in the history: the latest pose before it (or, if
+    /// none, the latest held) stood in for the present.
+    pub present_pose_missing: bool,
+}
+
+/// The plan of one frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanOut {
+    /// The forecast's (present) sweep.
+    pub sweep_id: u64,
+    /// One waypoint per horizon (`T_out`) in the reference frame of occ-plan: the sensor frame
+    /// of the present sweep, x right, y forward (metres), heading the yaw about +z with 0 facing
+    /// +y and positive turning left (radians, in (-π, π]).
+    pub waypoints: Trajectory,
+    /// Index of the chosen candidate.
+    pub index: usize,
+    /// Its cost (sum over the waypoints of `clamp(residual + 200 σ(logit), ±1000)`).
+    pub cost: f64,
+    /// Candidates scored.
+    pub candidates: usize,
+    /// Candidates whose cost was NaN (they touched a NaN cell of the forecast; never chosen).
+    pub nan_candidates: usize,
+    /// The ego state used.
+    pub ego: EgoEstimate,
+}
+
+impl PlanOut {
+    /// Writes the waypoints as `[T_out, 3]` f32 rows (x_m, y_m, heading_rad) into `out`.
+    pub fn write_f32(&self, out: &mut [f32]) -> Result<(), ScorerError> {
+        let expected = self.waypoints.len() * PLAN_VALUES;
+        if out.len() != expected {
+            return Err(ScorerError::PlanLength {
+                expected,
+                got: out.len(),
+                horizons: self.waypoints.len(),
+            });
+        }
+        for (row, w) in out.chunks_exact_mut(PLAN_VALUES).zip(&self.waypoints) {
+            row.copy_from_slice(&[w.x_m as f32, w.y_m as f32, w.heading_rad as f32]);
+        }
+        Ok(())
+    }
+
+    /// The waypoints as `[T_out, 3]` f32 rows.
+    pub fn to_f32(&self) -> Vec<f32> {
+        self.waypoints
+            .iter()
+            .flat_map(|w| [w.x_m as f32, w.y_m as f32, w.heading_rad as f32])
+            .collect()
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct PoseSample {
+    sensor_time_ns: i64,
+    world_from_sensor: Pose,
+}
+
+/// The trajectory scorer: keeps the recent sweep poses, estimates the ego state at a
+/// forecast's present sweep, draws candidates, scores them on the forecast's heads (channel 0
+/// occupancy logits, channel 1 residual cost) and returns the argmin (ties to the lowest index,
+/// NaN never chosen).
+///
+/// Frame: every waypoint, candidate and plan is in occ-plan's reference frame, the sensor frame
+/// of the forecast's present sweep (x right, y forward, z up; heading 0 = facing +y, positive =
+/// left). The forecast's `grid_from_sensor` maps this frame to its cells.
+#[derive(Debug)]
+pub struct Scorer {
+    grid: Grid,
+    stamps_s: Vec<f64>,
+    source: CandidateSource,
+    sampler: Sampler,
+    seed: u64,
+    poses: BTreeMap<u64, PoseSample>,
+    candidates: Candidates,
+    scores: Vec<f64>,
+}
+
+impl Scorer {
+    /// A scorer over `grid`. A bank must have the grid's horizons as its stamps and at least one
+    /// bucket that can serve queries; a sampler count must be at least 1.
+    pub fn new(grid: Grid, config: ScorerConfig) -> Result<Self, ScorerError> {
+        let stamps_s = horizon_stamps_s(&grid);
+        match &config.candidates {
+            CandidateSource::Sampler { count: 0 } => {
+                return Err(ScorerError::Config {
+                    field: "--candidates",
+                    reason: "must be at least 1".into(),
+                });
+            }
+            CandidateSource::Sampler { .. } => {}
+            CandidateSource::Bank(bank) => {
+                let bank_stamps = &bank.config.stamps_s;
+                let same = bank_stamps.len() == stamps_s.len()
+                    && bank_stamps
+                        .iter()
+                        .zip(&stamps_s)
+                        .all(|(a, b)| (a - b).abs() < 1e-9);
+                if !same {
+                    return Err(ScorerError::Config {
+                        field: "--bank",
+                        reason: format!(
+                            "the bank's stamps {bank_stamps:?} s are not the grid's horizons {stamps_s:?} s"
+                        ),
+                    });
+                }
+                if bank.config.per_query == 0 {
+                    return Err(ScorerError::Config {
+                        field: "--bank",
+                        reason: "per_query is 0".into(),
+                    });
+                }
+                // Some bucket must serve queries (any ego state finds the same set of buckets).
+                bank.nearest_bucket(&EgoState::default())
+                    .map_err(|e| ScorerError::Config {
+                        field: "--bank",
+                        reason: e.to_string(),
+                    })?;
+            }
+        }
+        let capacity = match &config.candidates {
+            CandidateSource::Sampler { count } => *count,
+            CandidateSource::Bank(bank) => bank.config.per_query,
+        };
+        Ok(Self {
+            grid,
+            candidates: Candidates::with_capacity(stamps_s.clone(), capacity),
+            stamps_s,
+            source: config.candidates,
+            sampler: Sampler::new(SamplerConfig::default())?,
+            seed: config.seed,
+            poses: BTreeMap::new(),
+            scores: Vec::with_capacity(capacity),
+        })
+    }
+
+    /// The grid.
+    pub fn grid(&self) -> &Grid {
+        &self.grid
+    }
+
+    /// Horizons `T_out` (waypoints per plan).
+    pub fn horizons(&self) -> usize {
+        self.stamps_s.len()
+    }
+
+    /// Values of a forecast, `2 * T_out * L * W`.
+    pub fn forecast_len(&self) -> usize {
+        2 * self.head_len()
+    }
+
+    /// Values of a plan, `T_out * 3`.
+    pub fn plan_len(&self) -> usize {
+        self.horizons() * PLAN_VALUES
+    }
+
+    fn head_len(&self) -> usize {
+        self.grid.horizons() * self.grid.length * self.grid.width
+    }
+
+    /// Poses held.
+    pub fn poses(&self) -> usize {
+        self.poses.len()
+    }
+
+    /// Adds the pose of a sweep (`world_from_sensor` at `sensor_time_ns`). Sweeps arrive in
+    /// increasing id on one edge; a lower id than the newest held means the source restarted,
+    /// and the history is cleared first. The same id again replaces its pose. Only the last
+    /// [`POSE_HISTORY`] poses are kept. A non-finite pose is refused and not kept.
+    pub fn push_pose(
+        &mut self,
+        sweep_id: u64,
+        sensor_time_ns: i64,
+        world_from_sensor: Pose,
+    ) -> Result<(), ScorerError> {
+        let finite = world_from_sensor
+            .translation
+            .vector
+            .iter()
+            .chain(world_from_sensor.rotation.coords.iter())
+            .all(|v| v.is_finite());
+        if !finite {
+            return Err(ScorerError::NonFinitePose { sweep_id });
+        }
+        if self
+            .poses
+            .last_key_value()
+            .is_some_and(|(&newest, _)| sweep_id < newest)
+        {
+            tracing::debug!(sweep_id, "sweep id went back: pose history cleared");
+            self.poses.clear();
+        }
+        self.poses.insert(
+            sweep_id,
+            PoseSample {
+                sensor_time_ns,
+                world_from_sensor,
+            },
+        );
+        while self.poses.len() > POSE_HISTORY {
+            self.poses.pop_first();
+        }
+        Ok(())
+    }
+
+    /// The ego state at sweep `sweep_id`, from its pose and up to two poses before it.
+    ///
+    /// The present is the pose of `sweep_id`; when it is missing, the latest held pose before
+    /// it (or, when every held pose is newer, the latest held), flagged
+    /// [`EgoEstimate::present_pose_missing`]. Earlier poses are taken backwards from it while
+    /// their sensor times decrease strictly and lie within [`MAX_POSE_SPAN_NS`] of the present.
+    /// With two or three poses, [`ego_state_from_poses`]; with fewer (the first sweep), the
+    /// fallback [`EgoSource::Stationary`]: speed 0 and curvature 0, so the sampler still draws
+    /// its full spread of speeds (80 % are uniform in [0, 15) m/s) and only the
+    /// keep-the-current-speed candidates start at rest.
+    pub fn ego_state(&self, sweep_id: u64) -> EgoEstimate {
+        let present_pose_missing = !self.poses.contains_key(&sweep_id);
+        let mut before = self.poses.range(..=sweep_id).rev().peekable();
+        let walk: Box<dyn Iterator<Item = (&u64, &PoseSample)>> = if before.peek().is_some() {
+            Box::new(before)
+        } else {
+            Box::new(self.poses.iter().rev())
+        };
+        let mut chain: Vec<(i64, Pose)> = Vec::with_capacity(EGO_POSES);
+        for (_, p) in walk {
+            match chain.last() {
+                None => chain.push((p.sensor_time_ns, p.world_from_sensor)),
+                Some(&(later_ns, _)) => {
+                    let present_ns = chain.first().map_or(later_ns, |c| c.0);
+                    if p.sensor_time_ns >= later_ns
+                        || present_ns.saturating_sub(p.sensor_time_ns) > MAX_POSE_SPAN_NS
+                    {
+                        break;
+                    }
+                    chain.push((p.sensor_time_ns, p.world_from_sensor));
+                }
+            }
+            if chain.len() == EGO_POSES {
+                break;
+            }
+        }
+        chain.reverse();
+        let stationary = EgoEstimate {
+            state: EgoState::default(),
+            source: EgoSource::Stationary,
+            present_pose_missing,
+        };
+        if chain.len() < 2 {
+            return stationary;
+        }
+        match ego_state_from_poses(&chain) {
+            Ok(state) => EgoEstimate {
+                state,
+                source: EgoSource::Poses { poses: chain.len() },
+                present_pose_missing,
+            },
+            Err(e) => {
+                // Unreachable with the checks above (finite poses, increasing times).
+                tracing::debug!(sweep_id, error = %e, "ego state fallback: stationary");
+                stationary
+            }
+        }
+    }
+
+    /// Plans sweep `sweep_id` on `forecast`, `[2, T_out, L, W]` f32 of the scorer's grid
+    /// (channel 0 occupancy logits, channel 1 residual cost).
+    ///
+    /// A NaN cell makes every candidate through it NaN, and those are never chosen
+    /// ([`PlanOut::nan_candidates`] counts them); when all are NaN the plan is refused with
+    /// [`PlanError::NoFiniteCost`]. Infinite logits are fine (σ saturates); infinite residuals
+    /// are clamped to ±1000.
+    pub fn plan(&mut self, forecast: &[f32], sweep_id: u64) -> Result<PlanOut, ScorerError> {
+        let cells = self.head_len();
+        if forecast.len() != 2 * cells {
+            return Err(ScorerError::ForecastLength {
+                expected: 2 * cells,
+                got: forecast.len(),
+                horizons: self.grid.horizons(),
+                length: self.grid.length,
+                width: self.grid.width,
+            });
+        }
+        let (logits, residual) = forecast.split_at(cells);
+        let ego = self.ego_state(sweep_id);
+        let seed = frame_seed(self.seed, sweep_id);
+        match &self.source {
+            CandidateSource::Sampler { count } => self.sampler.sample_into(
+                &ego.state,
+                *count,
+                seed,
+                &self.stamps_s,
+                &mut self.candidates,
+            )?,
+            CandidateSource::Bank(bank) => self.candidates = bank.candidates(&ego.state, seed)?,
+        }
+        let best = occ_plan::plan(
+            &self.grid,
+            CostSource::Heads { residual, logits },
+            &self.candidates,
+            &mut self.scores,
+        )?;
+        let waypoints = self
+            .candidates
+            .get(best.index)
+            .map(<[_]>::to_vec)
+            .ok_or(PlanError::NoCandidates)?;
+        Ok(PlanOut {
+            sweep_id,
+            waypoints,
+            index: best.index,
+            cost: best.cost,
+            candidates: self.candidates.len(),
+            nan_candidates: self.scores.iter().filter(|c| c.is_nan()).count(),
+            ego,
+        })
+    }
+}

@@ -1,0 +1,174 @@
+//! `occ run`, `occ replay` and `occ profile`: a graph file under the supervisor, with the
+//! latency report (table, JSON, plot).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use occ_clock::{Clock, SystemMonotonicClock};
+use occ_graph::{Graph, Mode, Pace};
+use occ_supervise::{BinaryResolver, StageRunState, Supervisor};
+use occ_telemetry::LatencyReport;
+
+use crate::cli::GraphArgs;
+use crate::output;
+
+/// Width and height of the latency plot, pixels.
+const PLOT_SIZE_PX: (u32, u32) = (1000, 420);
+
+/// A graph file resolved for `mode`, with the command line's settings applied.
+pub fn load_graph(path: &Path, mode: Mode, args: &GraphArgs) -> anyhow::Result<Graph> {
+    let base = occ_graph::load(path).map_err(|errors| {
+        anyhow::anyhow!(
+            "{}: {} error(s) in the graph file (run `occ check {}`):\n{errors}",
+            path.display(),
+            errors.len(),
+            path.display()
+        )
+    })?;
+    let mut graph = if base.overlay_modes().contains(&mode) || base.mode() != mode {
+        base.apply_mode(mode).map_err(|errors| {
+            anyhow::anyhow!(
+                "{}: in mode {}: {} error(s):\n{errors}",
+                path.display(),
+                mode.name(),
+                errors.len()
+            )
+        })?
+    } else {
+        base
+    };
+    if let Some(log) = &args.log {
+        anyhow::ensure!(log.exists(), "--log {}: no such file", log.display());
+        graph.set_ingest_log(log.clone());
+    }
+    if let Some(pace) = &args.pace {
+        let pace = Pace::parse(pace).ok_or_else(|| {
+            anyhow::anyhow!("--pace {pace:?}: expected realtime, lockstep or x<N>")
+        })?;
+        graph.set_ingest_pace(pace);
+    }
+    for node in graph.nodes() {
+        if let Some(ingest) = &node.ingest
+            && ingest.source == occ_graph::Source::Log
+            && ingest.log.is_none()
+        {
+            anyhow::bail!(
+                "{}: node {:?} replays a log but none is given: pass --log FILE.mcap",
+                path.display(),
+                node.name
+            );
+        }
+    }
+    Ok(graph)
+}
+
+/// What a graph run produced.
+#[derive(Debug)]
+pub struct GraphOutcome {
+    /// The final latency report.
+    pub report: LatencyReport,
+    /// Whether every stage finished by itself (end of log) rather than being stopped.
+    pub finished: bool,
+}
+
+/// Runs `graph` under the supervisor until every stage finished (end of log), `duration_s`
+/// passed, or SIGINT/SIGTERM; then stops it, prints the latency table, and writes the JSON
+/// and the plot when asked.
+pub fn run_graph(
+    graph: &Graph,
+    duration_s: Option<f64>,
+    json: Option<&Path>,
+    plot: Option<&Path>,
+    binaries: BinaryResolver,
+) -> anyhow::Result<GraphOutcome> {
+    occ_stage::install_stop_handlers().context("installing the SIGINT/SIGTERM handlers")?;
+    let clock: Arc<dyn Clock> = Arc::new(SystemMonotonicClock::new());
+    let mut sup = Supervisor::new(graph, binaries, Arc::clone(&clock))
+        .with_context(|| format!("graph {:?}", graph.name()))?
+        .with_stage_log(crate::stage_log_filter());
+    eprintln!(
+        "occ: starting graph {:?} ({} mode, {} stages, prefix {})",
+        graph.name(),
+        graph.mode().name(),
+        graph.nodes().len(),
+        sup.transport_config().prefix
+    );
+    sup.start()
+        .with_context(|| format!("starting graph {:?}", graph.name()))?;
+    eprintln!("occ: every stage is ready; Ctrl-C stops the graph");
+    let timeout = duration_s.map_or(Duration::from_secs(u64::MAX / 4), Duration::from_secs_f64);
+    let stopped_early = sup
+        .watch_until(timeout, |_| occ_stage::stop_signalled())
+        .with_context(|| format!("graph {:?} failed", graph.name()))?;
+    let finished = sup
+        .stages()
+        .iter()
+        .all(|s| s.state == StageRunState::Finished);
+    if stopped_early {
+        eprintln!("occ: stop requested");
+    } else if !finished {
+        eprintln!("occ: duration reached; stopping");
+    }
+    sup.stop().context("stopping the graph")?;
+    let report = sup.latency_report();
+    let series = sup.latency_series();
+    output::line(&report.to_string());
+    for stage in sup.stages() {
+        if stage.restarts > 0 || stage.hangs > 0 {
+            output::line(&format!(
+                "stage {}: {} restart(s), {} hang(s)",
+                stage.name, stage.restarts, stage.hangs
+            ));
+        }
+    }
+    if let Some(path) = json {
+        report
+            .write_json(path)
+            .with_context(|| format!("writing the latency report {}", path.display()))?;
+        eprintln!("occ: latency report written to {}", path.display());
+    }
+    if let Some(path) = plot {
+        occ_telemetry::plot::write_plot(&series, path, PLOT_SIZE_PX.0, PLOT_SIZE_PX.1)
+            .with_context(|| format!("writing the latency plot {}", path.display()))?;
+        eprintln!("occ: latency plot written to {}", path.display());
+    }
+    Ok(GraphOutcome { report, finished })
+}
+
+/// Where the stage binaries are: `--bin-dir`, else next to `occ`.
+pub fn binaries(bin_dir: Option<&PathBuf>) -> BinaryResolver {
+    match bin_dir {
+        Some(dir) => BinaryResolver::in_dir(dir),
+        None => BinaryResolver::next_to_current_exe(),
+    }
+}
+
+/// `occ run | replay | profile GRAPH.toml`.
+pub fn run_mode(mode: Mode, args: &GraphArgs) -> anyhow::Result<()> {
+    let graph = load_graph(&args.graph, mode, args)?;
+    let (json, plot) = match mode {
+        Mode::Profile => (
+            Some(
+                args.json
+                    .clone()
+                    .unwrap_or_else(|| PathBuf::from("latency.json")),
+            ),
+            Some(
+                args.plot
+                    .clone()
+                    .unwrap_or_else(|| PathBuf::from("latency.svg")),
+            ),
+        ),
+        _ => (args.json.clone(), args.plot.clone()),
+    };
+    run_graph(
+        &graph,
+        args.duration,
+        json.as_deref(),
+        plot.as_deref(),
+        binaries(args.bin_dir.as_ref()),
+    )?;
+    Ok(())
+}

@@ -1,0 +1,155 @@
+//! The flags the supervisor derives from a graph file for occ's own stage binaries.
+//!
+//! A node whose binary is its kind's default (`occ-<kind>`) gets, after the common stage
+//! arguments, its settings as flags: the grid (`--profile`), the sweep size (`--max-points`),
+//! one flag per edge named after the message type (`--sweep sweep`, `--bev-input bev_input`,
+//! `--forecast forecast`, ...), and the kind's own section (`[node.ingest]`,
+//! `[node.forecaster]`). In lock-step, ingest is told which nodes pace it (`--credit-from`:
+//! every other node). The recorder gets the graph file (`--graph-file`), to store it in the
+//! recording. The node's `args` come last, and a flag they already name is not generated,
+//! so a graph file can override any derived setting. Other binaries (tools, test doubles)
+//! get only the common arguments and their `args`.
+
+use occ_graph::{Backend, Graph, MessageType, Node, NodeKind, Pace};
+
+/// The flag of a message type's service: `--bev-input` for `bev_input`.
+pub fn service_flag(message: MessageType) -> String {
+    format!("--{}", message.name().replace('_', "-"))
+}
+
+/// Whether `args` already sets `flag` (as `--flag value` or `--flag=value`).
+fn names_flag(args: &[String], flag: &str) -> bool {
+    args.iter().any(|a| {
+        a == flag
+            || a.strip_prefix(flag)
+                .is_some_and(|rest| rest.starts_with('='))
+    })
+}
+
+/// The derived flags of `node` in `graph`, without the node's own `args` (see the module
+/// documentation). Empty for a binary that is not the kind's default.
+pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
+    if node.binary != node.kind.default_binary() {
+        return Vec::new();
+    }
+    let mut flags: Vec<(String, String)> = Vec::new();
+    let consumes_sweeps = node
+        .inputs
+        .iter()
+        .chain(&node.outputs)
+        .any(|e| e.message == MessageType::Sweep);
+    if node.kind != NodeKind::Ingest
+        && let Some(profile) = graph.grid_profile()
+    {
+        flags.push(("--profile".into(), profile.name().into()));
+    }
+    if consumes_sweeps {
+        flags.push(("--max-points".into(), graph.max_points().to_string()));
+    }
+    for edge in node.inputs.iter().chain(&node.outputs) {
+        if !edge.message.is_feedback() || graph.mode() == occ_graph::Mode::Train {
+            flags.push((service_flag(edge.message), edge.service.clone()));
+        }
+    }
+    if let Some(ingest) = &node.ingest {
+        flags.push(("--source".into(), ingest.source.name().into()));
+        if let Some(log) = &ingest.log {
+            flags.push(("--log".into(), log.display().to_string()));
+        }
+        flags.push(("--pace".into(), ingest.pace.to_string()));
+        if let Some(scenario) = &ingest.scenario {
+            flags.push(("--scenario".into(), scenario.clone()));
+        }
+        flags.push(("--seed".into(), ingest.seed.to_string()));
+        if ingest.pace == Pace::Lockstep {
+            let others: Vec<&str> = graph
+                .nodes()
+                .iter()
+                .filter(|n| n.name != node.name)
+                .map(|n| n.name.as_str())
+                .collect();
+            if !others.is_empty() {
+                flags.push(("--credit-from".into(), others.join(",")));
+            }
+        }
+    }
+    if let Some(forecaster) = &node.forecaster {
+        let backend = match forecaster.backend {
+            Backend::Persistence => "persistence",
+            Backend::Onnx => "onnx",
+            Backend::Trainable => "trainable",
+        };
+        flags.push(("--backend".into(), backend.into()));
+        if let Some(model) = &forecaster.model {
+            flags.push(("--model".into(), model.display().to_string()));
+        }
+        flags.push(("--threads".into(), forecaster.threads.to_string()));
+    }
+    if node.kind == NodeKind::Recorder {
+        flags.push(("--graph-file".into(), graph.file().display().to_string()));
+    }
+    let mut out = Vec::with_capacity(flags.len() * 2);
+    for (flag, value) in flags {
+        if !names_flag(&node.args, &flag) && !out.contains(&flag) {
+            out.push(flag);
+            out.push(value);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn graph(text: &str) -> Graph {
+        occ_graph::parse(std::path::Path::new("t.toml"), text).expect("graph parses")
+    }
+
+    const GRAPH: &str = r#"
+[graph]
+name = "t"
+mode = "replay"
+grid = "cpu"
+[[node]]
+name = "ingest"
+kind = "ingest"
+outputs = [{ service = "sweep", message = "sweep" }]
+args = ["--pace=x2.0"]
+[node.ingest]
+source = "log"
+log = "drive.mcap"
+pace = "lockstep"
+[[node]]
+name = "voxelizer"
+kind = "voxelizer"
+inputs = [{ service = "sweep", message = "sweep" }]
+outputs = [{ service = "bev", message = "bev_input" }]
+[[node]]
+name = "tool"
+kind = "recorder"
+binary = "my-recorder"
+inputs = [{ service = "bev", message = "bev_input" }]
+"#;
+
+    #[test]
+    fn default_binaries_get_their_settings_and_args_override() {
+        let g = graph(GRAPH);
+        let ingest = stage_flags(&g, g.node("ingest").expect("ingest"));
+        let joined = ingest.join(" ");
+        assert!(joined.contains("--source log --log drive.mcap"), "{joined}");
+        assert!(!joined.contains("--pace"), "args set --pace: {joined}");
+        assert!(joined.contains("--credit-from voxelizer,tool"), "{joined}");
+        let vox = stage_flags(&g, g.node("voxelizer").expect("voxelizer")).join(" ");
+        assert!(vox.contains("--profile cpu"), "{vox}");
+        assert!(vox.contains("--sweep sweep --bev-input bev"), "{vox}");
+        assert!(stage_flags(&g, g.node("tool").expect("tool")).is_empty());
+    }
+
+    #[test]
+    fn flag_names_follow_message_types() {
+        assert_eq!(service_flag(MessageType::BevInput), "--bev-input");
+        assert!(names_flag(&["--pace=x2".into()], "--pace"));
+        assert!(!names_flag(&["--paces".into()], "--pace"));
+    }
+}
