@@ -126,6 +126,8 @@ struct InputState {
 struct StageState {
     name: String,
     processing_ns: Vec<i64>,
+    /// Hand-off from the upstream publish to this stage's receive, per input sample.
+    handoff_ns: Vec<i64>,
     inputs: HashMap<String, InputState>,
     drops: u64,
     restarts: u64,
@@ -227,6 +229,15 @@ impl LatencyRecorder {
                     .saturating_sub(stamp.received_mono_ns)
                     .max(0),
             );
+            // a source's stamp is its own output: no hand-off to measure
+            if stamp.input.is_some() && stamp.header.publish_mono_ns > 0 {
+                state.handoff_ns.push(
+                    stamp
+                        .received_mono_ns
+                        .saturating_sub(stamp.header.publish_mono_ns)
+                        .max(0),
+                );
+            }
             if let Some(input) = stamp.input {
                 let input_state = state.inputs.entry(input.to_owned()).or_default();
                 let sequence = stamp.header.sequence;
@@ -406,6 +417,8 @@ impl LatencyRecorder {
             .map(|stage| {
                 let mut processing_ns = stage.processing_ns.clone();
                 let summary = Summary::from_ns(&mut processing_ns);
+                let mut handoff_ns = stage.handoff_ns.clone();
+                let handoff = Summary::from_ns(&mut handoff_ns);
                 StageReport {
                     name: stage.name.clone(),
                     samples: summary.samples,
@@ -413,6 +426,8 @@ impl LatencyRecorder {
                     p99_ms: summary.p99_ms,
                     max_ms: summary.max_ms,
                     mean_ms: summary.mean_ms,
+                    handoff_p50_ms: handoff.p50_ms,
+                    handoff_p99_ms: handoff.p99_ms,
                     drops: stage.drops,
                     restarts: stage.restarts,
                 }

@@ -56,6 +56,13 @@ pub struct StageReport {
     pub max_ms: Option<f64>,
     /// Mean processing time, ms.
     pub mean_ms: Option<f64>,
+    /// Median hand-off into the stage: upstream `publish_mono_ns` to this stage's receive
+    /// of its primary input (transport wake-up plus any wait while the stage was busy), ms.
+    #[serde(default)]
+    pub handoff_p50_ms: Option<f64>,
+    /// 99th-percentile hand-off into the stage, ms.
+    #[serde(default)]
+    pub handoff_p99_ms: Option<f64>,
     /// Input samples lost (sequence gaps, summed over inputs).
     pub drops: u64,
     /// Restarts (from the supervisor).
@@ -159,7 +166,15 @@ impl fmt::Display for LatencyReport {
         writeln!(f)?;
         let mut stages = vec![
             [
-                "stage", "samples", "p50_ms", "p99_ms", "max_ms", "drops", "restarts",
+                "stage",
+                "samples",
+                "p50_ms",
+                "p99_ms",
+                "max_ms",
+                "handoff_p50_ms",
+                "handoff_p99_ms",
+                "drops",
+                "restarts",
             ]
             .map(str::to_owned)
             .to_vec(),
@@ -171,6 +186,8 @@ impl fmt::Display for LatencyReport {
                 ms(s.p50_ms),
                 ms(s.p99_ms),
                 ms(s.max_ms),
+                ms(s.handoff_p50_ms),
+                ms(s.handoff_p99_ms),
                 s.drops.to_string(),
                 s.restarts.to_string(),
             ]);

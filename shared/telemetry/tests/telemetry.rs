@@ -329,8 +329,16 @@ fn json_has_exactly_the_contract_keys_plus_documented_extras() {
     let stage = &json["stages"][0];
     let mut expected_stage = vec![
         // contract
-        "name", "p50_ms", "p99_ms", "drops", "restarts", // extras
-        "max_ms", "samples", "mean_ms",
+        "name",
+        "p50_ms",
+        "p99_ms",
+        "drops",
+        "restarts", // extras
+        "max_ms",
+        "samples",
+        "mean_ms",
+        "handoff_p50_ms",
+        "handoff_p99_ms",
     ];
     expected_stage.sort_unstable();
     assert_eq!(keys(stage), expected_stage);
@@ -543,4 +551,46 @@ fn write_plot_and_json_pick_the_format_by_extension() {
         .unwrap_err();
     assert!(matches!(err, TelemetryError::Io { .. }));
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn handoff_is_upstream_publish_to_receive_and_sources_have_none() {
+    use occ_msg::FrameHeader;
+    use occ_telemetry::{ChainSpec, LatencyRecorder, RecorderConfig, Stamp};
+    let mut rec = LatencyRecorder::new(
+        vec![ChainSpec::new("c", "ingest", "voxelizer", 100)],
+        RecorderConfig::default(),
+    )
+    .unwrap();
+    for (i, wait_ns) in [(0u64, 2_000_000i64), (1, 4_000_000), (2, 6_000_000)] {
+        let base = i as i64 * 100_000_000;
+        let header = FrameHeader {
+            sequence: i,
+            sweep_id: i,
+            sensor_time_ns: base,
+            ingest_mono_ns: base,
+            publish_mono_ns: base,
+            ..FrameHeader::default()
+        };
+        rec.record(&Stamp {
+            stage: "ingest",
+            input: None,
+            header,
+            received_mono_ns: base,
+            done_mono_ns: base,
+        });
+        rec.record(&Stamp {
+            stage: "voxelizer",
+            input: Some("sweep"),
+            header,
+            received_mono_ns: base + wait_ns,
+            done_mono_ns: base + wait_ns + 1_000_000,
+        });
+    }
+    let report = rec.report_final();
+    let vox = report.stages.iter().find(|s| s.name == "voxelizer").unwrap();
+    assert_eq!(vox.handoff_p50_ms, Some(4.0));
+    assert_eq!(vox.handoff_p99_ms, Some(6.0));
+    let ingest = report.stages.iter().find(|s| s.name == "ingest").unwrap();
+    assert_eq!(ingest.handoff_p50_ms, None);
 }
