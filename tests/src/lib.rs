@@ -6,8 +6,19 @@
 //! way `assert_cmd` does. `cargo test --workspace` builds them first, because
 //! `occ-supervisor` has integration tests of its own.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+
+/// The stage binaries a graph's nodes run by default (`occ-<kind>`); `occ run | replay |
+/// profile` finds them next to `occ`.
+pub const STAGE_BINARIES: [&str; 6] = [
+    "occ-ingest",
+    "occ-voxelizer",
+    "occ-forecaster",
+    "occ-critic",
+    "occ-scorer",
+    "occ-recorder",
+];
 
 /// Path of a workspace binary, e.g. `bin("occ")`.
 pub fn bin(name: &str) -> PathBuf {
@@ -25,6 +36,44 @@ pub fn bin(name: &str) -> PathBuf {
         path.display()
     );
     path
+}
+
+/// Asserts that `occ` and every stage binary ([`STAGE_BINARIES`]) are built, and returns
+/// their folder. `cargo test -p occ-tests` builds none of them (Cargo builds a package's
+/// binaries only for that package's own integration tests); `cargo test --workspace` and
+/// `scripts/test` do, and so does `cargo build --workspace --bins`.
+pub fn require_stage_binaries() -> PathBuf {
+    let occ = bin("occ");
+    let dir = occ.parent().map(Path::to_path_buf).unwrap_or_default();
+    let missing: Vec<&str> = STAGE_BINARIES
+        .iter()
+        .copied()
+        .filter(|name| {
+            !dir.join(format!("{name}{}", std::env::consts::EXE_SUFFIX))
+                .exists()
+        })
+        .collect();
+    assert!(
+        missing.is_empty(),
+        "stage binaries {missing:?} not found in {}: run `cargo build --workspace --bins` \
+         before `cargo test -p occ-tests` (`cargo test --workspace` and scripts/test build them)",
+        dir.display()
+    );
+    dir
+}
+
+/// Names of the files in `/dev/shm` that contain `prefix` (a graph's transport prefix).
+pub fn shm_files(prefix: &str) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.filter_map(Result::ok)
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.contains(prefix))
+                .collect()
+        })
+        .unwrap_or_default();
+    names.sort();
+    names
 }
 
 /// Runs `occ` with arguments and returns its output.

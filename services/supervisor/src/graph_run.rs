@@ -98,6 +98,13 @@ pub fn run_graph(
     sup.start()
         .with_context(|| format!("starting graph {:?}", graph.name()))?;
     eprintln!("occ: every stage is ready; Ctrl-C stops the graph");
+    let shm = shm_usage(&sup.transport_config().prefix);
+    eprintln!(
+        "occ: shared memory of the graph: {:.1} MiB mapped in {} files under /dev/shm ({:.1} MiB resident)",
+        shm.apparent_bytes as f64 / 1048576.0,
+        shm.files,
+        shm.resident_bytes as f64 / 1048576.0
+    );
     let timeout = duration_s.map_or(Duration::from_secs(u64::MAX / 4), Duration::from_secs_f64);
     let stopped_early = sup
         .watch_until(timeout, |_| occ_stage::stop_signalled())
@@ -135,6 +142,36 @@ pub fn run_graph(
         eprintln!("occ: latency plot written to {}", path.display());
     }
     Ok(GraphOutcome { report, finished })
+}
+
+/// What a graph holds in `/dev/shm`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ShmUsage {
+    /// Files whose name contains the graph's prefix.
+    pub files: usize,
+    /// Their sizes (what is mapped).
+    pub apparent_bytes: u64,
+    /// Their allocated blocks (what is resident: pages touched).
+    pub resident_bytes: u64,
+}
+
+/// The shared memory of the graph with transport prefix `prefix`.
+pub fn shm_usage(prefix: &str) -> ShmUsage {
+    use std::os::unix::fs::MetadataExt as _;
+    let mut usage = ShmUsage::default();
+    let Ok(dir) = std::fs::read_dir("/dev/shm") else {
+        return usage;
+    };
+    for entry in dir.flatten() {
+        if entry.file_name().to_string_lossy().contains(prefix)
+            && let Ok(meta) = entry.metadata()
+        {
+            usage.files += 1;
+            usage.apparent_bytes += meta.len();
+            usage.resident_bytes += meta.blocks() * 512;
+        }
+    }
+    usage
 }
 
 /// Where the stage binaries are: `--bin-dir`, else next to `occ`.

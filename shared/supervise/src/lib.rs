@@ -4,7 +4,8 @@
 //!
 //! - [`Supervisor::start`] removes the stale shared memory of dead processes under the graph's
 //!   transport prefix ([`occ_transport::cleanup_dead_nodes`]), then starts every stage in
-//!   topological order with the common stage arguments (`--prefix --node --graph-hash
+//!   reverse topological order (consumers first and the source last, so that no subscriber
+//!   misses the first samples) with the common stage arguments (`--prefix --node --graph-hash
 //!   --heartbeat-ms --clock [--iceoryx-root]`, then the flags derived from the graph file for
 //!   occ's own binaries ([`stage_flags`]), then the node's `args`), and waits for each to
 //!   publish `Ready` ([`occ_stage::StatusWatcher::wait_ready`], `ready_timeout_ms`) before the

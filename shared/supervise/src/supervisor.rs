@@ -153,7 +153,7 @@ struct Slot {
 /// Supervises one graph's stage processes.
 ///
 /// Lifecycle: [`Self::new`], [`Self::start`] (clean stale shared memory, start every stage in
-/// topological order and wait for each to be ready), [`Self::watch`] (heartbeats, exits,
+/// reverse topological order, consumers first, and wait for each to be ready), [`Self::watch`] (heartbeats, exits,
 /// restarts), [`Self::stop`] (cooperative, SIGTERM, SIGKILL; reap; remove the graph's shared
 /// memory). Dropping a supervisor stops its stages the same way.
 #[derive(Debug)]
@@ -425,7 +425,7 @@ impl Supervisor {
     }
 
     /// Remove the stale shared memory of dead processes under the graph's prefix, then start
-    /// every stage in topological order, waiting for each to report ready (within its
+    /// every stage in reverse topological order (consumers first), waiting for each to report ready (within its
     /// `ready_timeout_ms`) before the next. A stage that fails to start is restarted by its
     /// policy; a configuration error (exit code 78) is never restarted. On error every stage
     /// started is stopped and the shared memory removed before the error is returned.
@@ -444,7 +444,10 @@ impl Supervisor {
             return Err(e);
         }
         tracing::info!(graph = %self.graph_name, prefix = %self.config.prefix, stages = self.slots.len(), "starting");
-        for i in 0..self.slots.len() {
+        // Consumers first, the source last: every subscriber exists before its publisher sends,
+        // so no stage misses the first samples (lock-step ingest would wait for a credit
+        // that a stage which never saw sweep 0 cannot give).
+        for i in (0..self.slots.len()).rev() {
             if let Err(e) = self.start_until_ready(i) {
                 tracing::error!(error = %e, "start failed; stopping the graph");
                 self.shutdown_after_error();

@@ -201,9 +201,9 @@ fn config_error_at_start_is_not_restarted() {
     assert_eq!(rec.restarts, 0);
     assert_eq!(rec.state, StageRunState::Failed);
     assert_eq!(rec.last_exit, Some(ExitInfo::Code(78)));
-    // the stage started before it was stopped with the graph
+    // consumers start first: the source was never started
     let ingest = sup.stage("ingest").expect("ingest");
-    assert_eq!(ingest.state, StageRunState::Stopped);
+    assert_eq!(ingest.state, StageRunState::Pending);
     assert_eq!(ingest.pid, None);
     assert_eq!(shm_files(&p), Vec::<String>::new());
 }
@@ -280,8 +280,9 @@ fn missing_binary_names_the_node() {
     )
     .expect("supervisor");
     let err = sup.start().expect_err("no binary");
+    // consumers start first: the recorder is the first binary looked for
     assert!(
-        matches!(&err, SuperviseError::BinaryNotFound { node, binary, .. } if node == "ingest" && binary == "occ-ingest"),
+        matches!(&err, SuperviseError::BinaryNotFound { node, binary, .. } if node == "recorder" && binary == "occ-recorder"),
         "{err:?}"
     );
     assert_eq!(shm_files(&p), Vec::<String>::new());

@@ -1,0 +1,885 @@
+//! End to end: the whole six-stage graph (ingest, voxelizer, forecaster, critic, scorer,
+//! recorder) as real processes under `occ run | replay`, with faults injected from outside:
+//! a lock-step replay is deterministic, killing the supervisor leaves no orphan, a killed
+//! stage is restarted, a stopped (hung) stage is detected by its missed heartbeats, and a bad
+//! graph file or a stage's configuration error fails fast without restarts.
+//!
+//! The stage binaries must be built next to `occ` (`cargo build --workspace --bins`;
+//! `cargo test --workspace` and `scripts/test` build them). Each test writes its graph file
+//! into its own temporary folder with its own transport prefix (`occt_<name>_<pid>_`) and
+//! checks that `/dev/shm` holds nothing of it at the end. Every wait is bounded; a test that
+//! fails SIGKILLs its `occ`, whose stages then die with it (PR_SET_PDEATHSIG).
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers outside #[test] functions
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::time::Duration;
+
+use occ_clock::Stopwatch;
+use occ_log::{LogReader, LogTopics};
+use occ_recorder::{TOPIC_LATENCY, TOPIC_OCCUPANCY, TOPIC_PLAN};
+use occ_tests::{STAGE_BINARIES, bin, require_stage_binaries, shm_files};
+
+/// Longest any single `occ` command may take before the test kills it and fails.
+const RUN_TIMEOUT: Duration = Duration::from_secs(60);
+/// Longest the graph may take to report every stage ready.
+const READY_TIMEOUT: Duration = Duration::from_secs(30);
+/// How long a stage process may outlive its SIGKILLed supervisor.
+const ORPHAN_TIMEOUT: Duration = Duration::from_secs(5);
+/// Sweep period of the simulated logs (10 Hz).
+const SWEEP_PERIOD_NS: i64 = 100_000_000;
+/// A bad graph or a stage's configuration error must end `occ` within this (it takes well
+/// under a second).
+const FAIL_FAST: Duration = Duration::from_secs(20);
+const POLL: Duration = Duration::from_millis(20);
+
+/// The test's own transport prefix.
+fn prefix(tag: &str) -> String {
+    format!("occt_{tag}_{}_", std::process::id())
+}
+
+/// Simulates a 4 s urban log (40 sweeps) with `occ sim` into `dir`.
+fn simulate(dir: &Path) -> PathBuf {
+    let log = dir.join("drive.mcap");
+    let out = occ_tests::occ(&[
+        "sim",
+        "--scenario",
+        "urban",
+        "--seed",
+        "1",
+        "--duration",
+        "4",
+        "--out",
+        log.to_str().unwrap(),
+    ]);
+    let (stdout, stderr) = occ_tests::text(&out);
+    assert!(out.status.success(), "occ sim failed:\n{stdout}\n{stderr}");
+    log
+}
+
+/// Sensor times of the log's sweeps, in order.
+fn sweep_times(log: &Path) -> Vec<i64> {
+    let reader = LogReader::open(log, &LogTopics::default()).expect("open the log");
+    reader
+        .sweeps()
+        .map(|s| s.expect("a usable sweep").time_ns)
+        .collect()
+}
+
+/// A six-stage graph file, as `occ demo` writes it, with knobs for the tests.
+#[derive(Debug)]
+struct GraphFile {
+    tag: String,
+    mode: &'static str,
+    prefix: String,
+    /// Body of `[node.ingest]`.
+    ingest: String,
+    /// Body of `[node.forecaster]`.
+    forecaster: String,
+    recording: PathBuf,
+    /// Extra node-level lines (`heartbeat_timeout_ms = 500`, `args = [...]`), per node.
+    extra: Vec<(&'static str, String)>,
+}
+
+impl GraphFile {
+    /// A replay graph (ingest reads the log given by `--log`).
+    fn replay(tag: &str, pace: &str, recording: PathBuf) -> Self {
+        Self {
+            tag: tag.to_string(),
+            mode: "replay",
+            prefix: prefix(tag),
+            ingest: format!("source = \"log\"\npace = \"{pace}\""),
+            forecaster: "backend = \"persistence\"".to_string(),
+            recording,
+            extra: Vec::new(),
+        }
+    }
+
+    /// An onboard graph: the simulator as a live sensor at real time, `sim_s` seconds long.
+    fn run_sim(tag: &str, sim_s: u32, recording: PathBuf) -> Self {
+        let mut g = Self::replay(tag, "realtime", recording);
+        g.mode = "run";
+        g.ingest = "source = \"sim\"\nscenario = \"urban\"\nseed = 1\npace = \"realtime\"".into();
+        g.extra
+            .push(("ingest", format!("args = [\"--duration\", \"{sim_s}\"]")));
+        g
+    }
+
+    fn with(mut self, node: &'static str, line: &str) -> Self {
+        self.extra.push((node, line.to_string()));
+        self
+    }
+
+    fn toml(&self) -> String {
+        let extra = |node: &str| -> String {
+            self.extra
+                .iter()
+                .filter(|(n, _)| *n == node)
+                .map(|(_, line)| format!("{line}\n"))
+                .collect()
+        };
+        let recording = format!("{:?}", self.recording.to_str().expect("utf-8 path"));
+        format!(
+            r#"# occ-tests graph_cli: {tag}
+[graph]
+name = "cli_{tag}"
+mode = "{mode}"
+grid = "cpu"
+
+[transport]
+prefix = "{prefix}"
+
+[[node]]
+name = "ingest"
+kind = "ingest"
+outputs = [{{ service = "sweep", message = "sweep" }}]
+{ingest_extra}[node.ingest]
+{ingest}
+
+[[node]]
+name = "voxelizer"
+kind = "voxelizer"
+inputs = [{{ service = "sweep", message = "sweep" }}]
+outputs = [{{ service = "bev_input", message = "bev_input" }}]
+{voxelizer_extra}
+[[node]]
+name = "forecaster"
+kind = "forecaster"
+inputs = [{{ service = "bev_input", message = "bev_input" }}]
+outputs = [{{ service = "forecast", message = "forecast" }}]
+{forecaster_extra}[node.forecaster]
+{forecaster}
+
+[[node]]
+name = "critic"
+kind = "critic"
+inputs = [
+    {{ service = "forecast", message = "forecast" }},
+    {{ service = "sweep", message = "sweep" }},
+]
+outputs = [
+    {{ service = "freespace", message = "freespace" }},
+    {{ service = "metrics", message = "metrics" }},
+]
+{critic_extra}
+[[node]]
+name = "scorer"
+kind = "scorer"
+inputs = [
+    {{ service = "forecast", message = "forecast" }},
+    {{ service = "sweep", message = "sweep" }},
+]
+outputs = [{{ service = "plan", message = "plan" }}]
+{scorer_extra}
+[[node]]
+name = "recorder"
+kind = "recorder"
+args = ["--out", {recording}]
+inputs = [
+    {{ service = "forecast", message = "forecast" }},
+    {{ service = "freespace", message = "freespace" }},
+    {{ service = "plan", message = "plan" }},
+    {{ service = "metrics", message = "metrics" }},
+]
+restart = "never"
+{recorder_extra}
+[[chain]]
+name = "sweep_to_plan"
+from = "ingest"
+to = "scorer"
+budget_ms = 100
+
+[[chain]]
+name = "sweep_to_forecast"
+from = "ingest"
+to = "forecaster"
+budget_ms = 60
+"#,
+            tag = self.tag,
+            mode = self.mode,
+            prefix = self.prefix,
+            ingest = self.ingest,
+            forecaster = self.forecaster,
+            ingest_extra = extra("ingest"),
+            voxelizer_extra = extra("voxelizer"),
+            forecaster_extra = extra("forecaster"),
+            critic_extra = extra("critic"),
+            scorer_extra = extra("scorer"),
+            recorder_extra = extra("recorder"),
+        )
+    }
+
+    /// Writes the graph file as `dir/<name>` and returns its path.
+    fn write(&self, dir: &Path, name: &str) -> PathBuf {
+        let path = dir.join(name);
+        std::fs::write(&path, self.toml()).expect("write the graph file");
+        path
+    }
+}
+
+/// Removes ANSI colour sequences (the stages' tracing output has them).
+fn strip_ansi(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for c in chars.by_ref() {
+                if c.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// How an `occ` command ended.
+#[derive(Debug)]
+struct Finished {
+    status: ExitStatus,
+    stdout: String,
+    stderr: String,
+    wall_s: f64,
+}
+
+impl Finished {
+    fn assert_success(&self, what: &str) {
+        assert!(
+            self.status.success(),
+            "{what}: {}\nstdout:\n{}\nstderr:\n{}",
+            self.status,
+            self.stdout,
+            self.stderr
+        );
+        assert!(
+            !self.stderr.contains("panicked"),
+            "{what} panicked:\n{}",
+            self.stderr
+        );
+    }
+}
+
+/// An `occ` process started by the test, its output going to files (a pipe nobody reads
+/// while the graph runs could fill up and block the stages' logging). Dropped while still
+/// running (a failed test), it is SIGKILLed and reaped.
+#[derive(Debug)]
+struct Occ {
+    child: Child,
+    stdout: PathBuf,
+    stderr: PathBuf,
+    watch: Stopwatch,
+}
+
+impl Occ {
+    /// Starts `occ ARGS`; `verbose` runs it with `-v` (info logs, stages too), otherwise with
+    /// `OCC_LOG=warn`.
+    fn start(dir: &Path, tag: &str, args: &[&str], verbose: bool) -> Self {
+        let stdout = dir.join(format!("{tag}.stdout"));
+        let stderr = dir.join(format!("{tag}.stderr"));
+        let mut cmd = Command::new(bin("occ"));
+        if verbose {
+            cmd.arg("-v").env_remove("OCC_LOG");
+        } else {
+            cmd.env("OCC_LOG", "warn");
+        }
+        cmd.args(args)
+            .stdin(Stdio::null())
+            .stdout(File::create(&stdout).expect("stdout file"))
+            .stderr(File::create(&stderr).expect("stderr file"));
+        let watch = Stopwatch::start();
+        let child = cmd
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start occ {args:?}: {e}"));
+        Self {
+            child,
+            stdout,
+            stderr,
+            watch,
+        }
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    fn stderr_text(&self) -> String {
+        strip_ansi(&std::fs::read_to_string(&self.stderr).unwrap_or_default())
+    }
+
+    fn stdout_text(&self) -> String {
+        std::fs::read_to_string(&self.stdout).unwrap_or_default()
+    }
+
+    fn exited(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(Some(_)))
+    }
+
+    /// Waits until every stage is ready (occ says so on stderr) and returns the stage
+    /// processes, by binary name.
+    fn wait_ready(&mut self) -> BTreeMap<String, u32> {
+        let watch = Stopwatch::start();
+        while !self.stderr_text().contains("every stage is ready") {
+            assert!(
+                !self.exited(),
+                "occ exited before the graph was ready:\n{}\n{}",
+                self.stdout_text(),
+                self.stderr_text()
+            );
+            assert!(
+                watch.elapsed() < READY_TIMEOUT,
+                "the graph was not ready within {READY_TIMEOUT:?}:\n{}",
+                self.stderr_text()
+            );
+            std::thread::sleep(POLL);
+        }
+        let stages = stage_children(self.pid());
+        let mut expected: Vec<&str> = STAGE_BINARIES.to_vec();
+        expected.sort_unstable();
+        assert_eq!(
+            stages.keys().map(String::as_str).collect::<Vec<_>>(),
+            expected,
+            "every stage runs as a child of occ"
+        );
+        stages
+    }
+
+    /// Waits for the command to end (at most [`RUN_TIMEOUT`]).
+    fn finish(&mut self) -> Finished {
+        loop {
+            match self.child.try_wait() {
+                Ok(Some(status)) => {
+                    return Finished {
+                        status,
+                        stdout: self.stdout_text(),
+                        stderr: self.stderr_text(),
+                        wall_s: self.watch.elapsed_s(),
+                    };
+                }
+                Ok(None) => {}
+                Err(e) => panic!("waitpid occ: {e}"),
+            }
+            if self.watch.elapsed() > RUN_TIMEOUT {
+                let _ = self.child.kill();
+                let _ = self.child.wait();
+                panic!(
+                    "occ did not end within {RUN_TIMEOUT:?} (killed):\nstdout:\n{}\nstderr:\n{}",
+                    self.stdout_text(),
+                    self.stderr_text()
+                );
+            }
+            std::thread::sleep(POLL);
+        }
+    }
+}
+
+impl Drop for Occ {
+    fn drop(&mut self) {
+        if matches!(self.child.try_wait(), Ok(None)) {
+            let _ = self.child.kill();
+            let _ = self.child.wait();
+        }
+    }
+}
+
+/// Runs `occ ARGS` to its end.
+fn run_occ(dir: &Path, tag: &str, args: &[&str]) -> Finished {
+    Occ::start(dir, tag, args, false).finish()
+}
+
+/// A process as `/proc/<pid>/stat` describes it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct ProcStat {
+    comm: String,
+    state: char,
+    ppid: u32,
+}
+
+fn proc_stat(pid: u32) -> Option<ProcStat> {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    // pid (comm) state ppid ...; comm may hold spaces and parentheses
+    let open = text.find('(')?;
+    let close = text.rfind(')')?;
+    let comm = text.get(open + 1..close)?.to_string();
+    let mut rest = text.get(close + 1..)?.split_whitespace();
+    let state = rest.next()?.chars().next()?;
+    let ppid = rest.next()?.parse().ok()?;
+    Some(ProcStat { comm, state, ppid })
+}
+
+/// The children of `parent` whose name starts with `occ-`, by name.
+fn stage_children(parent: u32) -> BTreeMap<String, u32> {
+    let mut out = BTreeMap::new();
+    let Ok(dir) = std::fs::read_dir("/proc") else {
+        return out;
+    };
+    for entry in dir.filter_map(Result::ok) {
+        let Some(pid) = entry
+            .file_name()
+            .to_str()
+            .and_then(|s| s.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if let Some(stat) = proc_stat(pid)
+            && stat.ppid == parent
+            && stat.comm.starts_with("occ-")
+            && stat.state != 'Z'
+        {
+            out.insert(stat.comm, pid);
+        }
+    }
+    out
+}
+
+/// Whether process `pid` (named `comm`) has ended: gone, a zombie, or its pid reused.
+fn ended(pid: u32, comm: &str) -> bool {
+    proc_stat(pid).is_none_or(|s| s.state == 'Z' || s.comm != comm)
+}
+
+fn signal(pid: u32, sig: libc::c_int) {
+    let pid = libc::pid_t::try_from(pid).expect("pid fits pid_t");
+    // SAFETY: kill has no memory preconditions; the pid is a stage process found as a child
+    // of the test's own `occ` a moment ago.
+    let rc = unsafe { libc::kill(pid, sig) };
+    assert_eq!(
+        rc,
+        0,
+        "kill({pid}, {sig}): {}",
+        std::io::Error::last_os_error()
+    );
+}
+
+/// Per topic, the (log_time, publish_time, data) of every message, in file order.
+type Recording = BTreeMap<String, Vec<(u64, u64, Vec<u8>)>>;
+
+fn read_recording(path: &Path) -> Recording {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut out = Recording::new();
+    for message in mcap::MessageStream::new(&bytes).expect("an MCAP file") {
+        let m = message.unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        out.entry(m.channel.topic.clone()).or_default().push((
+            m.log_time,
+            m.publish_time,
+            m.data.into_owned(),
+        ));
+    }
+    out
+}
+
+fn count(rec: &Recording, topic: &str) -> usize {
+    rec.get(topic).map_or(0, Vec::len)
+}
+
+/// The `--json` latency report.
+fn read_report(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).expect("latency JSON")
+}
+
+fn entries<'a>(report: &'a serde_json::Value, key: &str) -> &'a Vec<serde_json::Value> {
+    report[key]
+        .as_array()
+        .unwrap_or_else(|| panic!("no {key:?} array in {report}"))
+}
+
+fn stage_field(report: &serde_json::Value, stage: &str, field: &str) -> u64 {
+    entries(report, "stages")
+        .iter()
+        .find(|s| s["name"] == stage)
+        .and_then(|s| s[field].as_u64())
+        .unwrap_or_else(|| panic!("no stage {stage:?} with {field:?} in {report}"))
+}
+
+fn assert_no_shm(prefix: &str) {
+    assert_eq!(
+        shm_files(prefix),
+        Vec::<String>::new(),
+        "/dev/shm still holds files of prefix {prefix}"
+    );
+}
+
+/// A lock-step replay of `log` through a fresh graph that records into `dir/<tag>.mcap`.
+fn lockstep_replay(
+    dir: &Path,
+    log: &Path,
+    tag: &str,
+    ingest_args: Option<&str>,
+) -> (Finished, Recording, serde_json::Value) {
+    let recording = dir.join(format!("{tag}.mcap"));
+    let mut g = GraphFile::replay(tag, "realtime", recording.clone());
+    if let Some(args) = ingest_args {
+        g = g.with("ingest", args);
+    }
+    let graph = g.write(dir, &format!("{tag}.toml"));
+    let json = dir.join(format!("{tag}.json"));
+    let done = run_occ(
+        dir,
+        tag,
+        &[
+            "replay",
+            graph.to_str().unwrap(),
+            "--log",
+            log.to_str().unwrap(),
+            "--pace",
+            "lockstep",
+            "--json",
+            json.to_str().unwrap(),
+        ],
+    );
+    done.assert_success(&format!("lock-step replay {tag}"));
+    assert_no_shm(&g.prefix);
+    (done, read_recording(&recording), read_report(&json))
+}
+
+#[test]
+fn lockstep_replay_is_deterministic() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    let log = simulate(dir.path());
+    // Nothing is lost (checked in `lockstep_replay_loses_no_sweep`), so no credit times out.
+    let credit = None;
+    let (a_run, a, a_report) = lockstep_replay(dir.path(), &log, "det_a", credit);
+    let (b_run, b, b_report) = lockstep_replay(dir.path(), &log, "det_b", credit);
+    eprintln!(
+        "lock-step replays took {:.1} s and {:.1} s",
+        a_run.wall_s, b_run.wall_s
+    );
+
+    assert_eq!(
+        a.keys().collect::<Vec<_>>(),
+        b.keys().collect::<Vec<_>>(),
+        "the same topics"
+    );
+    let counts: Vec<(&String, usize)> = a.iter().map(|(t, m)| (t, m.len())).collect();
+    eprintln!("messages per topic: {counts:?}");
+    assert!(count(&a, TOPIC_PLAN) > 0, "no plans recorded: {counts:?}");
+    assert_eq!(
+        count(&a, TOPIC_PLAN),
+        count(&a, TOPIC_OCCUPANCY),
+        "one plan per recorded forecast: {counts:?}"
+    );
+    for (topic, messages) in &a {
+        if topic == TOPIC_LATENCY {
+            assert_eq!(
+                messages.len(),
+                count(&b, topic),
+                "{topic}: message counts differ"
+            );
+            continue;
+        }
+        let other = &b[topic];
+        assert_eq!(
+            messages.len(),
+            other.len(),
+            "{topic}: message counts differ"
+        );
+        for (i, (x, y)) in messages.iter().zip(other).enumerate() {
+            assert!(
+                x == y,
+                "{topic}: message {i} differs (log_time {} vs {}, publish_time {} vs {}, {} vs {} bytes)",
+                x.0,
+                y.0,
+                x.1,
+                y.1,
+                x.2.len(),
+                y.2.len()
+            );
+        }
+    }
+    for report in [&a_report, &b_report] {
+        for stage in entries(report, "stages") {
+            assert_eq!(stage["drops"], 0, "a stage lost input samples: {stage}");
+            assert_eq!(stage["restarts"], 0, "a stage restarted: {stage}");
+        }
+    }
+}
+
+#[test]
+fn lockstep_replay_loses_no_sweep() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    let log = simulate(dir.path());
+    let sweeps = sweep_times(&log).len();
+    let (run, rec, report) = lockstep_replay(dir.path(), &log, "lossless", None);
+    assert!(
+        !run.stderr.contains("no credit in time"),
+        "a credit timed out:\n{}",
+        run.stderr
+    );
+    for chain in entries(&report, "chains") {
+        assert_eq!(chain["drops"], 0, "a chain lost sweeps: {chain}");
+    }
+    for stage in entries(&report, "stages") {
+        assert_eq!(stage["drops"], 0, "a stage lost input samples: {stage}");
+    }
+    assert_eq!(
+        count(&rec, TOPIC_PLAN),
+        sweeps,
+        "one plan per sweep of the log"
+    );
+}
+
+#[test]
+fn killing_the_supervisor_leaves_no_orphan() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    let g = GraphFile::run_sim("orphan", 120, dir.path().join("orphan.mcap"));
+    let graph = g.write(dir.path(), "orphan.toml");
+    let graph = graph.to_str().unwrap();
+
+    let mut occ = Occ::start(dir.path(), "orphan_1", &["run", graph], false);
+    let stages = occ.wait_ready();
+    assert!(
+        !shm_files(&g.prefix).is_empty(),
+        "the graph runs in /dev/shm"
+    );
+    occ.child.kill().expect("SIGKILL occ");
+    occ.child.wait().expect("reap occ");
+
+    // PR_SET_PDEATHSIG: every stage gets SIGTERM when the supervisor dies and stops
+    let watch = Stopwatch::start();
+    let mut alive: Vec<(&String, &u32)> = stages.iter().collect();
+    while !alive.is_empty() && watch.elapsed() < ORPHAN_TIMEOUT {
+        alive.retain(|(name, pid)| !ended(**pid, name));
+        std::thread::sleep(POLL);
+    }
+    assert!(
+        alive.is_empty(),
+        "stages outlived their SIGKILLed supervisor by {ORPHAN_TIMEOUT:?}: {alive:?}"
+    );
+    // the dead supervisor's own node stays behind until the next start removes it
+    assert!(
+        !shm_files(&g.prefix).is_empty(),
+        "expected the dead graph's stale shared memory in /dev/shm"
+    );
+
+    let second = run_occ(dir.path(), "orphan_2", &["run", graph, "--duration", "2"]);
+    second.assert_success("the second run over the stale shared memory");
+    assert_no_shm(&g.prefix);
+}
+
+#[test]
+fn a_killed_stage_is_restarted_and_the_graph_continues() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    let log = simulate(dir.path());
+    let times = sweep_times(&log);
+    let recording = dir.path().join("crash.mcap");
+    let g = GraphFile::replay("crash", "realtime", recording.clone());
+    let graph = g.write(dir.path(), "crash.toml");
+    let json = dir.path().join("crash.json");
+    let mut occ = Occ::start(
+        dir.path(),
+        "crash",
+        &[
+            "replay",
+            graph.to_str().unwrap(),
+            "--log",
+            log.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ],
+        false,
+    );
+    let stages = occ.wait_ready();
+    std::thread::sleep(Duration::from_millis(500));
+    signal(stages["occ-voxelizer"], libc::SIGKILL);
+    // Ingest published sweep k no earlier than k sweep periods after occ started, so every
+    // sweep later than this offset was published after the kill.
+    let killed_after_ns = i64::try_from(occ.watch.elapsed().as_nanos()).unwrap();
+    let done = occ.finish();
+    done.assert_success("the replay with a killed voxelizer");
+    assert_no_shm(&g.prefix);
+
+    let report = read_report(&json);
+    assert!(
+        stage_field(&report, "voxelizer", "restarts") >= 1,
+        "no restart of the voxelizer: {report}"
+    );
+    let rec = read_recording(&recording);
+    let t0 = times[0];
+    let last = *times.last().unwrap();
+    assert!(
+        last - t0 > killed_after_ns + 5 * SWEEP_PERIOD_NS,
+        "the graph took too long to start to test a crash in a {} s log (killed at {:.2} s)",
+        (last - t0) as f64 / 1e9,
+        killed_after_ns as f64 / 1e9
+    );
+    let plan_times: Vec<i64> = rec
+        .get(TOPIC_PLAN)
+        .map(|m| {
+            m.iter()
+                .map(|(t, _, _)| i64::try_from(*t).unwrap())
+                .collect()
+        })
+        .unwrap_or_default();
+    let after: Vec<&i64> = plan_times
+        .iter()
+        .filter(|&&t| t - t0 > killed_after_ns)
+        .collect();
+    assert!(
+        after.len() >= 3,
+        "too few plans after the crash ({:.2} s into the log): {} of {}",
+        killed_after_ns as f64 / 1e9,
+        after.len(),
+        plan_times.len()
+    );
+    assert_eq!(plan_times.last(), Some(&last), "the last sweep has a plan");
+}
+
+#[test]
+fn a_hung_stage_is_detected_by_its_missed_heartbeats() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    let log = simulate(dir.path());
+    let g = GraphFile::replay("hang", "realtime", dir.path().join("hang.mcap"))
+        .with("scorer", "heartbeat_timeout_ms = 500");
+    let graph = g.write(dir.path(), "hang.toml");
+    let json = dir.path().join("hang.json");
+    let mut occ = Occ::start(
+        dir.path(),
+        "hang",
+        &[
+            "replay",
+            graph.to_str().unwrap(),
+            "--log",
+            log.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ],
+        true,
+    );
+    let stages = occ.wait_ready();
+    std::thread::sleep(Duration::from_millis(500));
+    // stopped, the scorer neither works nor heartbeats; the supervisor SIGKILLs it
+    signal(stages["occ-scorer"], libc::SIGSTOP);
+    let done = occ.finish();
+    done.assert_success("the replay with a hung scorer");
+    assert_no_shm(&g.prefix);
+    let detected = done
+        .stderr
+        .lines()
+        .any(|l| l.contains("missed heartbeats") && l.contains("scorer"));
+    assert!(
+        detected,
+        "no missed heartbeats of the scorer:\n{}",
+        done.stderr
+    );
+    let report = read_report(&json);
+    assert!(
+        stage_field(&report, "scorer", "restarts") >= 1,
+        "no restart of the scorer: {report}"
+    );
+    assert!(
+        ended(stages["occ-scorer"], "occ-scorer"),
+        "the stopped scorer still exists"
+    );
+}
+
+/// Asserts that `out` failed within [`FAIL_FAST`], without a panic and without a restart,
+/// saying every one of `needles` on stderr.
+fn assert_fails_fast(out: &Finished, what: &str, needles: &[&str]) {
+    assert!(
+        !out.status.success(),
+        "{what} was accepted:\nstdout:\n{}\nstderr:\n{}",
+        out.stdout,
+        out.stderr
+    );
+    assert!(
+        !out.stderr.contains("panicked"),
+        "{what}: panicked:\n{}",
+        out.stderr
+    );
+    for needle in needles {
+        assert!(
+            out.stderr.contains(needle),
+            "{what}: stderr lacks {needle:?}:\n{}",
+            out.stderr
+        );
+    }
+    assert!(
+        !out.stderr.contains("restarting"),
+        "{what} was retried:\n{}",
+        out.stderr
+    );
+    // generous: a retried failure takes restarts x (backoff + start), a hang the 10 s
+    // ready timeout
+    assert!(
+        out.wall_s < FAIL_FAST.as_secs_f64(),
+        "{what} took {:.1} s to fail",
+        out.wall_s
+    );
+}
+
+#[test]
+fn a_bad_graph_file_is_reported_and_not_retried() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    let log = simulate(dir.path());
+    let log = log.to_str().unwrap();
+
+    // a TOML syntax error: file and line; nothing starts
+    let syntax = dir.path().join("syntax.toml");
+    std::fs::write(
+        &syntax,
+        "[graph]\nname = \"bad\"\nmode = \"replay\"\n[[node]\nname = \"x\"\n",
+    )
+    .unwrap();
+    let out = run_occ(
+        dir.path(),
+        "syntax",
+        &["replay", syntax.to_str().unwrap(), "--log", log],
+    );
+    assert_fails_fast(&out, "a TOML syntax error", &["syntax.toml:4:"]);
+    assert!(!out.stderr.contains("starting graph"), "{}", out.stderr);
+
+    // a validation error (an unknown kind): file and line of the field; nothing starts
+    let g = GraphFile::replay("badkind", "realtime", dir.path().join("badkind.mcap"));
+    let text = g
+        .toml()
+        .replace("kind = \"voxelizer\"", "kind = \"voxeliser\"");
+    let line = text
+        .lines()
+        .position(|l| l.contains("voxeliser"))
+        .map(|i| i + 1)
+        .unwrap();
+    let badkind = dir.path().join("badkind.toml");
+    std::fs::write(&badkind, text).unwrap();
+    let out = run_occ(
+        dir.path(),
+        "badkind",
+        &["replay", badkind.to_str().unwrap(), "--log", log],
+    );
+    let location = format!("badkind.toml:{line}:");
+    assert_fails_fast(&out, "an unknown node kind", &[&location, "voxeliser"]);
+    assert!(!out.stderr.contains("starting graph"), "{}", out.stderr);
+    assert_no_shm(&g.prefix);
+
+    // a forecaster whose model does not exist: the stage's configuration error (exit code
+    // 78) stops the graph at start, never restarted
+    let mut g = GraphFile::replay("onnx", "realtime", dir.path().join("onnx.mcap"));
+    let model = dir.path().join("nonexistent.onnx");
+    g.forecaster = format!("backend = \"onnx\"\nmodel = {:?}", model.to_str().unwrap());
+    let graph = g.write(dir.path(), "onnx.toml");
+    let out = run_occ(
+        dir.path(),
+        "onnx",
+        &["replay", graph.to_str().unwrap(), "--log", log],
+    );
+    assert_fails_fast(
+        &out,
+        "a missing ONNX model",
+        &[
+            "node 'forecaster'",
+            "configuration error",
+            "nonexistent.onnx",
+        ],
+    );
+    eprintln!("the configuration error took {:.1} s", out.wall_s);
+    assert_no_shm(&g.prefix);
+}
