@@ -30,7 +30,10 @@ use occ_stage::{InputId, Stage, StageContext, StageError, Step};
 use occ_transport::{Received, ServiceSpec, Subscriber};
 
 use crate::proto::PlanLatency;
-use crate::writer::{DEFAULT_FRAME, GraphRecord, RecorderError, RecordingWriter};
+use crate::writer::{
+    DEFAULT_COST_EVERY, DEFAULT_FRAME, GraphRecord, RecorderError, RecordingOptions,
+    RecordingWriter,
+};
 
 /// The longest a step waits for input (it also never waits past the next heartbeat).
 const MAX_WAIT: Duration = Duration::from_millis(100);
@@ -74,6 +77,13 @@ pub struct RecorderArgs {
     /// markers before finishing anyway, in milliseconds; 0 waits until stopped.
     #[arg(long, default_value_t = 30_000)]
     pub end_grace_ms: u64,
+    /// Occupancy and freespace grids of every N-th sweep (sweep_id % N == 0); 0 writes none,
+    /// 1 all. Plans, metrics and latency are always written.
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    pub grids_every: u64,
+    /// Residual-cost grids of every N-th sweep (sweep_id % N == 0); 0 writes none, 1 all.
+    #[arg(long, value_name = "N", default_value_t = DEFAULT_COST_EVERY)]
+    pub cost_every: u64,
 }
 
 impl RecorderArgs {
@@ -90,6 +100,17 @@ impl RecorderArgs {
             frame: DEFAULT_FRAME.to_string(),
             subscribers: DEFAULT_EDGE_SUBSCRIBERS,
             end_grace_ms: 30_000,
+            grids_every: 1,
+            cost_every: DEFAULT_COST_EVERY,
+        }
+    }
+
+    /// The writer's options from `--grids-every` and `--cost-every`.
+    pub fn recording_options(&self) -> RecordingOptions {
+        RecordingOptions {
+            grids_every: self.grids_every,
+            cost_every: self.cost_every,
+            ..RecordingOptions::DEFAULT
         }
     }
 }
@@ -517,8 +538,9 @@ impl Stage for RecorderStage {
                 skipped: 0,
             });
         }
-        let writer =
-            RecordingWriter::new(&args.out, &graph, &grid, &args.frame).map_err(|e| match e {
+        let options = args.recording_options();
+        let writer = RecordingWriter::with_options(&args.out, &graph, &grid, &args.frame, options)
+            .map_err(|e| match e {
                 RecorderError::Create { .. } => StageError::config("--out", e),
                 other => StageError::runtime("recording", other),
             })?;
@@ -527,6 +549,8 @@ impl Stage for RecorderStage {
             profile = crate::writer::profile_name(&grid),
             graph_file = %graph.file,
             inputs = ?inputs.iter().map(|i| i.kind.name()).collect::<Vec<_>>(),
+            grids_every = options.grids_every,
+            cost_every = options.cost_every,
             "recorder ready"
         );
         Ok(Self {
@@ -592,6 +616,9 @@ impl Stage for RecorderStage {
         tracing::info!(
             out = %path.display(),
             forecasts = counts.forecasts,
+            occupancy = counts.occupancy,
+            cost = counts.cost,
+            freespace_received = counts.freespace_received,
             freespace = counts.freespace,
             plans = counts.plans,
             metrics = counts.metrics,
@@ -667,6 +694,36 @@ mod tests {
         let l = join.plan(&frame(70, 1, 2_000_001)).unwrap();
         assert_eq!(l.sweep_to_forecast_ms, 1.0);
         assert!(join.forecasts.keys().all(|&k| k > 70));
+    }
+
+    #[derive(Debug, clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: RecorderArgs,
+    }
+
+    #[test]
+    fn the_every_n_flags_parse_and_default_as_documented() {
+        use clap::Parser as _;
+        let cli = Cli::try_parse_from(["occ-recorder", "--out", "r.mcap"]).unwrap();
+        assert_eq!((cli.args.grids_every, cli.args.cost_every), (1, 10));
+        assert_eq!(cli.args.recording_options(), RecordingOptions::DEFAULT);
+        let d = RecorderArgs::new("r.mcap");
+        assert_eq!((d.grids_every, d.cost_every), (1, 10));
+        let cli = Cli::try_parse_from([
+            "occ-recorder",
+            "--out",
+            "r.mcap",
+            "--grids-every",
+            "5",
+            "--cost-every",
+            "0",
+        ])
+        .unwrap();
+        let o = cli.args.recording_options();
+        assert_eq!((o.grids_every, o.cost_every), (5, 0));
+        assert_eq!(o.zstd_level, RecordingOptions::DEFAULT.zstd_level);
+        assert!(Cli::try_parse_from(["occ-recorder", "--out", "r", "--cost-every", "-1"]).is_err());
     }
 
     #[test]

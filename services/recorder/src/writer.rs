@@ -16,14 +16,17 @@ use occ_msg::{FrameFlags, TensorHeader};
 use prost::bytes::Bytes;
 
 use crate::proto::{ForecastMetrics, HorizonMetrics, PlanLatency};
+use crate::quantize::OccupancyTable;
 
-/// Occupancy probability `sigmoid(logit)` of each forecast: `foxglove.Grid`, one float32 field
-/// per horizon (`p_0.0s`, `p_0.5s`, ...).
+/// Occupancy probability of each forecast: `foxglove.Grid`, one uint8 field per horizon
+/// (`p_0.0s`, `p_0.5s`, ...) holding `round(sigmoid(logit) * 255)`, so `value / 255` is the
+/// probability ([`occupancy_u8`]). Every `grids_every`-th sweep ([`RecordingOptions`]).
 pub const TOPIC_OCCUPANCY: &str = "/occ/forecast/occupancy";
-/// The residual cost head of each forecast: `foxglove.Grid`, float32 `cost_0.0s`, ...
+/// The residual cost head of each forecast: `foxglove.Grid`, float32 `cost_0.0s`, ... Every
+/// `cost_every`-th sweep ([`RecordingOptions`]).
 pub const TOPIC_COST: &str = "/occ/forecast/cost";
 /// The critic's ground-truth freespace: `foxglove.Grid`, int8 `freespace_0.0s`, ... (-1 free,
-/// 0 unknown, 1 occupied).
+/// 0 unknown, 1 occupied). Every `grids_every`-th sweep ([`RecordingOptions`]).
 pub const TOPIC_FREESPACE: &str = "/occ/freespace";
 /// The plan: `foxglove.SceneUpdate`, entity [`PLAN_ENTITY_ID`] with a line strip and arrows.
 pub const TOPIC_PLAN: &str = "/occ/plan";
@@ -54,6 +57,69 @@ pub const DEFAULT_FRAME: &str = "lidar";
 const LIBRARY: &str = concat!("occ-recorder/", env!("CARGO_PKG_VERSION"));
 
 const NS_PER_S: i64 = 1_000_000_000;
+
+/// How the occupancy fields encode a probability, stored as `occupancy_encoding` in the
+/// [`GRAPH_METADATA`] record.
+pub const OCCUPANCY_ENCODING: &str = "uint8 round(sigmoid(logit) * 255); probability = value / 255";
+
+/// Which grids a recording keeps, and how hard it compresses. Selection is by `sweep_id`
+/// only (`sweep_id % every == 0`; `every = 0` keeps none, 1 keeps all), so two replays of a
+/// log keep the same grids. Plans, metrics and latency are always written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RecordingOptions {
+    /// Occupancy and freespace grids: every `grids_every`-th sweep.
+    pub grids_every: u64,
+    /// Residual-cost grids: every `cost_every`-th sweep (the persistence forecaster's cost is
+    /// all zeros, and a learned one changes slowly).
+    pub cost_every: u64,
+    /// zstd level of the chunks (1 is zstd's fastest positive level; 0 would be zstd's
+    /// default, 3).
+    pub zstd_level: u32,
+}
+
+impl RecordingOptions {
+    /// The defaults of the recorder's flags: every occupancy and freespace grid, every
+    /// [`DEFAULT_COST_EVERY`]-th cost grid, zstd level [`DEFAULT_ZSTD_LEVEL`].
+    pub const DEFAULT: Self = Self {
+        grids_every: 1,
+        cost_every: DEFAULT_COST_EVERY,
+        zstd_level: DEFAULT_ZSTD_LEVEL,
+    };
+
+    /// Every grid (`grids_every = cost_every = 1`).
+    pub const ALL: Self = Self {
+        grids_every: 1,
+        cost_every: 1,
+        zstd_level: DEFAULT_ZSTD_LEVEL,
+    };
+
+    /// Whether the occupancy and freespace grids of `sweep_id` are written.
+    pub fn writes_grids(&self, sweep_id: u64) -> bool {
+        every(self.grids_every, sweep_id)
+    }
+
+    /// Whether the cost grid of `sweep_id` is written.
+    pub fn writes_cost(&self, sweep_id: u64) -> bool {
+        every(self.cost_every, sweep_id)
+    }
+}
+
+impl Default for RecordingOptions {
+    fn default() -> Self {
+        Self::DEFAULT
+    }
+}
+
+/// The default of `--cost-every`.
+pub const DEFAULT_COST_EVERY: u64 = 10;
+/// The zstd level of the chunks: zstd's fastest positive level (the mcap writer takes no
+/// negative levels; its 0 means zstd's default, 3). On the cpu profile's grids level 3 took
+/// 10-40% longer and its files were no smaller (`examples/grid_timing.rs`).
+pub const DEFAULT_ZSTD_LEVEL: u32 = 1;
+
+fn every(n: u64, sweep_id: u64) -> bool {
+    n != 0 && sweep_id.is_multiple_of(n)
+}
 
 /// Why recording failed or an input was refused.
 #[derive(Debug, thiserror::Error)]
@@ -116,12 +182,18 @@ pub struct GraphRecord {
     pub hash: String,
 }
 
-/// Messages written per topic, and inputs recorded with a fallback.
+/// Inputs accepted, messages written per topic, and inputs recorded with a fallback.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct RecordingCounts {
-    /// Forecasts (one message on each of the occupancy and cost topics).
+    /// Forecasts accepted (whether or not their grids were selected).
     pub forecasts: u64,
-    /// Freespace grids.
+    /// Occupancy grids written (forecasts selected by `grids_every`).
+    pub occupancy: u64,
+    /// Cost grids written (forecasts selected by `cost_every`).
+    pub cost: u64,
+    /// Freespace grids accepted (whether or not selected).
+    pub freespace_received: u64,
+    /// Freespace grids written (selected by `grids_every`).
     pub freespace: u64,
     /// Plans.
     pub plans: u64,
@@ -151,14 +223,16 @@ const CH_LATENCY: usize = 5;
 /// plan, `occ.ForecastMetrics` and `occ.PlanLatency`, the graph in the metadata.
 ///
 /// Every message's log time and publish time are the sample's `sensor_time_ns`; channels are
-/// registered at creation in [`TOPICS`] order; compression is single-threaded. The same calls
-/// in the same order give the same bytes.
+/// registered at creation in [`TOPICS`] order; compression is single-threaded. Grids are kept
+/// by `sweep_id` as [`RecordingOptions`] say. The same calls with the same options in the same
+/// order give the same bytes.
 pub struct RecordingWriter {
     path: PathBuf,
     mcap: mcap::Writer<BufWriter<File>>,
     grid: Grid,
     frame_id: String,
     labels: Vec<String>,
+    options: RecordingOptions,
     channels: [Channel; 6],
     buf: Vec<u8>,
     counts: RecordingCounts,
@@ -169,6 +243,7 @@ impl std::fmt::Debug for RecordingWriter {
         f.debug_struct("RecordingWriter")
             .field("path", &self.path)
             .field("frame_id", &self.frame_id)
+            .field("options", &self.options)
             .field("counts", &self.counts)
             .finish_non_exhaustive()
     }
@@ -194,14 +269,23 @@ pub fn profile_name(grid: &Grid) -> &'static str {
         .map_or("custom", Profile::name)
 }
 
-/// Numerically stable logistic function.
-fn sigmoid(x: f32) -> f32 {
+/// Numerically stable logistic function, in f64: monotone over f32 inputs (in f32 its rounding
+/// makes it step back by an ulp here and there).
+fn sigmoid(x: f64) -> f64 {
     if x >= 0.0 {
         1.0 / (1.0 + (-x).exp())
     } else {
         let e = x.exp();
         e / (1.0 + e)
     }
+}
+
+/// An occupancy logit as the recorded uint8: `round(sigmoid(logit) * 255)` (in f64, halves
+/// rounding up), so `value / 255` is the probability; 0 below about -6.23 and 255 above +6.23;
+/// NaN gives 0. The writer computes it by table lookup, equal for every f32.
+pub fn occupancy_u8(logit: f32) -> u8 {
+    // a float-to-int `as` saturates, and maps NaN to 0
+    (sigmoid(f64::from(logit)) * 255.0).round() as u8
 }
 
 fn timestamp(time_ns: i64) -> Option<fg::Timestamp> {
@@ -254,16 +338,28 @@ fn grid_placement(m: &[f32; 12]) -> Option<(fg::Pose, f64)> {
 }
 
 impl RecordingWriter {
-    /// Creates (or truncates) the recording at `path`, creating its folder, and writes the
-    /// header, every channel (in [`TOPICS`] order) and the [`GRAPH_METADATA`] record: keys
-    /// `file`, `text`, `graph_hash`, `profile`, `frame_id`, `grid.length`, `grid.width`,
-    /// `grid.cell_m`, `grid.x_min_m`, `grid.y_min_m`, `grid.horizons_ms`. Messages are in
-    /// `frame_id` (the sensor frame of each sample's present sweep).
+    /// [`Self::with_options`] with [`RecordingOptions::DEFAULT`].
     pub fn new(
         path: &Path,
         graph: &GraphRecord,
         grid: &Grid,
         frame_id: &str,
+    ) -> Result<Self, RecorderError> {
+        Self::with_options(path, graph, grid, frame_id, RecordingOptions::DEFAULT)
+    }
+
+    /// Creates (or truncates) the recording at `path`, creating its folder, and writes the
+    /// header, every channel (in [`TOPICS`] order) and the [`GRAPH_METADATA`] record: keys
+    /// `file`, `text`, `graph_hash`, `profile`, `frame_id`, `grid.length`, `grid.width`,
+    /// `grid.cell_m`, `grid.x_min_m`, `grid.y_min_m`, `grid.horizons_ms`, `grids_every`,
+    /// `cost_every`, `occupancy_encoding` ([`OCCUPANCY_ENCODING`]). Messages are in `frame_id`
+    /// (the sensor frame of each sample's present sweep).
+    pub fn with_options(
+        path: &Path,
+        graph: &GraphRecord,
+        grid: &Grid,
+        frame_id: &str,
+        options: RecordingOptions,
     ) -> Result<Self, RecorderError> {
         let create = |source| RecorderError::Create {
             path: path.to_path_buf(),
@@ -273,8 +369,9 @@ impl RecordingWriter {
             std::fs::create_dir_all(parent).map_err(create)?;
         }
         let file = File::create(path).map_err(create)?;
-        let options = mcap::WriteOptions::new()
+        let write_options = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
+            .compression_level(options.zstd_level)
             // one compression thread: multi-threaded zstd output depends on the worker count
             .compression_threads(0)
             .library(LIBRARY)
@@ -284,7 +381,7 @@ impl RecordingWriter {
             what: what.to_string(),
             source,
         };
-        let mut mcap = mcap::Writer::with_options(BufWriter::new(file), options)
+        let mut mcap = mcap::Writer::with_options(BufWriter::new(file), write_options)
             .map_err(|e| write_err("MCAP header", e))?;
         let channels = [
             register::<fg::Grid>(&mut mcap, TOPIC_OCCUPANCY),
@@ -313,6 +410,9 @@ impl RecordingWriter {
             ("grid.x_min_m", config.x_min_m.to_string()),
             ("grid.y_min_m", config.y_min_m.to_string()),
             ("grid.horizons_ms", horizons_ms.join(",")),
+            ("grids_every", options.grids_every.to_string()),
+            ("cost_every", options.cost_every.to_string()),
+            ("occupancy_encoding", OCCUPANCY_ENCODING.to_string()),
         ]
         .into_iter()
         .map(|(k, v)| (k.to_string(), v))
@@ -332,6 +432,7 @@ impl RecordingWriter {
                 .iter()
                 .map(|&h| horizon_label(h))
                 .collect(),
+            options,
             channels: ids,
             buf: Vec::new(),
             counts: RecordingCounts::default(),
@@ -346,6 +447,11 @@ impl RecordingWriter {
     /// The grid the recording expects.
     pub fn grid(&self) -> &Grid {
         &self.grid
+    }
+
+    /// Which grids the recording keeps.
+    pub fn options(&self) -> RecordingOptions {
+        self.options
     }
 
     /// What has been written so far.
@@ -458,11 +564,10 @@ impl RecordingWriter {
         let cells = self.grid.cells();
         let cell_stride = t_out * size;
         let mut data = vec![0u8; cells * cell_stride];
-        for t in 0..t_out {
-            let plane = &values[t * cells..(t + 1) * cells];
-            for (i, &v) in plane.iter().enumerate() {
-                let at = i * cell_stride + t * size;
-                to_bytes(v, &mut data[at..at + size]);
+        for (t, plane) in values.chunks_exact(cells).take(t_out).enumerate() {
+            let field = t * size..(t + 1) * size;
+            for (cell, &v) in data.chunks_exact_mut(cell_stride).zip(plane) {
+                to_bytes(v, &mut cell[field.clone()]);
             }
         }
         let fields = self
@@ -493,7 +598,9 @@ impl RecordingWriter {
     }
 
     /// One forecast (`TensorHeader` + f32 `[2, T_out, L, W]`: occupancy logits, residual
-    /// cost): `sigmoid(logit)` on [`TOPIC_OCCUPANCY`] and the cost on [`TOPIC_COST`].
+    /// cost): [`occupancy_u8`] of the logits on [`TOPIC_OCCUPANCY`] when its sweep is selected
+    /// by `grids_every`, the cost (float32) on [`TOPIC_COST`] when selected by `cost_every`.
+    /// The input is checked either way.
     pub fn write_forecast(
         &mut self,
         header: &TensorHeader,
@@ -502,26 +609,33 @@ impl RecordingWriter {
         let [t, l, w] = self.grid.forecast_shape();
         let numel = self.check(TOPIC_OCCUPANCY, header, &[2, t, l, w], values.len())?;
         let (logits, cost) = values[..numel].split_at(numel / 2);
-        let f32_le = |v: f32, out: &mut [u8]| out.copy_from_slice(&v.to_le_bytes());
-        let occupancy = self.grid_message(
-            header,
-            "p",
-            NumericType::Float32,
-            logits,
-            |v, out| f32_le(sigmoid(v), out),
-            4,
-        );
-        let time_ns = header.frame.sensor_time_ns;
-        self.write(CH_OCCUPANCY, time_ns, &occupancy)?;
-        drop(occupancy);
-        let cost = self.grid_message(header, "cost", NumericType::Float32, cost, f32_le, 4);
-        self.write(CH_COST, time_ns, &cost)?;
+        let (sweep_id, time_ns) = (header.frame.sweep_id, header.frame.sensor_time_ns);
+        if self.options.writes_grids(sweep_id) {
+            let table = OccupancyTable::get();
+            let occupancy = self.grid_message(
+                header,
+                "p",
+                NumericType::Uint8,
+                logits,
+                |v, out| out[0] = table.lookup(v),
+                1,
+            );
+            self.write(CH_OCCUPANCY, time_ns, &occupancy)?;
+            self.counts.occupancy += 1;
+        }
+        if self.options.writes_cost(sweep_id) {
+            let f32_le = |v: f32, out: &mut [u8]| out.copy_from_slice(&v.to_le_bytes());
+            let cost = self.grid_message(header, "cost", NumericType::Float32, cost, f32_le, 4);
+            self.write(CH_COST, time_ns, &cost)?;
+            self.counts.cost += 1;
+        }
         self.counts.forecasts += 1;
         Ok(())
     }
 
     /// The critic's ground-truth freespace (`TensorHeader` + i8 `[T_out, L, W]`, -1 free,
-    /// 0 unknown, 1 occupied) on [`TOPIC_FREESPACE`], int8 fields `freespace_<horizon>`.
+    /// 0 unknown, 1 occupied) on [`TOPIC_FREESPACE`], int8 fields `freespace_<horizon>`, when
+    /// its sweep is selected by `grids_every`. The input is checked either way.
     pub fn write_freespace(
         &mut self,
         header: &TensorHeader,
@@ -529,6 +643,10 @@ impl RecordingWriter {
     ) -> Result<(), RecorderError> {
         let shape = self.grid.forecast_shape();
         let numel = self.check(TOPIC_FREESPACE, header, &shape, values.len())?;
+        self.counts.freespace_received += 1;
+        if !self.options.writes_grids(header.frame.sweep_id) {
+            return Ok(());
+        }
         let grid = self.grid_message(
             header,
             "freespace",
@@ -758,9 +876,45 @@ mod tests {
     fn sigmoid_is_stable_at_the_extremes() {
         assert_eq!(sigmoid(0.0), 0.5);
         assert!((sigmoid(2.0) - 0.880_797).abs() < 1e-6);
+        assert!(sigmoid(-800.0) >= 0.0 && sigmoid(800.0) == 1.0);
         assert_eq!(sigmoid(-1000.0), 0.0);
         assert_eq!(sigmoid(1000.0), 1.0);
         assert!((sigmoid(-2.0) + sigmoid(2.0) - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn occupancy_is_the_rounded_probability_in_255ths() {
+        assert_eq!(occupancy_u8(0.0), 128); // 127.5 rounds up
+        assert_eq!(occupancy_u8(4.0), 250); // 0.982 * 255 = 250.4
+        assert_eq!(occupancy_u8(-4.0), 5); // 0.018 * 255 = 4.6
+        assert_eq!(occupancy_u8(-6.3), 0);
+        assert_eq!(occupancy_u8(6.3), 255);
+        assert_eq!(occupancy_u8(f32::NEG_INFINITY), 0);
+        assert_eq!(occupancy_u8(f32::INFINITY), 255);
+        assert_eq!(occupancy_u8(f32::NAN), 0);
+        for x in [-5.0f32, -1.0, -0.1, 0.3, 2.0, 5.5] {
+            let p = f64::from(occupancy_u8(x)) / 255.0;
+            assert!((p - sigmoid(f64::from(x))).abs() <= 0.5 / 255.0, "{x}");
+        }
+    }
+
+    #[test]
+    fn grids_are_selected_by_sweep_id() {
+        let o = RecordingOptions {
+            grids_every: 3,
+            cost_every: 0,
+            ..RecordingOptions::DEFAULT
+        };
+        let grids: Vec<u64> = (0..10).filter(|&s| o.writes_grids(s)).collect();
+        assert_eq!(grids, [0, 3, 6, 9]);
+        assert!((0..10).all(|s| !o.writes_cost(s)));
+        let d = RecordingOptions::default();
+        assert_eq!(d, RecordingOptions::DEFAULT);
+        assert!((0..25).all(|s| d.writes_grids(s)));
+        let cost: Vec<u64> = (0..25).filter(|&s| d.writes_cost(s)).collect();
+        assert_eq!(cost, [0, 10, 20]);
+        assert!((0..5).all(|s| RecordingOptions::ALL.writes_cost(s)));
+        assert!(d.writes_cost(u64::MAX - 5) && !d.writes_cost(u64::MAX));
     }
 
     #[test]

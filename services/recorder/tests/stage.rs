@@ -304,7 +304,8 @@ fn the_recorder_stage_records_its_inputs_and_finishes_at_end_of_log() {
     let (bytes, per_topic) = read_topics(&out);
     let count = |t: &str| per_topic.get(t).map_or(0, Vec::len);
     assert_eq!(count(TOPIC_OCCUPANCY), SWEEPS as usize);
-    assert_eq!(count(TOPIC_COST), SWEEPS as usize);
+    // --cost-every 10 by default: sweep 0 only
+    assert_eq!(count(TOPIC_COST), 1);
     assert_eq!(count(TOPIC_PLAN), SWEEPS as usize);
     assert_eq!(count(TOPIC_FREESPACE), SWEEPS as usize - 1);
     assert_eq!(count(TOPIC_METRICS), SWEEPS as usize);
@@ -341,14 +342,28 @@ fn the_recorder_stage_records_its_inputs_and_finishes_at_end_of_log() {
 fn a_stop_request_before_the_end_still_finalizes_the_recording() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("stopped.mcap");
-    let rig = Rig::start("stop", RecorderArgs::new(&out));
-    rig.sweeps(2, false);
+    let mut rec_args = RecorderArgs::new(&out);
+    // occupancy and freespace of sweeps 0 and 2, cost of every sweep
+    rec_args.grids_every = 2;
+    rec_args.cost_every = 1;
+    let rig = Rig::start("stop", rec_args);
+    rig.sweeps(3, false);
     let outcome = rig.finish(true);
     assert_eq!(outcome.exit, StageExit::Clean, "{:?}", outcome.error);
     let (_, per_topic) = read_topics(&out);
-    assert_eq!(per_topic[TOPIC_OCCUPANCY].len(), 2);
-    assert_eq!(per_topic[TOPIC_PLAN].len(), 2);
-    assert_eq!(per_topic[TOPIC_METRICS].len(), 2);
+    let sweeps = |topic: &str| -> Vec<u64> {
+        per_topic.get(topic).map_or(Vec::new(), |m| {
+            m.iter()
+                .map(|(t, _)| (t - 2_000_000_000) / 100_000_000)
+                .collect()
+        })
+    };
+    assert_eq!(sweeps(TOPIC_OCCUPANCY), [0, 2]);
+    assert_eq!(sweeps(TOPIC_FREESPACE), [0, 2]);
+    assert_eq!(sweeps(TOPIC_COST), [0, 1, 2]);
+    assert_eq!(sweeps(TOPIC_PLAN), [0, 1, 2]);
+    assert_eq!(sweeps(TOPIC_METRICS), [0, 1, 2]);
+    assert_eq!(sweeps(TOPIC_LATENCY), [0, 1, 2]);
 }
 
 #[test]

@@ -10,9 +10,10 @@ use foxglove::messages as fg;
 use occ_geom::{Grid, GridConfig};
 use occ_msg::{DType, FrameFlags, FrameHeader, TensorHeader};
 use occ_recorder::{
-    ForecastMetrics, GRAPH_METADATA, GraphRecord, METRICS_SUMMARY_METADATA, PLAN_ENTITY_ID,
-    PlanLatency, RecorderError, RecordingWriter, TOPIC_COST, TOPIC_FREESPACE, TOPIC_LATENCY,
-    TOPIC_METRICS, TOPIC_OCCUPANCY, TOPIC_PLAN, TOPICS,
+    ForecastMetrics, GRAPH_METADATA, GraphRecord, METRICS_SUMMARY_METADATA, OCCUPANCY_ENCODING,
+    PLAN_ENTITY_ID, PlanLatency, RecorderError, RecordingOptions, RecordingWriter, TOPIC_COST,
+    TOPIC_FREESPACE, TOPIC_LATENCY, TOPIC_METRICS, TOPIC_OCCUPANCY, TOPIC_PLAN, TOPICS,
+    occupancy_u8,
 };
 use prost::Message as _;
 
@@ -102,6 +103,7 @@ fn metrics(grid: &Grid, sweep: u64) -> Vec<f32> {
 }
 
 /// Forecasts 0..3, freespace and metrics for 0..2, plans 0..3, the summary; latency optional.
+/// Default options: the cost grid of sweep 0 only.
 fn write_recording(path: &Path, with_latency: bool) {
     let grid = small_grid();
     let [t_out, l, w] = grid.forecast_shape();
@@ -131,6 +133,9 @@ fn write_recording(path: &Path, with_latency: bool) {
     rec.write_metrics(&h, &metrics(&grid, 9)).unwrap();
     let counts = rec.finish().unwrap();
     assert_eq!(counts.forecasts, 3);
+    assert_eq!(counts.occupancy, 3);
+    assert_eq!(counts.cost, 1);
+    assert_eq!(counts.freespace_received, 2);
     assert_eq!(counts.plans, 3);
     assert_eq!(counts.freespace, 2);
     assert_eq!(counts.metrics, 3);
@@ -222,7 +227,8 @@ fn a_recording_reads_back_with_its_topics_schemas_and_metadata() {
     let msgs = messages(&bytes);
     let count = |topic: &str| msgs.iter().filter(|m| m.0 == topic).count();
     assert_eq!(count(TOPIC_OCCUPANCY), 3);
-    assert_eq!(count(TOPIC_COST), 3);
+    // --cost-every 10 by default: sweep 0 only
+    assert_eq!(count(TOPIC_COST), 1);
     assert_eq!(count(TOPIC_FREESPACE), 2);
     assert_eq!(count(TOPIC_PLAN), 3);
     assert_eq!(count(TOPIC_METRICS), 3);
@@ -243,12 +249,15 @@ fn a_recording_reads_back_with_its_topics_schemas_and_metadata() {
     assert_eq!(g["grid.width"], "8");
     assert_eq!(g["grid.horizons_ms"], "0,500,1000");
     assert_eq!(g["frame_id"], "lidar");
+    assert_eq!(g["grids_every"], "1");
+    assert_eq!(g["cost_every"], "10");
+    assert_eq!(g["occupancy_encoding"], OCCUPANCY_ENCODING);
     let s = &meta[METRICS_SUMMARY_METADATA];
     assert_eq!(s["horizons_ms"], "0,500,1000");
     assert_eq!(s["sweep_id"], "2");
     assert_eq!(s["bce"].split(',').count(), 3);
 
-    // one occupancy grid, decoded
+    // one occupancy grid, decoded: uint8 fields, value / 255 the probability
     let (_, log_time, _, data) = msgs
         .iter()
         .filter(|m| m.0 == TOPIC_OCCUPANCY)
@@ -258,17 +267,17 @@ fn a_recording_reads_back_with_its_topics_schemas_and_metadata() {
     let g = fg::Grid::decode(data.as_slice()).unwrap();
     assert_eq!(g.frame_id, "lidar");
     assert_eq!(g.column_count as usize, w);
-    assert_eq!(g.cell_stride as usize, t_out * 4);
-    assert_eq!(g.row_stride as usize, w * t_out * 4);
-    assert_eq!(g.data.len(), l * w * t_out * 4);
+    assert_eq!(g.cell_stride as usize, t_out);
+    assert_eq!(g.row_stride as usize, w * t_out);
+    assert_eq!(g.data.len(), l * w * t_out);
     let names: Vec<&str> = g.fields.iter().map(|f| f.name.as_str()).collect();
     assert_eq!(names, ["p_0.0s", "p_0.5s", "p_1.0s"]);
     assert!(
         g.fields
             .iter()
             .enumerate()
-            .all(|(t, f)| f.offset as usize == t * 4
-                && f.r#type == fg::packed_element_field::NumericType::Float32 as i32)
+            .all(|(t, f)| f.offset as usize == t
+                && f.r#type == fg::packed_element_field::NumericType::Uint8 as i32)
     );
     let cell = g.cell_size.unwrap();
     assert_eq!((cell.x, cell.y), (0.5, 0.5));
@@ -280,17 +289,33 @@ fn a_recording_reads_back_with_its_topics_schemas_and_metadata() {
     let ts = g.timestamp.unwrap();
     assert_eq!(ts.sec(), 1);
     assert_eq!(ts.nsec(), 100_000_000);
-    for (t, r, c) in [(0, 0, 0), (2, 11, 7), (1, 5, 3)] {
-        let at = r * g.row_stride as usize + c * g.cell_stride as usize + t * 4;
-        let v = f32::from_le_bytes(g.data[at..at + 4].try_into().unwrap());
-        let want = sigmoid(logit(1, t, r, c));
-        assert!((v - want).abs() < 1e-6, "({t},{r},{c}) {v} vs {want}");
+    for t in 0..t_out {
+        for r in 0..l {
+            for c in 0..w {
+                let x = logit(1, t, r, c);
+                let v = g.data[r * g.row_stride as usize + c * g.cell_stride as usize + t];
+                assert_eq!(v, occupancy_u8(x), "({t},{r},{c})");
+                let p = f32::from(v) / 255.0;
+                assert!(
+                    (p - sigmoid(x)).abs() <= 0.5 / 255.0 + 1e-6,
+                    "({t},{r},{c}) {p}"
+                );
+            }
+        }
     }
 
-    // the cost grid holds the raw second channel
-    let (_, _, _, data) = msgs.iter().find(|m| m.0 == TOPIC_COST).unwrap();
+    // the cost grid holds the raw second channel, float32
+    let (_, log_time, _, data) = msgs.iter().find(|m| m.0 == TOPIC_COST).unwrap();
+    assert_eq!(*log_time as i64, T0_NS);
     let g = fg::Grid::decode(data.as_slice()).unwrap();
     assert_eq!(g.fields[2].name, "cost_1.0s");
+    assert_eq!(
+        g.fields[2].r#type,
+        fg::packed_element_field::NumericType::Float32 as i32
+    );
+    assert_eq!(g.cell_stride as usize, t_out * 4);
+    assert_eq!(g.row_stride as usize, w * t_out * 4);
+    assert_eq!(g.data.len(), l * w * t_out * 4);
     let at = 4 * g.row_stride as usize + 6 * g.cell_stride as usize + 2 * 4;
     let v = f32::from_le_bytes(g.data[at..at + 4].try_into().unwrap());
     assert_eq!(v, 200.0 + 4.0 + 3.0);
@@ -371,6 +396,77 @@ fn two_writers_fed_the_same_inputs_write_the_same_bytes() {
 }
 
 #[test]
+fn grids_are_kept_every_n_sweeps_by_sweep_id() {
+    let dir = tempfile::tempdir().unwrap();
+    let grid = small_grid();
+    let [t_out, l, w] = grid.forecast_shape();
+    // (grids_every, cost_every) -> sweeps with (occupancy and freespace, cost) over sweeps 1..=9
+    type Case = ((u64, u64), (&'static [u64], &'static [u64]));
+    let cases: [Case; 4] = [
+        ((3, 2), (&[3, 6, 9], &[2, 4, 6, 8])),
+        (
+            (1, 1),
+            (&[1, 2, 3, 4, 5, 6, 7, 8, 9], &[1, 2, 3, 4, 5, 6, 7, 8, 9]),
+        ),
+        ((0, 4), (&[], &[4, 8])),
+        ((5, 0), (&[5], &[])),
+    ];
+    for ((grids_every, cost_every), (want_grids, want_cost)) in cases {
+        let options = RecordingOptions {
+            grids_every,
+            cost_every,
+            ..RecordingOptions::DEFAULT
+        };
+        let path = dir
+            .path()
+            .join(format!("every_{grids_every}_{cost_every}.mcap"));
+        let mut rec =
+            RecordingWriter::with_options(&path, &graph(), &grid, "lidar", options).unwrap();
+        assert_eq!(rec.options(), options);
+        for s in 1..=9 {
+            let h = header(&grid, s, 0, DType::F32, &[2, t_out, l, w]);
+            rec.write_forecast(&h, &forecast(&grid, s)).unwrap();
+            let h = header(&grid, s, 0, DType::I8, &[t_out, l, w]);
+            rec.write_freespace(&h, &freespace(&grid, s)).unwrap();
+            let h = header(&grid, s, 0, DType::F32, &[t_out, 3]);
+            rec.write_plan(&h, &plan(&grid)).unwrap();
+            let h = header(&grid, s, 0, DType::F32, &[t_out, 4]);
+            rec.write_metrics(&h, &metrics(&grid, s)).unwrap();
+        }
+        // a bad forecast is still refused on a sweep whose grids are not kept
+        let h = header(&grid, 7, 0, DType::F32, &[2, t_out, l, w]);
+        assert!(
+            rec.write_forecast(&h, &[0.0; 3])
+                .unwrap_err()
+                .is_bad_input()
+        );
+        let counts = rec.finish().unwrap();
+        assert_eq!(counts.forecasts, 9);
+        assert_eq!(counts.freespace_received, 9);
+        assert_eq!(counts.occupancy, want_grids.len() as u64);
+        assert_eq!(counts.freespace, want_grids.len() as u64);
+        assert_eq!(counts.cost, want_cost.len() as u64);
+        let bytes = std::fs::read(&path).unwrap();
+        let msgs = messages(&bytes);
+        let sweeps = |topic: &str| -> Vec<u64> {
+            msgs.iter()
+                .filter(|m| m.0 == topic)
+                .map(|m| (m.1 - T0_NS as u64) / 100_000_000)
+                .collect()
+        };
+        assert_eq!(sweeps(TOPIC_OCCUPANCY), want_grids, "{options:?}");
+        assert_eq!(sweeps(TOPIC_FREESPACE), want_grids, "{options:?}");
+        assert_eq!(sweeps(TOPIC_COST), want_cost, "{options:?}");
+        // plans and metrics are always written
+        assert_eq!(sweeps(TOPIC_PLAN), (1..=9).collect::<Vec<_>>());
+        assert_eq!(sweeps(TOPIC_METRICS), (1..=9).collect::<Vec<_>>());
+        let g = &metadata(&bytes)[GRAPH_METADATA];
+        assert_eq!(g["grids_every"], grids_every.to_string());
+        assert_eq!(g["cost_every"], cost_every.to_string());
+    }
+}
+
+#[test]
 fn bad_inputs_are_refused_and_the_recording_stays_valid() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("bad.mcap");
@@ -403,6 +499,7 @@ fn bad_inputs_are_refused_and_the_recording_stays_valid() {
     rec.write_freespace(&h, &freespace(&grid, 4)).unwrap();
     let counts = rec.finish().unwrap();
     assert_eq!(counts.forecasts, 0);
+    assert_eq!(counts.occupancy, 0);
     assert_eq!(counts.plans, 0);
     assert_eq!(counts.freespace, 1);
     assert_eq!(counts.grid_pose_fallbacks, 1);

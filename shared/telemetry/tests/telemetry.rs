@@ -588,7 +588,11 @@ fn handoff_is_upstream_publish_to_receive_and_sources_have_none() {
         });
     }
     let report = rec.report_final();
-    let vox = report.stages.iter().find(|s| s.name == "voxelizer").unwrap();
+    let vox = report
+        .stages
+        .iter()
+        .find(|s| s.name == "voxelizer")
+        .unwrap();
     assert_eq!(vox.handoff_p50_ms, Some(4.0));
     assert_eq!(vox.handoff_p99_ms, Some(6.0));
     let ingest = report.stages.iter().find(|s| s.name == "ingest").unwrap();
