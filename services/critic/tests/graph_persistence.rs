@@ -7,7 +7,7 @@
 
 use occ_critic::{CriticConfig, OnlineCritic};
 use occ_forecaster::{Backend, Persistence};
-use occ_geom::{Grid, GridConfig, pose_from_xyz_yaw};
+use occ_geom::{Grid, GridConfig};
 use occ_msg::{DType, FrameHeader, SweepHeader, TensorHeader};
 use occ_sim::{Scenario, SimConfig, SimSweep, World};
 use occ_voxelizer::Voxelizer;
@@ -45,7 +45,6 @@ fn graph_persistence_scores_high_at_horizon_zero() {
     let sweeps: Vec<SimSweep> = World::new(&SimConfig::new(Scenario::Urban, 5, 0.6))
         .unwrap()
         .collect();
-    let _ = pose_from_xyz_yaw;
     let mut vox = Voxelizer::new(grid.clone());
     let mut critic = OnlineCritic::new(CriticConfig::new(grid.clone())).unwrap();
     let mut persistence = Persistence::new(&grid);
@@ -56,13 +55,22 @@ fn graph_persistence_scores_high_at_horizon_zero() {
     let mut evals = Vec::new();
     for (i, s) in sweeps.iter().enumerate() {
         let id = i as u64;
-        vox.push(id, s.time_ns, s.world_from_sensor, &s.points_sensor).unwrap();
+        vox.push(id, s.time_ns, s.world_from_sensor, &s.points_sensor)
+            .unwrap();
         vox.voxelize_into(&mut input).unwrap();
-        persistence.forecast(&input, &mut logits, &mut residual).unwrap();
+        persistence
+            .forecast(&input, &mut logits, &mut residual)
+            .unwrap();
         let (h, rows) = wire_sweep(s, id);
         critic.push_sweep(&h, &rows).unwrap();
-        let frame = FrameHeader { sequence: id, sweep_id: id, sensor_time_ns: s.time_ns, ..FrameHeader::default() };
-        let header = TensorHeader::new(frame, DType::F32, &[2, t, l, w], grid.grid_from_sensor()).unwrap();
+        let frame = FrameHeader {
+            sequence: id,
+            sweep_id: id,
+            sensor_time_ns: s.time_ns,
+            ..FrameHeader::default()
+        };
+        let header =
+            TensorHeader::new(frame, DType::F32, &[2, t, l, w], grid.grid_from_sensor()).unwrap();
         let mut payload = logits.clone();
         payload.extend_from_slice(&residual);
         critic.push_forecast(&header, &payload).unwrap();
@@ -71,7 +79,10 @@ fn graph_persistence_scores_high_at_horizon_zero() {
     assert!(!evals.is_empty());
     for e in &evals {
         let f1 = e.metrics[0].traversed.f1;
-        eprintln!("sweep {} h0 {:?}", e.forecast.sweep_id, e.metrics[0].traversed);
+        eprintln!(
+            "sweep {} h0 {:?}",
+            e.forecast.sweep_id, e.metrics[0].traversed
+        );
         assert!(f1 > 0.8, "horizon-0 F1 {f1}");
     }
 }

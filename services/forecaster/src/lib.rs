@@ -21,7 +21,7 @@ pub mod stage;
 pub use bench::bench;
 pub use error::ForecastError;
 pub use onnx::{InputType, OnnxForecaster};
-pub use persistence::{PERSISTENCE_LOGIT, Persistence};
+pub use persistence::{GROUND_CUTOFF_Z_M, PERSISTENCE_LOGIT, Persistence};
 
 /// A forecaster: one BEV input in, one forecast out, written into caller-provided slices
 /// (later a loaned shared-memory sample).

@@ -9,16 +9,23 @@ use crate::{Backend, ForecastError, check_lengths};
 /// the raycast critic stay finite.
 pub const PERSISTENCE_LOGIT: f32 = 4.0;
 
+/// Height bins whose centre lies below this height in the sensor frame are left out of the
+/// persistence map: they hold the ground (about 1.84 m below the simulated sensor), which
+/// the critic rightly scores as free (ground returns end no obstacle ray).
+pub const GROUND_CUTOFF_Z_M: f64 = -1.5;
+
 /// The last observed occupancy carried forward.
 ///
-/// A cell is occupied in the present sweep (input slot `T_in - 1`) if any of its `H`
-/// height bins is non-zero; every horizon gets `+L` there and `-L` elsewhere, and the
+/// A cell is occupied in the present sweep (input slot `T_in - 1`) if any of its height bins
+/// above the ground ([`GROUND_CUTOFF_Z_M`]) is non-zero; every horizon gets `+L` there and `-L` elsewhere, and the
 /// residual cost is zero. Moving objects are not moved: that is what a learned model must
 /// beat.
 #[derive(Debug, Clone)]
 pub struct Persistence {
     grid: Grid,
     logit: f32,
+    /// The first height bin that counts (bins below [`GROUND_CUTOFF_Z_M`] hold the ground).
+    min_bin: usize,
 }
 
 impl Persistence {
@@ -29,9 +36,14 @@ impl Persistence {
 
     /// A persistence forecaster with another logit magnitude `L` (its absolute value is used).
     pub fn with_logit(grid: &Grid, logit: f32) -> Self {
+        let c = grid.config();
+        let min_bin = (0..grid.height)
+            .take_while(|&z| c.z_min_m + (z as f64 + 0.5) * c.z_cell_m < GROUND_CUTOFF_Z_M)
+            .count();
         Self {
             grid: grid.clone(),
             logit: logit.abs(),
+            min_bin,
         }
     }
 }
@@ -49,7 +61,7 @@ impl Backend for Persistence {
         let present = (self.grid.history() - 1) * h * cells;
         let (first, rest) = out_logits.split_at_mut(cells);
         first.fill(-self.logit);
-        for z in 0..h {
+        for z in self.min_bin..h {
             let start = present + z * cells;
             let bins = &input_u8[start..start + cells];
             for (logit, &v) in first.iter_mut().zip(bins) {
