@@ -6,13 +6,20 @@
 //! - [`online`]: the core without transport ([`OnlineCritic`]): the buffer of recent
 //!   sweeps, the forecasts waiting for their futures, and their evaluation with
 //!   occ-ground and occ-raycast's [`occ_raycast::evaluate::ForecastEvaluator`].
-//! - [`stage`]: the stage process ([`CriticStage`], flags in [`CriticArgs`]).
+//! - [`loss`]: the training loss and its gradient w.r.t. the occupancy head, by variant
+//!   ([`LossVariant`]: raymax BCE, or the FF baseline's direct freespace BCE), and the FF
+//!   variant's evaluation ([`FreespaceEvaluator`]).
+//! - [`stage`]: the stage process ([`CriticStage`], flags in [`CriticArgs`]); in train mode
+//!   (`--grad-occ`) it sends one `grad_occ` message back per forecast.
 
+pub mod loss;
 pub mod online;
 pub mod stage;
 
+pub use loss::{FreespaceEvaluator, Gradient, LossVariant, freespace_bce};
 pub use online::{
     CriticConfig, CriticCounters, CriticError, CriticSummary, DEFAULT_MARGIN_SWEEPS, DiscardReason,
-    Evaluation, METRICS_VALUES, OnlineCritic, SweepStats, metrics_row, pose_of, report_row,
+    Evaluation, METRICS_VALUES, OnlineCritic, Outcome, SweepStats, Unevaluable, Unevaluated,
+    metrics_row, pose_of, report_row,
 };
-pub use stage::{CriticArgs, CriticStage, grid_edge_spec};
+pub use stage::{CriticArgs, CriticStage, MAX_QUEUE_DEPTH};

@@ -35,6 +35,14 @@
 //! Use: [`OnlineCritic::push_sweep`] and [`OnlineCritic::push_forecast`] as samples
 //! arrive (cheap: copy and segment), [`OnlineCritic::evaluate_ready`] to evaluate what is
 //! complete (the costly part), [`OnlineCritic::finish`] at the end of the log.
+//!
+//! Train mode ([`CriticConfig::gradients`]): each evaluation also carries the loss of the
+//! forecast's occupancy head and its gradient ([`crate::loss`], by
+//! [`CriticConfig::variant`]), and [`OnlineCritic::resolve_ready_at_most`] reports every
+//! forecast exactly once, in `sweep_id` order, evaluated or not ([`Outcome`]), so that the
+//! trainer gets one answer per forecast. Once the sweep flagged `END_OF_LOG` has come (in
+//! either mode), forecasts whose future lies beyond it are dropped at once
+//! ([`DiscardReason::EndOfLog`]) rather than at the end-of-log forecast.
 
 use std::collections::VecDeque;
 
@@ -43,9 +51,11 @@ use occ_clock::Stopwatch;
 use occ_geom::{Grid, Pose, ref_from_sweep};
 use occ_ground::{GroundConfig, GroundError, GroundSegmenter};
 use occ_metrics::{HorizonReport, MetricsAccumulator, MetricsError, MetricsReport, SampleMetrics};
-use occ_msg::{DType, FrameHeader, SWEEP_POINT_VALUES, SweepHeader, TensorHeader};
+use occ_msg::{DType, FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader, TensorHeader};
 use occ_raycast::evaluate::{EvaluateError, ForecastEvaluator};
 use occ_raycast::{GridDims, RaycastError, Rays, build_rays};
+
+use crate::loss::{FreespaceEvaluator, Gradient, LossVariant, freespace_bce};
 
 /// Sweeps kept beyond the longest horizon by default: 1 s at 10 Hz, room for the
 /// forecaster's latency (a forecast arrives after its present sweep) and for a lock-step
@@ -64,6 +74,13 @@ pub struct CriticConfig {
     pub ground: GroundConfig,
     /// Sweeps kept beyond the longest horizon ([`DEFAULT_MARGIN_SWEEPS`]).
     pub margin_sweeps: usize,
+    /// How the forecast's occupancy head is read, for the metrics and the loss
+    /// ([`LossVariant`]; default the paper's method).
+    pub variant: LossVariant,
+    /// Train mode: each evaluation also gives the loss gradient w.r.t. the head
+    /// ([`Evaluation::gradient`]), and every forecast that leaves without one is reported
+    /// ([`OnlineCritic::resolve_ready_at_most`]).
+    pub gradients: bool,
 }
 
 impl CriticConfig {
@@ -73,6 +90,8 @@ impl CriticConfig {
             grid,
             ground: GroundConfig::default(),
             margin_sweeps: DEFAULT_MARGIN_SWEEPS,
+            variant: LossVariant::Ours,
+            gradients: false,
         }
     }
 }
@@ -174,10 +193,58 @@ pub enum DiscardReason {
     },
     /// Older than the window of kept sweeps, or pushed out by newer forecasts.
     TooOld,
-    /// The log ended before its future sweeps.
+    /// The log ended before its future sweeps: the sweep flagged `END_OF_LOG` came, or the
+    /// forecast flagged `END_OF_LOG` ([`OnlineCritic::finish`]).
     EndOfLog,
     /// Sweep ids went back: the source restarted.
     SourceRestart,
+}
+
+/// Why a forecast left the critic without an evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Unevaluable {
+    /// Its future sweeps cannot arrive.
+    Discarded(DiscardReason),
+    /// Its evaluation failed (an empty future sweep, a kernel error).
+    Failed,
+    /// The forecast itself was refused (dtype, shape, payload, non-finite logits).
+    Refused,
+}
+
+/// A forecast that left without an evaluation (train mode: it gets a gradient message
+/// flagged `NO_GRADIENT`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Unevaluated {
+    /// The forecast's frame as received.
+    pub forecast: FrameHeader,
+    /// The forecast header's `grid_from_sensor`.
+    pub grid_from_sensor: [f32; 12],
+    /// Why.
+    pub reason: Unevaluable,
+}
+
+/// What became of one forecast ([`OnlineCritic::resolve_ready_at_most`]).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    /// Evaluated (with its gradient in train mode).
+    Evaluated(Evaluation),
+    /// Left without an evaluation.
+    Unevaluated(Unevaluated),
+}
+
+impl Outcome {
+    /// The forecast's frame as received.
+    pub fn forecast(&self) -> &FrameHeader {
+        match self {
+            Outcome::Evaluated(e) => &e.forecast,
+            Outcome::Unevaluated(u) => &u.forecast,
+        }
+    }
+
+    /// The forecast's present sweep.
+    pub fn sweep_id(&self) -> u64 {
+        self.forecast().sweep_id
+    }
 }
 
 /// What the core did, since it was made. Every skipped input and dropped forecast is here.
@@ -215,6 +282,8 @@ pub struct CriticCounters {
     pub discarded_end_of_log: u64,
     /// Forecasts dropped on a source restart.
     pub discarded_restart: u64,
+    /// Evaluations that gave a loss gradient (train mode).
+    pub gradients: u64,
 }
 
 impl CriticCounters {
@@ -268,6 +337,9 @@ pub struct Evaluation {
     pub metrics: Vec<SampleMetrics>,
     /// Ground-truth freespace `[T, L, W]`: -1 free, 0 unknown, 1 occupied.
     pub freespace: Vec<i8>,
+    /// Train mode ([`CriticConfig::gradients`]): the loss and its gradient w.r.t. the
+    /// occupancy head ([`crate::loss`]); `None` otherwise.
+    pub gradient: Option<Gradient>,
     /// Wall time of the evaluation (rays, kernels, metrics), nanoseconds.
     pub elapsed_ns: u64,
 }
@@ -314,6 +386,8 @@ pub struct CriticSummary {
     pub counters: CriticCounters,
     /// Forecasts still waiting for their futures.
     pub pending: usize,
+    /// Train mode: the mean loss over the evaluations with a gradient (`None` before any).
+    pub mean_loss: Option<f64>,
 }
 
 impl CriticSummary {
@@ -361,6 +435,8 @@ impl CriticSummary {
             evaluation_failures = c.evaluation_failures,
             refused = c.sweeps_refused + c.forecasts_refused,
             pending = self.pending,
+            gradients = c.gradients,
+            mean_loss = self.mean_loss.unwrap_or(f64::NAN),
             "critic summary (mean over horizons)"
         );
     }
@@ -426,7 +502,16 @@ pub struct OnlineCritic {
     /// Increasing sweep ids.
     pending: VecDeque<PendingForecast>,
     newest_sweep_id: Option<u64>,
+    /// The newest sweep is flagged `END_OF_LOG`: no sweep comes after it.
+    log_ended: bool,
+    variant: LossVariant,
+    gradients: bool,
+    /// Train mode: forecasts resolved (evaluated or not), in sweep id order, held until
+    /// every older forecast is resolved too.
+    outbox: VecDeque<Outcome>,
+    loss_sum: f64,
     evaluator: ForecastEvaluator,
+    ff_evaluator: FreespaceEvaluator,
     rays: Vec<Rays>,
     horizon_idx: Vec<usize>,
     run: MetricsAccumulator,
@@ -435,6 +520,7 @@ pub struct OnlineCritic {
     spare_ground: Vec<Vec<bool>>,
     spare_logits: Vec<Vec<f32>>,
     spare_freespace: Vec<Vec<i8>>,
+    spare_grad: Vec<Vec<f32>>,
 }
 
 impl OnlineCritic {
@@ -459,7 +545,13 @@ impl OnlineCritic {
             sweeps: VecDeque::new(),
             pending: VecDeque::new(),
             newest_sweep_id: None,
+            log_ended: false,
+            variant: config.variant,
+            gradients: config.gradients,
+            outbox: VecDeque::new(),
+            loss_sum: 0.0,
             evaluator: ForecastEvaluator::new(),
+            ff_evaluator: FreespaceEvaluator::new(),
             rays: Vec::new(),
             horizon_idx: Vec::with_capacity(horizons_ms.len()),
             horizons_ms,
@@ -469,6 +561,7 @@ impl OnlineCritic {
             spare_ground: Vec::new(),
             spare_logits: Vec::new(),
             spare_freespace: Vec::new(),
+            spare_grad: Vec::new(),
             grid,
         })
     }
@@ -501,6 +594,21 @@ impl OnlineCritic {
     /// The window of sweep ids kept: the longest horizon plus the margin.
     pub fn window_sweeps(&self) -> u64 {
         self.window_sweeps
+    }
+
+    /// How the occupancy head is read.
+    pub fn variant(&self) -> LossVariant {
+        self.variant
+    }
+
+    /// Whether evaluations give gradients (train mode).
+    pub fn gradients(&self) -> bool {
+        self.gradients
+    }
+
+    /// Whether the newest sweep was flagged `END_OF_LOG` (no sweep comes after it).
+    pub fn log_ended(&self) -> bool {
+        self.log_ended
     }
 
     /// Stores a sweep (`SweepHeader` and its `[rows, 4]` payload, of which the first
@@ -571,13 +679,16 @@ impl OnlineCritic {
             ground,
         });
         self.newest_sweep_id = Some(sweep_id);
+        self.log_ended = header.frame.flags & FrameFlags::END_OF_LOG != 0;
         self.release(sweep_id);
         Ok(stats)
     }
 
     /// Stores a forecast (`TensorHeader` and its f32 `[2, T, L, W]` payload; channel 0,
     /// the occupancy logits, is copied) until its future sweeps are there. Evaluates
-    /// nothing: call [`Self::evaluate_ready`]. A refused forecast is counted.
+    /// nothing: call [`Self::evaluate_ready`]. A refused forecast is counted (and, in train
+    /// mode, reported as [`Unevaluable::Refused`]); a duplicate of a forecast still waiting
+    /// is counted and ignored.
     pub fn push_forecast(
         &mut self,
         header: &TensorHeader,
@@ -586,6 +697,7 @@ impl OnlineCritic {
         let result = self.accept_forecast(header, payload);
         if result.is_err() {
             self.counters.forecasts_refused += 1;
+            self.emit_unevaluated(header.frame, header.grid_from_sensor, Unevaluable::Refused);
         }
         result
     }
@@ -665,7 +777,9 @@ impl OnlineCritic {
 
     /// Evaluates every waiting forecast whose sweeps are all there, in increasing
     /// `sweep_id` order, and drops (and counts) those that can never be. A failed
-    /// evaluation is logged and counted; the others go on.
+    /// evaluation is logged and counted; the others go on. In train mode use
+    /// [`Self::resolve_ready_at_most`], which also reports the forecasts that leave without
+    /// an evaluation (this drops those reports).
     pub fn evaluate_ready(&mut self) -> Vec<Evaluation> {
         self.evaluate_ready_at_most(usize::MAX)
     }
@@ -673,10 +787,35 @@ impl OnlineCritic {
     /// [`Self::evaluate_ready`], stopping after `max` evaluations (the others stay ready
     /// for the next call), so that a caller can bound the time of one call.
     pub fn evaluate_ready_at_most(&mut self, max: usize) -> Vec<Evaluation> {
-        let mut out = Vec::new();
+        self.resolve_ready_at_most(max)
+            .into_iter()
+            .filter_map(|o| match o {
+                Outcome::Evaluated(e) => Some(e),
+                Outcome::Unevaluated(_) => None,
+            })
+            .collect()
+    }
+
+    /// Evaluates at most `max` waiting forecasts whose sweeps are all there and drops (and
+    /// counts) those that can never be; returns what became of the forecasts resolved so
+    /// far.
+    ///
+    /// Outside train mode: the evaluations only, in increasing `sweep_id` order.
+    ///
+    /// In train mode ([`CriticConfig::gradients`]) every forecast given to
+    /// [`Self::push_forecast`] comes out exactly once, evaluated or not (a duplicate of one
+    /// still waiting is not a new forecast), in increasing `sweep_id` order: forecasts are
+    /// resolved oldest first, and an outcome is held back while an older forecast still
+    /// waits (also those of forecasts dropped in [`Self::push_sweep`],
+    /// [`Self::push_forecast`] or [`Self::finish`], for which `max = 0` just collects).
+    /// Once the sweep flagged `END_OF_LOG` has come, a forecast whose future lies beyond it
+    /// is dropped ([`DiscardReason::EndOfLog`]) at once, so that a trainer waiting for it
+    /// never waits in vain.
+    pub fn resolve_ready_at_most(&mut self, max: usize) -> Vec<Outcome> {
+        let mut evaluated = 0;
         let mut i = 0;
-        while i < self.pending.len() && out.len() < max {
-            let resolution = resolve(
+        while i < self.pending.len() {
+            let mut resolution = resolve(
                 &self.sweeps,
                 &self.horizons_ms,
                 self.tolerance_ns,
@@ -684,42 +823,106 @@ impl OnlineCritic {
                 self.pending[i].frame.sweep_id,
                 &mut self.horizon_idx,
             );
+            if matches!(resolution, Resolution::Waiting) && self.log_ended {
+                resolution = Resolution::Hopeless(DiscardReason::EndOfLog);
+            }
             match resolution {
+                Resolution::Waiting if self.gradients => break,
                 Resolution::Waiting => i += 1,
                 Resolution::Hopeless(reason) => {
                     if let Some(f) = self.pending.remove(i) {
                         self.discard(f, reason);
                     }
                 }
+                Resolution::Ready { .. } if evaluated >= max => break,
                 Resolution::Ready { present } => {
                     let Some(f) = self.pending.remove(i) else {
                         break;
                     };
+                    evaluated += 1;
                     match self.evaluate(&f, present) {
                         Ok(ev) => {
                             self.counters.evaluated += 1;
+                            if let Some(g) = &ev.gradient {
+                                self.counters.gradients += 1;
+                                self.loss_sum += g.loss;
+                            }
                             tracing::debug!(
                                 sweep_id = ev.forecast.sweep_id,
                                 elapsed_ns = ev.elapsed_ns,
+                                loss = ev.gradient.as_ref().map(|g| g.loss),
                                 "forecast evaluated"
                             );
-                            out.push(ev);
+                            self.emit(Outcome::Evaluated(ev));
                         }
                         Err(e) => {
                             self.counters.evaluation_failures += 1;
                             tracing::warn!(error = %e, "forecast not evaluated");
+                            self.emit_unevaluated(f.frame, f.grid_from_sensor, Unevaluable::Failed);
                         }
                     }
                     self.spare_logits.push(f.logits);
                 }
             }
         }
-        out
+        self.take_outcomes()
+    }
+
+    /// The outcomes resolved so far that no older waiting forecast holds back (train mode;
+    /// outside it only evaluations are kept, and none is held back). Evaluates nothing.
+    pub fn take_outcomes(&mut self) -> Vec<Outcome> {
+        let limit = match (self.gradients, self.pending.front()) {
+            (true, Some(f)) => f.frame.sweep_id,
+            _ => u64::MAX,
+        };
+        let ready = self
+            .outbox
+            .iter()
+            .take_while(|o| !self.gradients || self.pending.is_empty() || o.sweep_id() < limit)
+            .count();
+        self.outbox.drain(..ready).collect()
+    }
+
+    /// Outcomes resolved but held back behind an older waiting forecast (train mode).
+    pub fn held_outcomes(&self) -> usize {
+        self.outbox.len()
+    }
+
+    /// Queues an outcome: in sweep id order in train mode (after those of the same id),
+    /// evaluations only and in evaluation order otherwise.
+    fn emit(&mut self, outcome: Outcome) {
+        if !self.gradients {
+            if matches!(outcome, Outcome::Evaluated(_)) {
+                self.outbox.push_back(outcome);
+            }
+            return;
+        }
+        let id = outcome.sweep_id();
+        let at = self.outbox.partition_point(|o| o.sweep_id() <= id);
+        self.outbox.insert(at, outcome);
+    }
+
+    fn emit_unevaluated(
+        &mut self,
+        forecast: FrameHeader,
+        grid_from_sensor: [f32; 12],
+        reason: Unevaluable,
+    ) {
+        if self.gradients {
+            self.emit(Outcome::Unevaluated(Unevaluated {
+                forecast,
+                grid_from_sensor,
+                reason,
+            }));
+        }
     }
 
     /// Gives an evaluation's buffers back for reuse.
     pub fn recycle(&mut self, evaluation: Evaluation) {
         self.spare_freespace.push(evaluation.freespace);
+        if let Some(g) = evaluation.gradient {
+            self.spare_grad.push(g.grad_occ);
+        }
     }
 
     /// The run so far: means per horizon and counters.
@@ -729,12 +932,16 @@ impl OnlineCritic {
             report: self.run.report(),
             counters: self.counters,
             pending: self.pending.len(),
+            mean_loss: (self.counters.gradients > 0)
+                .then(|| self.loss_sum / self.counters.gradients as f64),
         }
     }
 
     /// The end of the log: drops (and counts) every forecast still waiting, since its
     /// future sweeps will never come, and returns the run's summary. Call
-    /// [`Self::evaluate_ready`] first so that whatever can be evaluated is.
+    /// [`Self::resolve_ready_at_most`] (or [`Self::evaluate_ready`]) first so that whatever
+    /// can be evaluated is; in train mode, [`Self::take_outcomes`] after it gives the
+    /// forecasts dropped here (and everything still held back).
     pub fn finish(&mut self) -> CriticSummary {
         let left = self.pending.len();
         if left > 0 {
@@ -748,22 +955,27 @@ impl OnlineCritic {
             );
         }
         while let Some(f) = self.pending.pop_front() {
-            self.counters.count_discard(DiscardReason::EndOfLog);
-            self.spare_logits.push(f.logits);
+            self.discard(f, DiscardReason::EndOfLog);
         }
         self.summary()
     }
 
     fn discard(&mut self, f: PendingForecast, reason: DiscardReason) {
         self.counters.count_discard(reason);
-        if reason != DiscardReason::SourceRestart {
-            tracing::warn!(
+        match reason {
+            DiscardReason::SourceRestart => {}
+            DiscardReason::EndOfLog => tracing::debug!(
+                sweep_id = f.frame.sweep_id,
+                "forecast dropped: its future lies beyond the end of the log"
+            ),
+            _ => tracing::warn!(
                 sweep_id = f.frame.sweep_id,
                 ?reason,
                 discarded = self.counters.discarded(),
                 "forecast discarded: its future sweeps cannot arrive"
-            );
+            ),
         }
+        self.emit_unevaluated(f.frame, f.grid_from_sensor, Unevaluable::Discarded(reason));
         self.spare_logits.push(f.logits);
     }
 
@@ -784,6 +996,7 @@ impl OnlineCritic {
             self.recycle_sweep(s);
         }
         self.newest_sweep_id = None;
+        self.log_ended = false;
     }
 
     /// Releases the sweeps and forecasts older than the window before `newest`.
@@ -855,22 +1068,60 @@ impl OnlineCritic {
         }
         // One sample's own accumulator, so that a failure adds nothing to the run.
         let mut sample_acc = MetricsAccumulator::new(horizons)?;
-        let metrics = self
-            .evaluator
-            .evaluate(&self.dims, &f.logits, &self.rays, &mut sample_acc)
-            .map_err(|source| CriticError::Evaluate { sweep_id, source })?;
+        let evaluated = match self.variant {
+            LossVariant::Ours => {
+                self.evaluator
+                    .evaluate(&self.dims, &f.logits, &self.rays, &mut sample_acc)
+            }
+            LossVariant::Ff => {
+                self.ff_evaluator
+                    .evaluate(&self.dims, &f.logits, &self.rays, &mut sample_acc)
+            }
+        };
+        let metrics = evaluated.map_err(|source| CriticError::Evaluate { sweep_id, source })?;
+        let gt = match self.variant {
+            LossVariant::Ours => self.evaluator.gt_freespace(),
+            LossVariant::Ff => self.ff_evaluator.gt_freespace(),
+        };
+        let gradient = if self.gradients {
+            let mut grad_occ = self.spare_grad.pop().unwrap_or_default();
+            grad_occ.clear();
+            grad_occ.resize(f.logits.len(), 0.0);
+            // Ours: the raymax state of this evaluation (freespace logits, argmax, mask).
+            let loss = match self.variant {
+                LossVariant::Ours => {
+                    let raymax = self.evaluator.raymax();
+                    raymax
+                        .backward(gt, &mut grad_occ)
+                        .map(|loss| (loss, raymax.traversed()))
+                }
+                LossVariant::Ff => freespace_bce(gt, &f.logits, &mut grad_occ),
+            };
+            let (loss, cells) = loss.map_err(|e| CriticError::Evaluate {
+                sweep_id,
+                source: EvaluateError::Raycast(e),
+            })?;
+            Some(Gradient {
+                loss,
+                cells,
+                grad_occ,
+            })
+        } else {
+            None
+        };
         for (horizon, sample) in metrics.iter().enumerate() {
             self.run.add_metrics(horizon, sample)?;
         }
         let mut freespace = self.spare_freespace.pop().unwrap_or_default();
         freespace.clear();
-        freespace.extend_from_slice(self.evaluator.gt_freespace());
+        freespace.extend_from_slice(gt);
         Ok(Evaluation {
             forecast: f.frame,
             grid_from_sensor: f.grid_from_sensor,
             horizon_sweep_ids,
             metrics,
             freespace,
+            gradient,
             elapsed_ns: u64::try_from(watch.elapsed().as_nanos()).unwrap_or(u64::MAX),
         })
     }

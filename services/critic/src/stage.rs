@@ -1,27 +1,48 @@
 //! The critic as a stage process: forecasts and sweeps in, ground-truth freespace and
-//! metrics out, each forecast evaluated as soon as its future sweeps have arrived.
+//! metrics out, each forecast evaluated as soon as its future sweeps have arrived; in train
+//! mode also one loss gradient per forecast, back to the forecaster.
 //!
 //! Inputs: `--forecast` (the primary input, registered first: the runtime's lineage
 //! stamps, and so lock-step credits, follow it), `TensorHeader` + f32 `[2, T, L, W]`; and
 //! `--sweep`, `SweepHeader` + `[max_points, 4]` f32. Outputs: `--freespace`, i8
 //! `[T, L, W]` (-1 free, 0 unknown, 1 occupied), and `--metrics`, f32 `[T, 4]` (per
 //! horizon: BCE, F1 and AP over the traversed cells, abs-rel over the contour rays; NaN
-//! where undefined).
+//! where undefined); in train mode `--grad-occ`, f32 `[T, L, W]`. Every service is
+//! `--queue-depth` deep (default 2; the supervisor passes `lead + 2` in train mode).
 //!
 //! Each step drains the sweep queue without blocking and, if a forecast is complete,
 //! evaluates it and publishes its freespace and metrics (one evaluation per step, so that
 //! heartbeats go out in between); otherwise it waits (bounded) for a forecast, copies it
-//! into the [`OnlineCritic`], drains the sweeps again, and evaluates one complete forecast. Both carry the
-//! evaluated forecast's lineage (`sweep_id`, `sensor_time_ns`, `ingest_mono_ns`, flags
-//! without `END_OF_LOG`), a fresh `publish_mono_ns`, and the forecast's
-//! `grid_from_sensor`; they are published when the last horizon's sweep arrives, about
-//! 3 s after the forecast.
+//! into the [`OnlineCritic`], drains the sweeps again, and evaluates one complete forecast.
+//! Both carry the evaluated forecast's lineage (`sweep_id`, `sensor_time_ns`,
+//! `ingest_mono_ns`, flags without `END_OF_LOG`), a fresh `publish_mono_ns`, and the
+//! forecast's `grid_from_sensor`; they are published when the last horizon's sweep arrives,
+//! about 3 s (of log) after the forecast.
+//!
+//! `--variant ours|ff` says how the forecast's occupancy head is read, for the metrics and
+//! the loss ([`crate::loss`]): occupancy logits through raymax (default), or freespace
+//! logits directly (the FF baseline; the metrics then score `sigmoid(head)` as the freespace
+//! probability).
+//!
+//! **Train mode** (`--grad-occ NAME` given; absent, nothing of this happens): every forecast
+//! gets exactly ONE message on `NAME`, in `sweep_id` order: for an evaluated forecast, in
+//! the step of its evaluation, d(loss)/d(occupancy head) ([`crate::Gradient`]); for one that
+//! can never be evaluated (its future lies beyond the sweep flagged `END_OF_LOG`, a gap in
+//! its future sweeps, a refused forecast, a failed evaluation, ...) zeros flagged
+//! [`FrameFlags::NO_GRADIENT`], as soon as that is known. Lineage: the forecast's frame
+//! (`sweep_id`, `sensor_time_ns`, `ingest_mono_ns`, its flags copied, `END_OF_LOG`
+//! included), the service's own `sequence`, a fresh `publish_mono_ns`, the forecast's
+//! `grid_from_sensor`. The trainer waits for the gradient of forecast k before it sends
+//! forecast k + 1, so while a forecast waits for its future sweeps the stage waits on the
+//! sweep queue, not on the forecast queue, and evaluates the forecast in the step after its
+//! last sweep came.
 //!
 //! A forecast flagged `END_OF_LOG` ends the run: what can be evaluated is, the forecasts
-//! whose futures will never come are dropped and counted, and ONE last metrics message
-//! flagged `END_OF_LOG` (with the lineage of that forecast) carries the whole run's mean
-//! metrics per horizon (NaN where a horizon had no sample); then the stage is done. The
-//! summary is logged at INFO when the stage stops.
+//! whose futures will never come are dropped and counted (in train mode each gets its
+//! `NO_GRADIENT` message), and ONE last metrics message flagged `END_OF_LOG` (with the
+//! lineage of that forecast) carries the whole run's mean metrics per horizon (NaN where a
+//! horizon had no sample); then the stage is done. The summary is logged at INFO when the
+//! stage stops.
 //!
 //! The kernels run on a rayon pool of `--threads` threads (default 1: on the 2-core `cpu`
 //! profile the critic shares the machine with the forecaster).
@@ -31,16 +52,19 @@ use std::time::Duration;
 use occ_geom::{Grid, Profile};
 use occ_graph::{DEFAULT_MAX_POINTS, MAX_POINTS_LIMIT, MessageType};
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
-use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, edge_qos, sweep_spec};
+use occ_stage::edges::{
+    DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, grid_edge_spec, sweep_spec_depth,
+};
 use occ_stage::{InputId, Stage, StageContext, StageError, Step};
-use occ_transport::{Publisher, ServiceSpec, Subscriber};
+use occ_transport::{Publisher, Subscriber};
 
+use crate::loss::LossVariant;
 use crate::online::{
-    CriticConfig, DEFAULT_MARGIN_SWEEPS, Evaluation, METRICS_VALUES, OnlineCritic,
+    CriticConfig, DEFAULT_MARGIN_SWEEPS, Evaluation, METRICS_VALUES, OnlineCritic, Outcome,
 };
 
-/// Most sweeps taken from the queue in one drain (the queue holds 2; more only arrive
-/// while the critic evaluates), so that a step stays bounded.
+/// Most sweeps taken from the queue in one drain, so that a step stays bounded (a deeper
+/// train-mode queue is drained over several steps).
 const MAX_DRAIN_SWEEPS: usize = 8;
 
 /// Evaluations in one step (each takes tens of milliseconds on the `cpu` profile).
@@ -48,6 +72,9 @@ const MAX_EVALUATIONS_PER_STEP: usize = 1;
 
 /// Most rayon threads `--threads` accepts.
 const MAX_THREADS: usize = 64;
+
+/// Deepest queue `--queue-depth` accepts.
+pub const MAX_QUEUE_DEPTH: usize = 256;
 
 /// The critic stage's own arguments.
 #[derive(Debug, Clone, clap::Args)]
@@ -61,6 +88,9 @@ pub struct CriticArgs {
     /// Subscribers each service admits (must agree with the other endpoints).
     #[arg(long, default_value_t = DEFAULT_EDGE_SUBSCRIBERS)]
     pub subscribers: usize,
+    /// Queue depth of each service (the supervisor passes `lead + 2` in train mode).
+    #[arg(long, default_value_t = DEFAULT_QUEUE_DEPTH)]
+    pub queue_depth: usize,
     /// The forecast service to read (primary input).
     #[arg(long, default_value = MessageType::Forecast.name())]
     pub forecast: String,
@@ -73,6 +103,14 @@ pub struct CriticArgs {
     /// The metrics service to publish on.
     #[arg(long, default_value = MessageType::Metrics.name())]
     pub metrics: String,
+    /// Train mode: the service to send each forecast's loss gradient on (absent: no
+    /// gradients).
+    #[arg(long)]
+    pub grad_occ: Option<String>,
+    /// How the occupancy head is read, for metrics and loss: ours (occupancy logits,
+    /// raycast) or ff (freespace logits, no raycast).
+    #[arg(long, default_value = "ours")]
+    pub variant: String,
     /// Threads of the raycast kernels.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
@@ -88,10 +126,13 @@ impl CriticArgs {
             profile: "cpu".to_string(),
             max_points: DEFAULT_MAX_POINTS as usize,
             subscribers: DEFAULT_EDGE_SUBSCRIBERS,
+            queue_depth: DEFAULT_QUEUE_DEPTH,
             forecast: MessageType::Forecast.name().to_string(),
             sweep: MessageType::Sweep.name().to_string(),
             freespace: MessageType::Freespace.name().to_string(),
             metrics: MessageType::Metrics.name().to_string(),
+            grad_occ: None,
+            variant: LossVariant::Ours.name().to_string(),
             threads: 1,
             margin_sweeps: DEFAULT_MARGIN_SWEEPS,
         }
@@ -102,25 +143,6 @@ impl Default for CriticArgs {
     fn default() -> Self {
         Self::new()
     }
-}
-
-/// The service of a grid-shaped edge (`forecast`, `freespace`, `metrics`, ...) on `grid`:
-/// the message type's dtype and shape, [`edge_qos`]. Producer and consumers must agree.
-pub fn grid_edge_spec(
-    message: MessageType,
-    service: &str,
-    grid: &Grid,
-    graph_hash: &str,
-    subscribers: usize,
-) -> ServiceSpec {
-    let tensor = message.tensor_spec(grid, 0);
-    ServiceSpec::tensor(
-        service,
-        tensor.dtype,
-        &tensor.shape_u64(),
-        graph_hash,
-        edge_qos(subscribers),
-    )
 }
 
 /// The critic stage.
@@ -134,10 +156,13 @@ pub struct CriticStage {
     sweep_id: InputId,
     freespace: Publisher<TensorHeader>,
     metrics: Publisher<TensorHeader>,
+    /// Train mode.
+    grad_occ: Option<Publisher<TensorHeader>>,
     freespace_shape: [usize; 3],
     metrics_shape: [usize; 2],
     freespace_sequence: u64,
     metrics_sequence: u64,
+    grad_sequence: u64,
 }
 
 impl Stage for CriticStage {
@@ -158,6 +183,18 @@ impl Stage for CriticStage {
                 format!("{} is outside 1..={MAX_THREADS}", args.threads),
             ));
         }
+        if args.queue_depth == 0 || args.queue_depth > MAX_QUEUE_DEPTH {
+            return Err(StageError::config(
+                "--queue-depth",
+                format!("{} is outside 1..={MAX_QUEUE_DEPTH}", args.queue_depth),
+            ));
+        }
+        let variant = LossVariant::from_name(&args.variant).ok_or_else(|| {
+            StageError::config(
+                "--variant",
+                format!("unknown variant {:?} (ours or ff)", args.variant),
+            )
+        })?;
         let grid = Grid::profile(profile);
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(args.threads)
@@ -166,18 +203,28 @@ impl Stage for CriticStage {
             .map_err(|e| StageError::runtime("rayon pool", e))?;
         let mut config = CriticConfig::new(grid.clone());
         config.margin_sweeps = args.margin_sweeps;
+        config.variant = variant;
+        config.gradients = args.grad_occ.is_some();
         let critic = OnlineCritic::new(config).map_err(|e| StageError::config("--profile", e))?;
 
         let hash = ctx.args().graph_hash.clone();
-        let subs = args.subscribers;
-        let freespace_spec =
-            grid_edge_spec(MessageType::Freespace, &args.freespace, &grid, &hash, subs);
-        let metrics_spec = grid_edge_spec(MessageType::Metrics, &args.metrics, &grid, &hash, subs);
-        let forecast_spec =
-            grid_edge_spec(MessageType::Forecast, &args.forecast, &grid, &hash, subs);
-        let sweep_spec = sweep_spec(&args.sweep, args.max_points, &hash, subs);
+        let (subs, depth) = (args.subscribers, args.queue_depth);
+        let edge = |message: MessageType, service: &str| {
+            grid_edge_spec(message, service, &grid, &hash, subs, depth)
+        };
+        let freespace_spec = edge(MessageType::Freespace, &args.freespace);
+        let metrics_spec = edge(MessageType::Metrics, &args.metrics);
+        let forecast_spec = edge(MessageType::Forecast, &args.forecast);
+        let sweep_spec = sweep_spec_depth(&args.sweep, args.max_points, &hash, subs, depth);
         let freespace = ctx.transport().publisher::<TensorHeader>(&freespace_spec)?;
         let metrics = ctx.transport().publisher::<TensorHeader>(&metrics_spec)?;
+        let grad_occ = match &args.grad_occ {
+            Some(service) => Some(
+                ctx.transport()
+                    .publisher::<TensorHeader>(&edge(MessageType::GradOcc, service))?,
+            ),
+            None => None,
+        };
         // The forecast is the primary input: registered first.
         let forecast = ctx.transport().subscriber::<TensorHeader>(&forecast_spec)?;
         let forecast_id = ctx.input();
@@ -190,6 +237,9 @@ impl Stage for CriticStage {
             sweep = %args.sweep,
             freespace = %args.freespace,
             metrics = %args.metrics,
+            grad_occ = args.grad_occ.as_deref().unwrap_or("(none: not training)"),
+            %variant,
+            queue_depth = depth,
             threads = args.threads,
             window_sweeps = critic.window_sweeps(),
             "critic ready"
@@ -203,10 +253,12 @@ impl Stage for CriticStage {
             sweep_id,
             freespace,
             metrics,
+            grad_occ,
             freespace_shape: [t, l, w],
             metrics_shape: [t, METRICS_VALUES],
             freespace_sequence: 0,
             metrics_sequence: 0,
+            grad_sequence: 0,
         })
     }
 
@@ -217,25 +269,25 @@ impl Stage for CriticStage {
             return Ok(Step::Continue);
         }
         let timeout = ctx.wait_budget().min(Duration::from_millis(100));
-        let Some(sample) = ctx.receive(&self.forecast, self.forecast_id, timeout)? else {
-            return Ok(if sweeps > 0 {
+        // Train mode with a forecast waiting for its future: the trainer waits for its
+        // gradient before it sends the next forecast, so what comes next is a sweep.
+        let awaiting_sweeps = self.grad_occ.is_some() && self.critic.pending_forecasts() > 0;
+        if awaiting_sweeps && sweeps >= MAX_DRAIN_SWEEPS {
+            return Ok(Step::Continue); // more may be queued
+        }
+        let forecast_wait = if awaiting_sweeps {
+            Duration::ZERO
+        } else {
+            timeout
+        };
+        let Some(header) = self.take_forecast(ctx, forecast_wait)? else {
+            let got = awaiting_sweeps && self.take_sweep(ctx, timeout)?;
+            return Ok(if got || sweeps > 0 {
                 Step::Continue
             } else {
                 Step::Idle
             });
         };
-        let header = *sample.header();
-        let pushed = match sample.payload_f32() {
-            Ok(payload) => self
-                .critic
-                .push_forecast(&header, payload)
-                .map_err(|e| e.to_string()),
-            Err(e) => Err(e.to_string()),
-        };
-        drop(sample);
-        if let Err(error) = pushed {
-            tracing::warn!(sweep_id = header.frame.sweep_id, %error, "forecast skipped");
-        }
         // sweeps that came while waiting, before the forecast is acted on
         self.drain_sweeps(ctx)?;
         if header.frame.flags & FrameFlags::END_OF_LOG == 0 {
@@ -245,11 +297,15 @@ impl Stage for CriticStage {
         // end of log: evaluate whatever can be, drop the rest, publish the summary
         self.publish_ready(ctx, usize::MAX)?;
         let summary = self.critic.finish();
+        // train mode: the forecasts dropped at the end get their NO_GRADIENT messages
+        let left = self.critic.take_outcomes();
+        self.publish_outcomes(ctx, left)?;
         self.publish_metrics(ctx, &header.frame, header.grid_from_sensor, &summary.rows())?;
         tracing::info!(
             sweep_id = header.frame.sweep_id,
             evaluated = summary.counters.evaluated,
             discarded = summary.counters.discarded(),
+            gradients = summary.counters.gradients,
             "end of log: final metrics published"
         );
         Ok(Step::Done)
@@ -262,62 +318,134 @@ impl Stage for CriticStage {
 }
 
 impl CriticStage {
+    /// Waits at most `timeout` for a forecast and copies it into the critic (a refused one
+    /// is logged, and counted there); returns its header.
+    fn take_forecast(
+        &mut self,
+        ctx: &mut StageContext,
+        timeout: Duration,
+    ) -> Result<Option<TensorHeader>, StageError> {
+        let Some(sample) = ctx.receive(&self.forecast, self.forecast_id, timeout)? else {
+            return Ok(None);
+        };
+        let header = *sample.header();
+        let pushed = match sample.payload_f32() {
+            Ok(payload) => self
+                .critic
+                .push_forecast(&header, payload)
+                .map_err(|e| e.to_string()),
+            Err(e) => {
+                // refused as an empty payload, so that train mode still answers it
+                let _refused = self.critic.push_forecast(&header, &[]);
+                Err(e.to_string())
+            }
+        };
+        drop(sample);
+        if let Err(error) = pushed {
+            tracing::warn!(sweep_id = header.frame.sweep_id, %error, "forecast skipped");
+        }
+        Ok(Some(header))
+    }
+
     /// Takes the queued sweeps (without waiting) into the critic; returns how many.
     fn drain_sweeps(&mut self, ctx: &mut StageContext) -> Result<usize, StageError> {
         let mut taken = 0;
-        while taken < MAX_DRAIN_SWEEPS {
-            let Some(sample) = ctx.receive(&self.sweep, self.sweep_id, Duration::ZERO)? else {
-                break;
-            };
-            let header = *sample.header();
-            let pushed = match sample.payload_f32() {
-                Ok(rows) => self
-                    .critic
-                    .push_sweep(&header, rows)
-                    .map_err(|e| e.to_string()),
-                Err(e) => Err(e.to_string()),
-            };
-            // the sweep's memory goes back to ingest before any evaluation
-            drop(sample);
-            match pushed {
-                Ok(stats) => tracing::trace!(
-                    sweep_id = header.frame.sweep_id,
-                    kept = stats.kept,
-                    ground = stats.ground,
-                    "sweep stored"
-                ),
-                Err(error) => {
-                    tracing::warn!(sweep_id = header.frame.sweep_id, %error, "sweep skipped");
-                }
-            }
+        while taken < MAX_DRAIN_SWEEPS && self.take_sweep(ctx, Duration::ZERO)? {
             taken += 1;
         }
         Ok(taken)
     }
 
-    /// Evaluates at most `max` complete forecasts and publishes freespace and metrics for
-    /// each; returns how many.
+    /// Waits at most `timeout` for one sweep and takes it into the critic; whether one came.
+    fn take_sweep(
+        &mut self,
+        ctx: &mut StageContext,
+        timeout: Duration,
+    ) -> Result<bool, StageError> {
+        let Some(sample) = ctx.receive(&self.sweep, self.sweep_id, timeout)? else {
+            return Ok(false);
+        };
+        let header = *sample.header();
+        let pushed = match sample.payload_f32() {
+            Ok(rows) => self
+                .critic
+                .push_sweep(&header, rows)
+                .map_err(|e| e.to_string()),
+            Err(e) => Err(e.to_string()),
+        };
+        // the sweep's memory goes back to ingest before any evaluation
+        drop(sample);
+        match pushed {
+            Ok(stats) => tracing::trace!(
+                sweep_id = header.frame.sweep_id,
+                kept = stats.kept,
+                ground = stats.ground,
+                "sweep stored"
+            ),
+            Err(error) => {
+                tracing::warn!(sweep_id = header.frame.sweep_id, %error, "sweep skipped");
+            }
+        }
+        Ok(true)
+    }
+
+    /// Evaluates at most `max` complete forecasts and publishes what became of the
+    /// forecasts resolved ([`Self::publish_outcomes`]); returns how many.
     fn publish_ready(&mut self, ctx: &mut StageContext, max: usize) -> Result<usize, StageError> {
         let critic = &mut self.critic;
-        let evaluations = self.pool.install(|| critic.evaluate_ready_at_most(max));
-        let published = evaluations.len();
-        for evaluation in evaluations {
-            let mut frame = evaluation.forecast;
-            // only the final summary carries END_OF_LOG
-            frame.flags &= !FrameFlags::END_OF_LOG;
-            self.publish_freespace(ctx, &frame, &evaluation)?;
-            self.publish_metrics(
-                ctx,
-                &frame,
-                evaluation.grid_from_sensor,
-                &evaluation.metrics_rows(),
-            )?;
-            tracing::debug!(
-                sweep_id = frame.sweep_id,
-                elapsed_ns = evaluation.elapsed_ns,
-                "freespace and metrics published"
-            );
-            self.critic.recycle(evaluation);
+        let outcomes = self.pool.install(|| critic.resolve_ready_at_most(max));
+        self.publish_outcomes(ctx, outcomes)
+    }
+
+    /// Publishes, for each evaluated forecast, its gradient (train mode), freespace and
+    /// metrics, and for each forecast that left without an evaluation (train mode only) its
+    /// `NO_GRADIENT` message; returns how many outcomes.
+    fn publish_outcomes(
+        &mut self,
+        ctx: &mut StageContext,
+        outcomes: Vec<Outcome>,
+    ) -> Result<usize, StageError> {
+        let published = outcomes.len();
+        for outcome in outcomes {
+            match outcome {
+                Outcome::Evaluated(evaluation) => {
+                    // the trainer waits for this one: first
+                    self.publish_gradient(
+                        ctx,
+                        &evaluation.forecast,
+                        evaluation.grid_from_sensor,
+                        evaluation
+                            .gradient
+                            .as_ref()
+                            .map(|g| (g.grad_occ.as_slice(), g.loss)),
+                    )?;
+                    let mut frame = evaluation.forecast;
+                    // only the final summary carries END_OF_LOG
+                    frame.flags &= !FrameFlags::END_OF_LOG;
+                    self.publish_freespace(ctx, &frame, &evaluation)?;
+                    self.publish_metrics(
+                        ctx,
+                        &frame,
+                        evaluation.grid_from_sensor,
+                        &evaluation.metrics_rows(),
+                    )?;
+                    tracing::debug!(
+                        sweep_id = frame.sweep_id,
+                        elapsed_ns = evaluation.elapsed_ns,
+                        loss = evaluation.gradient.as_ref().map(|g| g.loss),
+                        "freespace and metrics published"
+                    );
+                    self.critic.recycle(evaluation);
+                }
+                Outcome::Unevaluated(u) => {
+                    tracing::debug!(
+                        sweep_id = u.forecast.sweep_id,
+                        reason = ?u.reason,
+                        "no gradient for this forecast"
+                    );
+                    self.publish_gradient(ctx, &u.forecast, u.grid_from_sensor, None)?;
+                }
+            }
         }
         Ok(published)
     }
@@ -332,6 +460,42 @@ impl CriticStage {
             flags: forecast.flags,
             reserved: 0,
         }
+    }
+
+    /// Train mode: the gradient of `forecast`, or (`None`) zeros flagged `NO_GRADIENT`; the
+    /// forecast's flags copied. Nothing outside train mode.
+    fn publish_gradient(
+        &mut self,
+        ctx: &mut StageContext,
+        forecast: &FrameHeader,
+        grid_from_sensor: [f32; 12],
+        gradient: Option<(&[f32], f64)>,
+    ) -> Result<(), StageError> {
+        let mut frame = self.lineage(forecast, self.grad_sequence);
+        let Some(publisher) = &self.grad_occ else {
+            return Ok(());
+        };
+        let values = self.freespace_shape.iter().product::<usize>();
+        let gradient = gradient.filter(|(g, _)| g.len() == values);
+        match gradient {
+            // the trainer's progress shows the loss
+            Some((_, loss)) => frame.set_loss(loss as f32),
+            None => frame.flags |= FrameFlags::NO_GRADIENT,
+        }
+        let gradient = gradient.map(|(g, _)| g);
+        let mut loan = publisher.loan(values * size_of::<f32>())?;
+        ctx.stamp_publish(&mut frame);
+        *loan.header_mut() =
+            TensorHeader::new(frame, DType::F32, &self.freespace_shape, grid_from_sensor)
+                .ok_or_else(|| StageError::runtime("tensor header", "rank above MAX_RANK"))?;
+        let out = loan.payload_f32_mut()?;
+        match gradient {
+            Some(g) => out.copy_from_slice(g),
+            None => out.fill(0.0),
+        }
+        loan.send()?;
+        self.grad_sequence += 1;
+        Ok(())
     }
 
     fn publish_freespace(

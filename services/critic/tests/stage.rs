@@ -11,11 +11,11 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use occ_clock::Stopwatch;
-use occ_critic::{CriticArgs, CriticStage, grid_edge_spec};
+use occ_critic::{CriticArgs, CriticStage};
 use occ_geom::{Grid, Profile};
 use occ_graph::MessageType;
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
-use occ_stage::edges::sweep_spec;
+use occ_stage::edges::{DEFAULT_QUEUE_DEPTH, grid_edge_spec, sweep_spec};
 use occ_stage::{
     LineageStamp, StageArgs, StageExit, StatusWatcher, SystemMonotonicClock, run_stage_with,
     stamps_spec,
@@ -132,7 +132,8 @@ fn stage_publishes_freespace_and_metrics_with_lineage_and_ends_with_a_summary() 
         watcher.wait_ready(WAIT).unwrap().is_some(),
         "critic not ready"
     );
-    let edge = |m: MessageType| grid_edge_spec(m, m.name(), &grid, HASH, SUBSCRIBERS);
+    let edge =
+        |m: MessageType| grid_edge_spec(m, m.name(), &grid, HASH, SUBSCRIBERS, DEFAULT_QUEUE_DEPTH);
     let sweeps = transport
         .publisher::<SweepHeader>(&sweep_spec("sweep", MAX_POINTS, HASH, SUBSCRIBERS))
         .unwrap();
@@ -315,6 +316,20 @@ fn bad_arguments_are_configuration_errors() {
                 ..CriticArgs::new()
             },
         ),
+        (
+            "variant",
+            CriticArgs {
+                variant: "il".to_string(),
+                ..CriticArgs::new()
+            },
+        ),
+        (
+            "queue depth",
+            CriticArgs {
+                queue_depth: 0,
+                ..CriticArgs::new()
+            },
+        ),
     ] {
         let stage_args = StageArgs::new(prefix.clone(), "critic");
         let outcome =
@@ -347,6 +362,9 @@ fn the_binary_prints_its_flags() {
         "--max-points",
         "--subscribers",
         "--threads",
+        "--grad-occ",
+        "--variant",
+        "--queue-depth",
     ] {
         assert!(help.contains(flag), "{flag} missing from\n{help}");
     }

@@ -17,6 +17,7 @@ mod error;
 mod onnx;
 mod persistence;
 pub mod stage;
+pub mod trainable;
 
 pub use bench::bench;
 pub use error::ForecastError;

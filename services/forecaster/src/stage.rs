@@ -16,10 +16,11 @@ use std::time::Duration;
 use occ_geom::{Grid, Profile};
 use occ_graph::MessageType;
 use occ_msg::{DType, FrameFlags, FrameHeader, TensorHeader};
-use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, edge_qos};
+use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, grid_edge_spec};
 use occ_stage::{InputId, Stage, StageContext, StageError, Step};
-use occ_transport::{Publisher, ServiceSpec, Subscriber};
+use occ_transport::{Publisher, Subscriber};
 
+use crate::trainable::{TrainArgs, TrainableBackend};
 use crate::{Backend, OnnxForecaster, Persistence};
 
 /// Which backend the stage runs.
@@ -29,6 +30,8 @@ pub enum BackendKind {
     Persistence,
     /// An ONNX model (`--model`) run by tract.
     Onnx,
+    /// The trainable network (train mode): `--model` resumes a checkpoint.
+    Trainable,
 }
 
 /// The forecaster stage's own arguments.
@@ -55,28 +58,20 @@ pub struct ForecasterArgs {
     /// Subscribers each service admits (must agree with the other endpoints).
     #[arg(long, default_value_t = DEFAULT_EDGE_SUBSCRIBERS)]
     pub subscribers: usize,
-}
-
-/// The service of message type `message` on `grid`, with the edge QoS.
-pub fn edge_spec(
-    message: MessageType,
-    service: &str,
-    grid: &Grid,
-    graph_hash: &str,
-    subscribers: usize,
-) -> ServiceSpec {
-    let tensor = message.tensor_spec(grid, 0);
-    ServiceSpec::tensor(
-        service,
-        tensor.dtype,
-        &tensor.shape_u64(),
-        graph_hash,
-        edge_qos(subscribers),
-    )
+    /// Queue depth of each service (the supervisor passes `lead + 2` in train mode).
+    #[arg(long, default_value_t = DEFAULT_QUEUE_DEPTH)]
+    pub queue_depth: usize,
+    /// Training settings (`--backend trainable`).
+    #[command(flatten)]
+    pub train: TrainArgs,
 }
 
 fn load_backend(args: &ForecasterArgs, grid: &Grid) -> Result<Box<dyn Backend>, StageError> {
     match args.backend {
+        BackendKind::Trainable => Err(StageError::config(
+            "--backend",
+            "trainable is not an inference backend",
+        )),
         BackendKind::Persistence => Ok(Box::new(Persistence::new(grid))),
         BackendKind::Onnx => {
             let Some(model) = &args.model else {
@@ -94,7 +89,8 @@ fn load_backend(args: &ForecasterArgs, grid: &Grid) -> Result<Box<dyn Backend>, 
 
 /// The forecaster stage.
 pub struct ForecasterStage {
-    backend: Box<dyn Backend>,
+    backend: Option<Box<dyn Backend>>,
+    trainable: Option<TrainableBackend>,
     input: Subscriber<TensorHeader>,
     input_id: InputId,
     output: Publisher<TensorHeader>,
@@ -119,29 +115,45 @@ impl Stage for ForecasterStage {
         let profile =
             Profile::from_name(&args.profile).map_err(|e| StageError::config("--profile", e))?;
         let grid = Grid::profile(profile);
-        let backend = load_backend(&args, &grid)?;
         let hash = ctx.args().graph_hash.clone();
-        let in_spec = edge_spec(
+        let in_spec = grid_edge_spec(
             MessageType::BevInput,
             &args.bev_input,
             &grid,
             &hash,
             args.subscribers,
+            args.queue_depth,
         );
-        let out_spec = edge_spec(
+        let out_spec = grid_edge_spec(
             MessageType::Forecast,
             &args.forecast,
             &grid,
             &hash,
             args.subscribers,
+            args.queue_depth,
         );
         let output = ctx.transport().publisher::<TensorHeader>(&out_spec)?;
         let input = ctx.transport().subscriber::<TensorHeader>(&in_spec)?;
         let input_id = ctx.input();
+        let (backend, trainable) = if args.backend == BackendKind::Trainable {
+            let trainable = TrainableBackend::open(
+                ctx,
+                &grid,
+                profile == Profile::Reference,
+                args.model.as_ref(),
+                &args.train,
+                args.subscribers,
+                args.queue_depth,
+            )?;
+            (None, Some(trainable))
+        } else {
+            (Some(load_backend(&args, &grid)?), None)
+        };
         let [t, l, w] = grid.forecast_shape();
         tracing::info!(profile = %args.profile, backend = ?args.backend, model = ?args.model, threads = args.threads, "forecaster ready");
         Ok(Self {
             backend,
+            trainable,
             input,
             input_id,
             output,
@@ -152,6 +164,22 @@ impl Stage for ForecasterStage {
     }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
+        if let Some(trainer) = &mut self.trainable
+            && trainer.is_awaiting()
+        {
+            return match trainer.poll_gradients(ctx)? {
+                Some(frame) => {
+                    ctx.set_lineage(&frame);
+                    if frame.flags & FrameFlags::END_OF_LOG != 0 {
+                        trainer.finish(true)?;
+                        tracing::info!(sweep_id = frame.sweep_id, "end of log");
+                        return Ok(Step::Done);
+                    }
+                    Ok(Step::Continue)
+                }
+                None => Ok(Step::Idle),
+            };
+        }
         let timeout = ctx.wait_budget().min(Duration::from_millis(100));
         let Some(sample) = ctx.receive(&self.input, self.input_id, timeout)? else {
             return Ok(Step::Idle);
@@ -171,9 +199,15 @@ impl Stage for ForecasterStage {
         {
             let out = loan.payload_f32_mut()?;
             let (logits, residual) = out.split_at_mut(self.out_len / 2);
-            self.backend
-                .forecast(sample.payload(), logits, residual)
-                .map_err(|e| StageError::runtime("forecast", e))?;
+            match (&mut self.backend, &mut self.trainable) {
+                (Some(backend), _) => backend
+                    .forecast(sample.payload(), logits, residual)
+                    .map_err(|e| StageError::runtime("forecast", e))?,
+                (None, Some(trainer)) => {
+                    trainer.forward(header.frame, sample.payload(), logits, residual)?;
+                }
+                (None, None) => return Err(StageError::runtime("forecast", "no backend")),
+            }
         }
         drop(sample);
         ctx.stamp_publish(&mut frame);
@@ -181,10 +215,21 @@ impl Stage for ForecasterStage {
         *loan.header_mut() = tensor;
         loan.send()?;
         self.sequence += 1;
+        if self.trainable.is_some() {
+            // the frame is done when its gradients have been applied
+            return Ok(Step::Idle);
+        }
         if header.frame.flags & FrameFlags::END_OF_LOG != 0 {
             tracing::info!(sweep_id = header.frame.sweep_id, "end of log");
             return Ok(Step::Done);
         }
         Ok(Step::Continue)
+    }
+
+    fn stop(&mut self, _ctx: &mut StageContext) -> Result<(), StageError> {
+        if let Some(trainer) = &mut self.trainable {
+            trainer.finish(true)?;
+        }
+        Ok(())
     }
 }

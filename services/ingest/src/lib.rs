@@ -32,7 +32,9 @@ use std::time::Duration;
 use occ_geom::Pose;
 use occ_graph::{DEFAULT_MAX_POINTS, MAX_POINTS_LIMIT, Pace};
 use occ_msg::{FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader};
-pub use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, edge_qos, sweep_spec};
+pub use occ_stage::edges::{
+    DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, edge_qos, sweep_spec, sweep_spec_depth,
+};
 use occ_stage::{LineageStamp, Stage, StageContext, StageError, Step, stamps_spec};
 use occ_transport::{Publisher, Subscriber};
 
@@ -95,6 +97,9 @@ pub struct IngestArgs {
     /// Subscribers the sweep service admits (must agree with its consumers).
     #[arg(long, default_value_t = DEFAULT_EDGE_SUBSCRIBERS)]
     pub subscribers: usize,
+    /// Queue depth of the sweep service (the supervisor passes `lead + 2` in train mode).
+    #[arg(long, default_value_t = DEFAULT_QUEUE_DEPTH)]
+    pub queue_depth: usize,
     /// Lock-step: the nodes whose stamps pace the replay (comma-separated).
     #[arg(long, value_delimiter = ',')]
     pub credit_from: Vec<String>,
@@ -429,11 +434,12 @@ impl Stage for IngestStage {
                 )?
             }
         };
-        let spec = sweep_spec(
+        let spec = sweep_spec_depth(
             &args.sweep,
             args.max_points,
             &ctx.args().graph_hash,
             args.subscribers,
+            args.queue_depth,
         );
         let publisher = ctx.transport().publisher::<SweepHeader>(&spec)?;
         let credits = Credits::open(ctx, &args)?;

@@ -25,7 +25,7 @@ use std::time::Duration;
 use occ_geom::{Grid, Profile};
 use occ_graph::MessageType;
 use occ_msg::{DType, FrameFlags, FrameHeader, TensorHeader};
-use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, edge_qos};
+use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, grid_edge_spec};
 use occ_stage::{InputId, Stage, StageContext, StageError, Step};
 use occ_transport::{Received, ServiceSpec, Subscriber};
 
@@ -73,6 +73,9 @@ pub struct RecorderArgs {
     /// Subscribers each service admits (must agree with the other endpoints).
     #[arg(long, default_value_t = DEFAULT_EDGE_SUBSCRIBERS)]
     pub subscribers: usize,
+    /// Queue depth of each service (the supervisor passes `lead + 2` in train mode).
+    #[arg(long, default_value_t = DEFAULT_QUEUE_DEPTH)]
+    pub queue_depth: usize,
     /// After the forecasts' END_OF_LOG, how long to wait for the plans' and metrics' end
     /// markers before finishing anyway, in milliseconds; 0 waits until stopped.
     #[arg(long, default_value_t = 30_000)]
@@ -99,6 +102,7 @@ impl RecorderArgs {
             metrics: MessageType::Metrics.name().to_string(),
             frame: DEFAULT_FRAME.to_string(),
             subscribers: DEFAULT_EDGE_SUBSCRIBERS,
+            queue_depth: DEFAULT_QUEUE_DEPTH,
             end_grace_ms: 30_000,
             grids_every: 1,
             cost_every: DEFAULT_COST_EVERY,
@@ -115,8 +119,8 @@ impl RecorderArgs {
     }
 }
 
-/// The service of a graph edge carrying `message` on `grid`: dtype and shape of
-/// [`MessageType::tensor_spec`], [`edge_qos`] (as every producer builds it).
+/// The service of a graph edge carrying `message` on `grid` with two-deep queues, as
+/// every producer builds it ([`grid_edge_spec`]).
 pub fn edge_spec(
     message: MessageType,
     service: &str,
@@ -124,13 +128,13 @@ pub fn edge_spec(
     graph_hash: &str,
     subscribers: usize,
 ) -> ServiceSpec {
-    let tensor = message.tensor_spec(grid, 0);
-    ServiceSpec::tensor(
+    grid_edge_spec(
+        message,
         service,
-        tensor.dtype,
-        &tensor.shape_u64(),
+        grid,
         graph_hash,
-        edge_qos(subscribers),
+        subscribers,
+        DEFAULT_QUEUE_DEPTH,
     )
 }
 
@@ -512,7 +516,9 @@ impl Stage for RecorderStage {
                 "the primary input is required",
             ));
         }
-        let spec = |m, name: &str| edge_spec(m, name, &grid, &hash, args.subscribers);
+        let spec = |m, name: &str| {
+            grid_edge_spec(m, name, &grid, &hash, args.subscribers, args.queue_depth)
+        };
         // the primary input first: its InputId(0) names the lineage stamps
         let forecast = ctx
             .transport()

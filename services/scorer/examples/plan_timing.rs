@@ -22,6 +22,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         ScorerConfig {
             candidates: CandidateSource::Sampler { count },
             seed: 0,
+            ..ScorerConfig::default()
         },
     )?;
     let mut ms = Vec::with_capacity(frames);

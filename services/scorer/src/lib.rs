@@ -2,15 +2,21 @@
 //! forecast it publishes the best plan.
 //!
 //! - [`Scorer`]: the core, without transport. [`Scorer::push_pose`] keeps the last
-//!   [`POSE_HISTORY`] sweep poses by sweep id; [`Scorer::ego_state`] estimates speed and
+//!   [`POSE_HISTORY`] sweep poses by sweep id ([`train_pose_history`] in train mode); [`Scorer::ego_state`] estimates speed and
 //!   curvature at a forecast's present sweep by finite differences over up to [`EGO_POSES`]
 //!   poses (fallback at the first sweep: a stationary ego); [`Scorer::plan`] draws candidates
 //!   (the seeded sampler, [`DEFAULT_CANDIDATES`] per frame, or a data-driven [`occ_plan::Bank`])
 //!   with the per-frame seed [`frame_seed`]`(seed, sweep_id)`, scores them on the forecast's
 //!   heads (`clamp(residual + 200 σ(logit), ±1000)` summed over the waypoints' cells) and returns
 //!   the argmin.
+//! - Training (ALGORITHMS.md §6, the planning half of the multi-task loss): [`Scorer::expert`]
+//!   gives the expert trajectory of a forecast (the logged future poses at the horizons, up to
+//!   3 s ahead, in the present sensor frame) or says it must wait or never comes;
+//!   [`Scorer::grad_cost`] computes the max-margin loss with the L2 margin over the plan's own
+//!   candidates and writes d(loss)/d(residual cost) `[T_out, L, W]` densely.
 //! - [`ScorerStage`]: the stage process (`--forecast`, `--sweep`, `--plan`, `--bank`,
-//!   `--candidates`, `--seed`, `--profile`, `--max-points`, `--subscribers`).
+//!   `--candidates`, `--seed`, `--profile`, `--max-points`, `--subscribers`, `--queue-depth`;
+//!   train mode: `--grad-cost`, `--lead-sweeps`).
 //!
 //! Frame of the plan: occ-plan's reference frame, the sensor frame of the forecast's present
 //! sweep: x right, y forward (metres); heading the yaw about +z, 0 facing +y (forward), positive
@@ -21,8 +27,9 @@ mod scorer;
 pub mod stage;
 
 pub use scorer::{
-    CandidateSource, DEFAULT_CANDIDATES, EGO_POSES, EgoEstimate, EgoSource, MAX_POSE_SPAN_NS,
-    PLAN_VALUES, POSE_HISTORY, PlanOut, Scorer, ScorerConfig, ScorerError, frame_seed,
+    CandidateSource, DEFAULT_CANDIDATES, EGO_POSES, EgoEstimate, EgoSource, Expert,
+    MAX_POSE_SPAN_NS, NoExpert, PLAN_VALUES, POSE_HISTORY, PlanLoss, PlanOut, Scorer, ScorerConfig,
+    ScorerError, frame_seed, train_pose_history,
 };
 pub use stage::{ScorerArgs, ScorerStage};
 

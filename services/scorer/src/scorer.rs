@@ -5,17 +5,28 @@ use std::collections::BTreeMap;
 
 use occ_geom::{Grid, Pose};
 use occ_plan::{
-    Bank, Candidates, CostSource, EgoState, PlanError, Sampler, SamplerConfig, SplitMix64,
-    Trajectory, ego_state_from_poses, horizon_stamps_s,
+    Bank, Candidates, CostSource, EgoState, Margin, PlanError, Sampler, SamplerConfig, SplitMix64,
+    Trajectory, Waypoint, cell_cost_grad, ego_state_from_poses, expert_trajectory,
+    horizon_stamps_s, max_margin_loss,
 };
 
 /// Candidates drawn per frame by default: the paper's test-time count (ALGORITHMS.md §6), the
 /// same as `occ bench plan`'s default (0.69 ms per frame on the cpu profile, BENCHMARKS.md).
 pub const DEFAULT_CANDIDATES: usize = 2000;
 
-/// Poses kept in the history (by sweep id); more than [`EGO_POSES`] so that a forecast that
-/// trails the sweeps by a few frames still finds its own pose.
+/// Poses kept in the history (by sweep id) outside training; more than [`EGO_POSES`] so that a
+/// forecast that trails the sweeps by a few frames still finds its own pose. In train mode the
+/// history is [`train_pose_history`] (the lead and the expert's future on top of this).
 pub const POSE_HISTORY: usize = 8;
+
+/// The pose history of train mode: [`POSE_HISTORY`] plus the larger of `lead_sweeps` (how far
+/// ingest runs ahead of the forecasts) and the longest horizon in sweeps (how far the expert's
+/// future reaches), so that a waiting forecast's present and future poses are still held when
+/// the last of them arrives.
+pub fn train_pose_history(grid: &Grid, lead_sweeps: usize) -> usize {
+    let longest = grid.horizon_sweeps().last().copied().unwrap_or(0);
+    POSE_HISTORY + lead_sweeps.max(longest)
+}
 
 /// Poses the ego state is estimated from: the present and the two before it (a second-order
 /// backward difference, [`ego_state_from_poses`]).
@@ -71,6 +82,25 @@ pub enum ScorerError {
         /// Why.
         reason: String,
     },
+    /// The gradient output slice is not `[T_out, L, W]`.
+    #[error("gradient output: expected {expected} f32 values ([T_out, L, W]), got {got}")]
+    GradLength {
+        /// Values the gradient has.
+        expected: usize,
+        /// Values given.
+        got: usize,
+    },
+    /// The loss touched a NaN or infinite cost (the forecast is NaN at the expert's or the
+    /// maximiser's cells): no gradient.
+    #[error("max-margin loss: non-finite cost at {what} cell {index} (loss {loss})")]
+    NonFiniteLoss {
+        /// `expert` or `candidate`.
+        what: &'static str,
+        /// Flat `[T, L, W]` index of the cell.
+        index: usize,
+        /// The loss value computed.
+        loss: f64,
+    },
     /// The planner refused (for example: every candidate's cost is NaN).
     #[error(transparent)]
     Plan(#[from] PlanError),
@@ -95,6 +125,9 @@ pub struct ScorerConfig {
     pub candidates: CandidateSource,
     /// Base seed; the seed of a frame is [`frame_seed`]`(seed, sweep_id)`.
     pub seed: u64,
+    /// Poses kept (at least [`EGO_POSES`]): [`POSE_HISTORY`], or in train mode
+    /// [`train_pose_history`].
+    pub pose_history: usize,
 }
 
 impl Default for ScorerConfig {
@@ -104,6 +137,7 @@ impl Default for ScorerConfig {
                 count: DEFAULT_CANDIDATES,
             },
             seed: 0,
+            pose_history: POSE_HISTORY,
         }
     }
 }
@@ -188,6 +222,63 @@ impl PlanOut {
     }
 }
 
+/// Why a forecast's expert trajectory can never be had (its gradient message is then
+/// `NO_GRADIENT`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoExpert {
+    /// A needed sweep lies after the sweep flagged END_OF_LOG.
+    PastEndOfLog {
+        /// The sweep needed.
+        needed: u64,
+        /// The END_OF_LOG sweep.
+        last: u64,
+    },
+    /// A needed sweep is missing although a later one is held, or the END_OF_LOG sweep has
+    /// been seen (sweeps arrive in increasing id): a gap in the log, a dropped sample, a pose
+    /// refused as non-finite, or a pose evicted from the history.
+    Gap {
+        /// The sweep needed.
+        needed: u64,
+    },
+    /// A needed sweep's sensor time is more than half a sweep period off its horizon (the log
+    /// skipped sweeps without a gap in the ids).
+    TimeMismatch {
+        /// The sweep.
+        sweep_id: u64,
+        /// Its time after the present sweep, ns.
+        after_ns: i64,
+        /// The horizon's, ns.
+        horizon_ns: i64,
+    },
+}
+
+/// The expert trajectory of a forecast, as far as the pose history tells.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Expert {
+    /// Every pose is there: one waypoint per horizon in the present sensor frame.
+    Ready(Trajectory),
+    /// Sweep `needed` (the first missing one) has not come yet; it still may.
+    Waiting {
+        /// The first sweep missing.
+        needed: u64,
+    },
+    /// The poses will never all be there.
+    Impossible(NoExpert),
+}
+
+/// The max-margin loss of one forecast (what [`Scorer::grad_cost`] returns besides the dense
+/// gradient).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlanLoss {
+    /// `max_k Σ_t relu(C_e[t] - C_k[t] + |w_k[t] - w_e[t]|₂)` (≥ 0).
+    pub loss: f64,
+    /// The maximising candidate (lowest index among ties).
+    pub argmax: usize,
+    /// Horizons whose term is positive (each puts +1 at the expert's cell and -1 at the
+    /// maximiser's, through the clamp).
+    pub violated: usize,
+}
+
 #[derive(Debug, Clone, Copy)]
 struct PoseSample {
     sensor_time_ns: i64,
@@ -210,15 +301,24 @@ pub struct Scorer {
     sampler: Sampler,
     seed: u64,
     poses: BTreeMap<u64, PoseSample>,
+    pose_history: usize,
+    end_of_log: Option<u64>,
     candidates: Candidates,
     scores: Vec<f64>,
 }
 
 impl Scorer {
     /// A scorer over `grid`. A bank must have the grid's horizons as its stamps and at least one
-    /// bucket that can serve queries; a sampler count must be at least 1.
+    /// bucket that can serve queries; a sampler count must be at least 1; the pose history at
+    /// least [`EGO_POSES`].
     pub fn new(grid: Grid, config: ScorerConfig) -> Result<Self, ScorerError> {
         let stamps_s = horizon_stamps_s(&grid);
+        if config.pose_history < EGO_POSES {
+            return Err(ScorerError::Config {
+                field: "pose history",
+                reason: format!("{} poses, at least {EGO_POSES} needed", config.pose_history),
+            });
+        }
         match &config.candidates {
             CandidateSource::Sampler { count: 0 } => {
                 return Err(ScorerError::Config {
@@ -268,6 +368,8 @@ impl Scorer {
             sampler: Sampler::new(SamplerConfig::default())?,
             seed: config.seed,
             poses: BTreeMap::new(),
+            pose_history: config.pose_history,
+            end_of_log: None,
             scores: Vec::with_capacity(capacity),
         })
     }
@@ -301,10 +403,34 @@ impl Scorer {
         self.poses.len()
     }
 
+    /// Poses kept at most ([`ScorerConfig::pose_history`]).
+    pub fn pose_history(&self) -> usize {
+        self.pose_history
+    }
+
+    /// The newest sweep id whose pose is held.
+    pub fn newest_pose(&self) -> Option<u64> {
+        self.poses.last_key_value().map(|(&id, _)| id)
+    }
+
+    /// The candidates of the last [`Scorer::plan`] (the set the plan was chosen from; the
+    /// loss of that forecast is taken over the same set).
+    pub fn candidates(&self) -> &Candidates {
+        &self.candidates
+    }
+
+    /// Notes that sweep `sweep_id` is the last of the log (it carried `END_OF_LOG`): no later
+    /// sweep will come, so a forecast needing one has no expert ([`NoExpert::PastEndOfLog`]).
+    /// Forgotten when the history is cleared (a restarted source).
+    pub fn set_end_of_log(&mut self, sweep_id: u64) {
+        self.end_of_log = Some(sweep_id);
+    }
+
     /// Adds the pose of a sweep (`world_from_sensor` at `sensor_time_ns`). Sweeps arrive in
     /// increasing id on one edge; a lower id than the newest held means the source restarted,
-    /// and the history is cleared first. The same id again replaces its pose. Only the last
-    /// [`POSE_HISTORY`] poses are kept. A non-finite pose is refused and not kept.
+    /// and the history (and the end-of-log mark) is cleared first. The same id again replaces
+    /// its pose. Only the last [`ScorerConfig::pose_history`] poses are kept. A non-finite pose
+    /// is refused and not kept.
     pub fn push_pose(
         &mut self,
         sweep_id: u64,
@@ -327,6 +453,7 @@ impl Scorer {
         {
             tracing::debug!(sweep_id, "sweep id went back: pose history cleared");
             self.poses.clear();
+            self.end_of_log = None;
         }
         self.poses.insert(
             sweep_id,
@@ -335,7 +462,7 @@ impl Scorer {
                 world_from_sensor,
             },
         );
-        while self.poses.len() > POSE_HISTORY {
+        while self.poses.len() > self.pose_history {
             self.poses.pop_first();
         }
         Ok(())
@@ -450,6 +577,149 @@ impl Scorer {
             candidates: self.candidates.len(),
             nan_candidates: self.scores.iter().filter(|c| c.is_nan()).count(),
             ego,
+        })
+    }
+
+    /// The expert trajectory of the forecast at present sweep `sweep_id`: the ego's logged
+    /// poses at the horizons (sweeps `sweep_id + grid.horizon_sweeps()[t]`, up to 3 s ahead)
+    /// expressed in the present sensor frame ([`expert_trajectory`]: x right, y forward, heading
+    /// 0 facing +y), one waypoint per horizon, the first the origin.
+    ///
+    /// [`Expert::Waiting`] while a needed sweep has not come and still may;
+    /// [`Expert::Impossible`] when it never will: past the END_OF_LOG sweep, missing while a
+    /// later sweep is held or after END_OF_LOG (a gap), or at a sensor time more than half a
+    /// sweep period off its horizon.
+    pub fn expert(&self, sweep_id: u64) -> Expert {
+        let config = self.grid.config();
+        let half_period_ns = i64::try_from(config.sweep_period_ms)
+            .unwrap_or(i64::MAX / 1_000_000)
+            .saturating_mul(500_000);
+        let newest = self.newest_pose();
+        // index 0: the present (reference) pose; 1..: the horizons'
+        let mut table: Vec<Pose> = Vec::with_capacity(self.grid.horizons() + 1);
+        let mut present_ns = 0i64;
+        let offsets = std::iter::once((0usize, 0u64)).chain(
+            self.grid
+                .horizon_sweeps()
+                .into_iter()
+                .zip(config.horizons_ms.iter().copied()),
+        );
+        for (i, (ahead, horizon_ms)) in offsets.enumerate() {
+            let Some(needed) = sweep_id.checked_add(ahead as u64) else {
+                return Expert::Impossible(NoExpert::Gap { needed: u64::MAX });
+            };
+            let Some(pose) = self.poses.get(&needed) else {
+                let reason = match self.end_of_log {
+                    Some(last) if needed > last => NoExpert::PastEndOfLog { needed, last },
+                    Some(_) => NoExpert::Gap { needed },
+                    None if newest.is_some_and(|n| n > needed) => NoExpert::Gap { needed },
+                    None => return Expert::Waiting { needed },
+                };
+                return Expert::Impossible(reason);
+            };
+            if i == 0 {
+                present_ns = pose.sensor_time_ns;
+            } else {
+                let after_ns = pose.sensor_time_ns.saturating_sub(present_ns);
+                let horizon_ns = i64::try_from(horizon_ms)
+                    .unwrap_or(i64::MAX / 1_000_000)
+                    .saturating_mul(1_000_000);
+                if after_ns.abs_diff(horizon_ns) > half_period_ns.unsigned_abs() {
+                    return Expert::Impossible(NoExpert::TimeMismatch {
+                        sweep_id: needed,
+                        after_ns,
+                        horizon_ns,
+                    });
+                }
+            }
+            table.push(pose.world_from_sensor);
+        }
+        let at = |i: i64| usize::try_from(i).ok().and_then(|i| table.get(i).copied());
+        let horizons: Vec<i64> = (1..table.len() as i64).collect();
+        match expert_trajectory(at, 0, &horizons) {
+            Ok(trajectory) => Expert::Ready(trajectory),
+            // unreachable: every pose is held and finite (push_pose refuses others)
+            Err(e) => {
+                tracing::debug!(sweep_id, error = %e, "expert trajectory refused");
+                Expert::Impossible(NoExpert::Gap { needed: sweep_id })
+            }
+        }
+    }
+
+    /// The max-margin loss of a forecast (ALGORITHMS.md §6) and its gradient with respect to
+    /// the residual-cost head, written densely into `grad_residual` (`[T_out, L, W]`, zeroed
+    /// first).
+    ///
+    /// `forecast` is `[2, T_out, L, W]` (channel 0 occupancy logits, channel 1 residual),
+    /// `candidates` the set the frame's plan was chosen from ([`Scorer::candidates`] right after
+    /// [`Scorer::plan`]), `expert` the frame's [`Scorer::expert`] trajectory. The loss is
+    /// `max_k Σ_t relu(C_e[t] - C_k[t] + m_k[t])` on the cost map `c = clamp(residual + 200
+    /// σ(logit), ±1000)` with the **L2 margin** `m_k[t] = |w_k[t] - w_e[t]|₂`
+    /// ([`Margin::L2`]): the scorer has no observed future freespace, so the freespace-guided
+    /// margin of the paper is not available here. The cost map reads the forecast's occupancy
+    /// logits (the paper's training reads the raymaxed freespace logits, which the critic
+    /// holds, not the scorer). One sample, no batch mean: scale 1.
+    ///
+    /// The gradient: per horizon whose term of the maximiser is positive, `+dc/dr` at the
+    /// expert's cell and `-dc/dr` at the maximiser's (`dc/dr` = 1 inside the clamp, 0 outside;
+    /// equal cells cancel); 0 elsewhere, and at a relu kink. The loss also depends on the
+    /// occupancy logits through σ, but only `d/d residual` is computed: the occupancy head
+    /// takes its gradient from the critic.
+    ///
+    /// A NaN or infinite cost at the expert's or the maximiser's cells is refused
+    /// ([`ScorerError::NonFiniteLoss`]).
+    pub fn grad_cost(
+        &self,
+        forecast: &[f32],
+        candidates: &Candidates,
+        expert: &[Waypoint],
+        grad_residual: &mut [f32],
+    ) -> Result<PlanLoss, ScorerError> {
+        let cells = self.head_len();
+        if forecast.len() != 2 * cells {
+            return Err(ScorerError::ForecastLength {
+                expected: 2 * cells,
+                got: forecast.len(),
+                horizons: self.grid.horizons(),
+                length: self.grid.length,
+                width: self.grid.width,
+            });
+        }
+        if grad_residual.len() != cells {
+            return Err(ScorerError::GradLength {
+                expected: cells,
+                got: grad_residual.len(),
+            });
+        }
+        let (logits, residual) = forecast.split_at(cells);
+        let costs = CostSource::Heads { residual, logits };
+        let loss = max_margin_loss(&self.grid, costs, expert, candidates, Margin::L2)?;
+        let cells_used = loss
+            .expert_cells
+            .iter()
+            .map(|&i| ("expert", i))
+            .chain(loss.candidate_cells.iter().map(|&i| ("candidate", i)));
+        for (what, index) in cells_used {
+            if !costs.at(index).is_finite() {
+                return Err(ScorerError::NonFiniteLoss {
+                    what,
+                    index,
+                    loss: loss.loss,
+                });
+            }
+        }
+        grad_residual.fill(0.0);
+        for (i, g) in loss.grad_costs_sparse(1.0) {
+            if let (Some(out), Some(&r), Some(&x)) =
+                (grad_residual.get_mut(i), residual.get(i), logits.get(i))
+            {
+                *out += g * cell_cost_grad(r, x).0;
+            }
+        }
+        Ok(PlanLoss {
+            loss: loss.loss,
+            argmax: loss.argmax,
+            violated: loss.terms.iter().filter(|&&t| t > 0.0).count(),
         })
     }
 }

@@ -285,6 +285,7 @@ fn bank_candidates_are_used_and_checked() {
     let config_with = |bank: Bank| ScorerConfig {
         candidates: CandidateSource::Bank(Box::new(bank)),
         seed: 3,
+        ..ScorerConfig::default()
     };
     let mut s = scorer_with_poses(config_with(bank.clone()), 0..3);
     let plan = s.plan(&forecast(&grid(), open_road), 2).unwrap();
@@ -327,6 +328,7 @@ fn plan_rows_and_bad_configurations() {
     let zero = ScorerConfig {
         candidates: CandidateSource::Sampler { count: 0 },
         seed: 0,
+        ..ScorerConfig::default()
     };
     assert!(matches!(
         Scorer::new(grid(), zero),
@@ -335,4 +337,318 @@ fn plan_rows_and_bad_configurations() {
             ..
         })
     ));
+}
+
+/// Training: the expert trajectory and the max-margin loss's gradient w.r.t. the residual.
+mod grad {
+    use occ_geom::GridConfig;
+    use occ_plan::{Candidates, SplitMix64};
+
+    use super::*;
+    use crate::{Expert, NoExpert, train_pose_history};
+
+    /// The cpu profile's longest horizon in sweeps (3 s at 10 Hz).
+    const LONGEST: u64 = 30;
+
+    fn train_scorer(grid: Grid) -> Scorer {
+        let config = ScorerConfig {
+            candidates: CandidateSource::Sampler { count: 300 },
+            pose_history: train_pose_history(&grid, LONGEST as usize),
+            ..ScorerConfig::default()
+        };
+        Scorer::new(grid, config).unwrap()
+    }
+
+    fn with_poses(mut s: Scorer, sweeps: impl IntoIterator<Item = u64>) -> Scorer {
+        for k in sweeps {
+            let (t, p) = pose_at(k);
+            s.push_pose(k, t, p).unwrap();
+        }
+        s
+    }
+
+    fn ready(s: &Scorer, sweep_id: u64) -> Trajectory {
+        match s.expert(sweep_id) {
+            Expert::Ready(t) => t,
+            other => panic!("expert of {sweep_id}: {other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_expert_is_the_logged_future_in_the_present_frame() {
+        let g = grid();
+        assert_eq!(train_pose_history(&g, 30), POSE_HISTORY + 30);
+        assert_eq!(train_pose_history(&g, 10), POSE_HISTORY + 30);
+        assert_eq!(train_pose_history(&g, 40), POSE_HISTORY + 40);
+        let s = with_poses(train_scorer(g.clone()), 0..=LONGEST + 2);
+        let expert = ready(&s, 2);
+        assert_eq!(expert.len(), g.horizons());
+        // straight ahead (+y) at 8 m/s: 4 m per 0.5 s horizon, heading 0
+        for (k, w) in expert.iter().enumerate() {
+            assert!(w.x_m.abs() < 1e-9, "{w:?}");
+            assert!((w.y_m - 4.0 * k as f64).abs() < 1e-9, "{w:?}");
+            assert!(w.heading_rad.abs() < 1e-9, "{w:?}");
+        }
+        // the future of sweep 3 reaches sweep 33, which has not come yet
+        assert_eq!(s.expert(3), Expert::Waiting { needed: 33 });
+        let mut s = s;
+        s.set_end_of_log(LONGEST + 2);
+        assert_eq!(
+            s.expert(3),
+            Expert::Impossible(NoExpert::PastEndOfLog {
+                needed: 33,
+                last: 32
+            })
+        );
+        // the mark is forgotten with the history (a restarted source)
+        let (t, p) = pose_at(0);
+        s.push_pose(0, t, p).unwrap();
+        assert_eq!(s.expert(0), Expert::Waiting { needed: 5 });
+    }
+
+    #[test]
+    fn gaps_mistimed_and_evicted_poses_mean_no_expert() {
+        // sweep 25 is missing while later ones are held
+        let s = with_poses(train_scorer(grid()), (0..=LONGEST).filter(|&k| k != 25));
+        assert_eq!(
+            s.expert(0),
+            Expert::Impossible(NoExpert::Gap { needed: 25 })
+        );
+        // missing before the END_OF_LOG sweep, even with nothing later held
+        let mut s = with_poses(train_scorer(grid()), (0..=LONGEST).filter(|&k| k != 30));
+        assert_eq!(s.expert(0), Expert::Waiting { needed: 30 });
+        s.set_end_of_log(29);
+        assert_eq!(
+            s.expert(0),
+            Expert::Impossible(NoExpert::PastEndOfLog {
+                needed: 30,
+                last: 29
+            })
+        );
+        s.set_end_of_log(31);
+        assert_eq!(
+            s.expert(0),
+            Expert::Impossible(NoExpert::Gap { needed: 30 })
+        );
+        // the log skipped time without a gap in the ids: sweep 30 is 60 ms late
+        let mut s = with_poses(train_scorer(grid()), 0..LONGEST);
+        let (t, p) = pose_at(LONGEST);
+        s.push_pose(LONGEST, t + 60_000_000, p).unwrap();
+        assert!(
+            matches!(
+                s.expert(0),
+                Expert::Impossible(NoExpert::TimeMismatch {
+                    sweep_id: 30,
+                    after_ns: 3_060_000_000,
+                    horizon_ns: 3_000_000_000
+                })
+            ),
+            "{:?}",
+            s.expert(0)
+        );
+        // outside train mode the history (8 poses) cannot hold 3 s: the present is evicted
+        let s = scorer_with_poses(ScorerConfig::default(), 0..LONGEST + 1);
+        assert_eq!(s.expert(0), Expert::Impossible(NoExpert::Gap { needed: 0 }));
+        // a history too short for the ego state is refused
+        let short = ScorerConfig {
+            pose_history: 2,
+            ..ScorerConfig::default()
+        };
+        assert!(matches!(
+            Scorer::new(grid(), short),
+            Err(ScorerError::Config { .. })
+        ));
+    }
+
+    /// A forecast whose residual is `expert_residual` at the expert's cells and 0 elsewhere,
+    /// logits -10 (free) everywhere.
+    fn forecast_marking(g: &Grid, expert: &[Waypoint], expert_residual: f32) -> Vec<f32> {
+        let cells = g.horizons() * g.length * g.width;
+        let mut f = vec![0.0f32; 2 * cells];
+        let (logits, residual) = f.split_at_mut(cells);
+        logits.fill(-10.0);
+        for (t, w) in expert.iter().enumerate() {
+            residual[t * g.length * g.width + cell_index(g, w)] = expert_residual;
+        }
+        f
+    }
+
+    fn cell_index(g: &Grid, w: &Waypoint) -> usize {
+        let c = g.config();
+        let col = (((w.x_m - c.x_min_m) / c.cell_m).floor() as usize).min(g.width - 1);
+        let row = (((w.y_m - c.y_min_m) / c.cell_m).floor() as usize).min(g.length - 1);
+        row * g.width + col
+    }
+
+    #[test]
+    fn the_loss_is_small_when_the_expert_is_cheapest_and_positive_otherwise() {
+        let g = grid();
+        let mut s = with_poses(train_scorer(g.clone()), 0..=LONGEST + 2);
+        let expert = ready(&s, 2);
+        let cells = g.horizons() * g.length * g.width;
+        let mut grad = vec![f32::NAN; cells];
+
+        // the expert's cells are by far the cheapest: only candidates in the same cells
+        // violate the margin (by less than a cell's diagonal per horizon), and there the
+        // expert's +1 and the candidate's -1 cancel
+        let cheap = forecast_marking(&g, &expert, -900.0);
+        s.plan(&cheap, 2).unwrap();
+        let loss = s
+            .grad_cost(&cheap, s.candidates(), &expert, &mut grad)
+            .unwrap();
+        let diagonal_m = g.config().cell_m * std::f64::consts::SQRT_2;
+        assert!(
+            loss.loss >= 0.0 && loss.loss <= g.horizons() as f64 * diagonal_m,
+            "{loss:?}"
+        );
+        assert!(grad.iter().all(|&v| v == 0.0));
+
+        // the expert's cells are expensive: every candidate off them beats it
+        let dear = forecast_marking(&g, &expert, 500.0);
+        s.plan(&dear, 2).unwrap();
+        let loss = s
+            .grad_cost(&dear, s.candidates(), &expert, &mut grad)
+            .unwrap();
+        assert!(loss.loss > 500.0, "{loss:?}");
+        // at horizon 0 every trajectory is at the origin: a relu kink, no gradient there
+        assert_eq!(loss.violated, g.horizons() - 1);
+        let per_horizon = g.length * g.width;
+        for (t, w) in expert.iter().enumerate().skip(1) {
+            assert_eq!(
+                grad[t * per_horizon + cell_index(&g, w)],
+                1.0,
+                "horizon {t}"
+            );
+        }
+        assert_eq!(
+            grad.iter().filter(|&&v| v == -1.0).count(),
+            g.horizons() - 1
+        );
+        assert_eq!(
+            grad.iter().filter(|&&v| v != 0.0).count(),
+            2 * (g.horizons() - 1)
+        );
+        assert_eq!(grad.iter().sum::<f32>(), 0.0);
+
+        // bad shapes and NaN costs are errors, not panics
+        let err = s
+            .grad_cost(&dear[1..], s.candidates(), &expert, &mut grad)
+            .unwrap_err();
+        assert!(matches!(err, ScorerError::ForecastLength { .. }), "{err}");
+        let err = s
+            .grad_cost(&dear, s.candidates(), &expert, &mut grad[1..])
+            .unwrap_err();
+        assert!(matches!(err, ScorerError::GradLength { .. }), "{err}");
+        let mut nan = dear.clone();
+        nan[cells + 3 * per_horizon + cell_index(&g, &expert[3])] = f32::NAN;
+        let err = s
+            .grad_cost(&nan, s.candidates(), &expert, &mut grad)
+            .unwrap_err();
+        assert!(
+            matches!(err, ScorerError::NonFiniteLoss { what: "expert", .. }),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn gradients_are_deterministic() {
+        let g = grid();
+        let (residual, logits) = occ_plan::bench::synthetic_heads(&g, 11);
+        let mut f = logits;
+        f.extend_from_slice(&residual);
+        let run = || {
+            let mut s = with_poses(train_scorer(g.clone()), 0..=LONGEST + 2);
+            let expert = ready(&s, 2);
+            s.plan(&f, 2).unwrap();
+            let mut grad = vec![0.0f32; g.horizons() * g.length * g.width];
+            let loss = s.grad_cost(&f, s.candidates(), &expert, &mut grad).unwrap();
+            (loss, grad.iter().map(|v| v.to_bits()).collect::<Vec<_>>())
+        };
+        let (a, b) = (run(), run());
+        assert!(a.0.loss > 0.0, "{:?}", a.0);
+        assert_eq!(a, b);
+    }
+
+    /// A tiny grid: 8 x 16 cells of 1 m, x [-4, 4), y [-6, 10), the cpu profile's horizons.
+    fn tiny_grid() -> Grid {
+        Grid::new(GridConfig {
+            x_min_m: -4.0,
+            x_max_m: 4.0,
+            y_min_m: -6.0,
+            y_max_m: 10.0,
+            cell_m: 1.0,
+            ..GridConfig::cpu()
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn the_dense_gradient_matches_finite_differences_of_the_loss() {
+        let g = tiny_grid();
+        let s = Scorer::new(g.clone(), ScorerConfig::default()).unwrap();
+        let stamps = horizon_stamps_s(&g);
+        let line = |vx: f64, vy: f64| -> Trajectory {
+            stamps
+                .iter()
+                .map(|&t| Waypoint::new(vx * t + 0.3, vy * t + 0.2, 0.1 * t))
+                .collect()
+        };
+        let expert = line(0.2, 2.5);
+        let mut candidates = Candidates::new(stamps.clone());
+        for (vx, vy) in [
+            (0.0, 0.0),
+            (0.0, 1.0),
+            (0.5, 2.0),
+            (-0.8, 2.7),
+            (1.1, 3.0),
+            (0.0, 2.5),
+        ] {
+            candidates.push(&line(vx, vy)).unwrap();
+        }
+        let cells = g.horizons() * g.length * g.width;
+        let mut rng = SplitMix64::new(5);
+        let mut f: Vec<f32> = (0..2 * cells)
+            .map(|i| {
+                if i < cells {
+                    rng.uniform(-3.0, 3.0) as f32
+                } else {
+                    rng.uniform(-20.0, 20.0) as f32
+                }
+            })
+            .collect();
+        // a clamped cell under the expert at horizon 4: no gradient through it
+        let clamped = cells + 4 * g.length * g.width + cell_index(&g, &expert[4]);
+        f[clamped] = 5000.0;
+
+        let mut grad = vec![0.0f32; cells];
+        let base = s.grad_cost(&f, &candidates, &expert, &mut grad).unwrap();
+        assert!(base.loss > 0.0 && base.violated > 0, "{base:?}");
+        assert_eq!(grad[clamped - cells], 0.0);
+        let mut scratch = vec![0.0f32; cells];
+        let eps = 1e-2f32;
+        let mut nonzero = 0;
+        for i in 0..cells {
+            let mut loss_at = |r: f32| {
+                let mut p = f.clone();
+                p[cells + i] = r;
+                s.grad_cost(&p, &candidates, &expert, &mut scratch).unwrap()
+            };
+            let r = f[cells + i];
+            let (hi, lo) = (loss_at(r + eps), loss_at(r - eps));
+            // the same linear piece: the same maximiser
+            assert_eq!(
+                (hi.argmax, lo.argmax),
+                (base.argmax, base.argmax),
+                "cell {i}"
+            );
+            let numeric = (hi.loss - lo.loss) / (2.0 * f64::from(eps));
+            assert!(
+                (numeric - f64::from(grad[i])).abs() < 5e-3,
+                "cell {i}: numeric {numeric}, analytic {}",
+                grad[i]
+            );
+            nonzero += usize::from(grad[i] != 0.0);
+        }
+        assert!(nonzero >= 2, "{nonzero}");
+    }
 }

@@ -12,7 +12,7 @@ use occ_graph::MessageType;
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
 use occ_scorer::stage::tensor_spec;
 use occ_scorer::{ScorerArgs, ScorerStage};
-use occ_stage::edges::sweep_spec;
+use occ_stage::edges::{grid_edge_spec, sweep_spec, sweep_spec_depth};
 use occ_stage::{
     LineageStamp, StageArgs, StageExit, StatusWatcher, SystemMonotonicClock, run_stage_with,
     stamps_spec,
@@ -236,7 +236,10 @@ fn arguments_parse_with_the_documented_defaults() {
             &cli.scorer.plan,
             &cli.scorer.bank,
             cli.scorer.candidates,
-            cli.scorer.seed
+            cli.scorer.seed,
+            &cli.scorer.grad_cost,
+            cli.scorer.queue_depth,
+            cli.scorer.lead_sweeps
         ),
         (
             &d.profile,
@@ -247,8 +250,18 @@ fn arguments_parse_with_the_documented_defaults() {
             &d.plan,
             &d.bank,
             d.candidates,
-            d.seed
+            d.seed,
+            &d.grad_cost,
+            d.queue_depth,
+            d.lead_sweeps
         )
+    );
+    assert_eq!((d.grad_cost.as_deref(), d.queue_depth), (None, 2));
+    let grid = Grid::profile(Profile::Cpu);
+    assert_eq!(d.lead_sweeps(&grid), 30);
+    assert_eq!(
+        d.scorer_config(&grid).unwrap().pose_history,
+        occ_scorer::POSE_HISTORY
     );
     let cli = Cli::try_parse_from([
         "occ-scorer",
@@ -264,8 +277,30 @@ fn arguments_parse_with_the_documented_defaults() {
         "9",
         "--bank",
         "b.json",
+        "--grad-cost",
+        "g2",
+        "--queue-depth",
+        "32",
+        "--lead-sweeps",
+        "40",
     ])
     .unwrap();
+    assert_eq!(cli.scorer.grad_cost.as_deref(), Some("g2"));
+    assert_eq!(cli.scorer.queue_depth, 32);
+    assert_eq!(cli.scorer.lead_sweeps, Some(40));
+    let train = ScorerArgs {
+        bank: None,
+        ..cli.scorer.clone()
+    };
+    assert_eq!(
+        train.scorer_config(&grid).unwrap().pose_history,
+        occ_scorer::POSE_HISTORY + 40
+    );
+    let zero = ScorerArgs {
+        queue_depth: 0,
+        ..ScorerArgs::default()
+    };
+    assert!(zero.scorer_config(&grid).is_err());
     assert_eq!(cli.scorer.forecast, "f2");
     assert_eq!(cli.scorer.sweep, "s2");
     assert_eq!(cli.scorer.plan, "p2");
@@ -275,4 +310,188 @@ fn arguments_parse_with_the_documented_defaults() {
         cli.scorer.bank.as_deref(),
         Some(std::path::Path::new("b.json"))
     );
+}
+
+/// Train mode: the test plays ingest (sweeps up to `lead` ahead of the forecasts) and the
+/// forecaster (forecast k, then wait for its plan and its gradient). Forecasts 0..=3 have their
+/// whole 3 s future in the log and get a gradient; forecast 1 arrives before its last future
+/// sweep and waits for it (the plan still comes at once); forecasts 4.. reach past the
+/// END_OF_LOG sweep (33) and get NO_GRADIENT.
+#[test]
+fn train_mode_sends_one_gradient_per_forecast_in_order() {
+    const SWEEPS: u64 = 34;
+    const LEAD: u64 = 30;
+    const DEPTH: usize = LEAD as usize + 2;
+    const LATE_FORECAST: u64 = 1;
+    let prefix = format!("occsc_train_{}_", std::process::id());
+    let config = TransportConfig::new(prefix.clone());
+    let _cleanup = Cleanup(config.clone());
+    let grid = Grid::profile(Profile::Cpu);
+    let [t_out, l, w] = grid.forecast_shape();
+    let cells = t_out * l * w;
+    let sweep_of = |k: u64| SweepHeader {
+        frame: FrameHeader {
+            flags: if k + 1 == SWEEPS {
+                FrameFlags::END_OF_LOG
+            } else {
+                0
+            },
+            ..sweep_header(k).frame
+        },
+        ..sweep_header(k)
+    };
+    {
+        let transport = Transport::new(&config, "scorer_train_test").unwrap();
+        let spec = |m: MessageType, name: &str| grid_edge_spec(m, name, &grid, HASH, 4, DEPTH);
+        let sweeps = transport
+            .publisher::<SweepHeader>(&sweep_spec_depth("sweep", MAX_POINTS, HASH, 4, DEPTH))
+            .unwrap();
+        let forecasts = transport
+            .publisher::<TensorHeader>(&spec(MessageType::Forecast, "forecast"))
+            .unwrap();
+        let plans = transport
+            .subscriber::<TensorHeader>(&spec(MessageType::Plan, "plan"))
+            .unwrap();
+        let grads = transport
+            .subscriber::<TensorHeader>(&spec(MessageType::GradCost, "grad_cost"))
+            .unwrap();
+        let mut watcher =
+            StatusWatcher::new(&transport, "scorer", HASH, Arc::new(SystemMonotonicClock)).unwrap();
+
+        let mut args = StageArgs::new(prefix.clone(), "scorer");
+        args.graph_hash = HASH.to_string();
+        args.heartbeat_ms = 50;
+        let scorer_args = ScorerArgs {
+            max_points: MAX_POINTS,
+            candidates: Some(300),
+            grad_cost: Some("grad_cost".into()),
+            queue_depth: DEPTH,
+            ..ScorerArgs::default()
+        };
+        let stop = Arc::new(AtomicBool::new(false));
+        let stage = {
+            let stop = Arc::clone(&stop);
+            std::thread::spawn(move || run_stage_with::<ScorerStage>(args, scorer_args, stop))
+        };
+        if watcher.wait_ready(WAIT).unwrap().is_none() {
+            stop.store(true, std::sync::atomic::Ordering::Release);
+            let outcome = stage.join().unwrap();
+            panic!("the scorer never became ready: {:?}", outcome.error);
+        }
+
+        let mut sent = 0u64; // sweeps published so far
+        let publish_sweeps_to = |last: u64, sent: &mut u64| {
+            while *sent <= last.min(SWEEPS - 1) {
+                let s = sweep_of(*sent);
+                sweeps.publish_with(0, |h, _| *h = s).unwrap();
+                *sent += 1;
+            }
+        };
+        let mut real = 0;
+        for k in 0..SWEEPS {
+            // ingest runs `lead` sweeps ahead; the late forecast's last future sweep comes
+            // after the forecast
+            let late = k == LATE_FORECAST;
+            publish_sweeps_to(k + LEAD - u64::from(late), &mut sent);
+            let frame = FrameHeader {
+                sequence: k,
+                publish_mono_ns: 0,
+                ..sweep_of(k).frame
+            };
+            let header = TensorHeader::new(
+                frame,
+                DType::F32,
+                &[2, t_out, l, w],
+                grid.grid_from_sensor(),
+            )
+            .unwrap();
+            let mut loan = forecasts.loan(2 * cells * size_of::<f32>()).unwrap();
+            *loan.header_mut() = header;
+            let payload = loan.payload_f32_mut().unwrap();
+            let (logits, residual) = payload.split_at_mut(cells);
+            logits.fill(-8.0);
+            residual.fill(0.0);
+            loan.send().unwrap();
+
+            let plan = plans
+                .receive_timeout(WAIT)
+                .unwrap()
+                .unwrap_or_else(|| panic!("no plan for frame {k}"));
+            assert_eq!(plan.header().frame.sweep_id, k);
+            drop(plan);
+            if late {
+                // the gradient waits for sweep k + 30
+                assert!(
+                    grads
+                        .receive_timeout(Duration::from_millis(300))
+                        .unwrap()
+                        .is_none(),
+                    "a gradient before its expert's future"
+                );
+                publish_sweeps_to(k + LEAD, &mut sent);
+            }
+            let grad = grads
+                .receive_timeout(WAIT)
+                .unwrap()
+                .unwrap_or_else(|| panic!("no gradient for frame {k}"));
+            let h = *grad.header();
+            assert_eq!(h.frame.sequence, k, "the gradient's own sequence");
+            assert_eq!(h.frame.sweep_id, k);
+            assert_eq!(h.frame.sensor_time_ns, frame.sensor_time_ns);
+            assert_eq!(h.frame.ingest_mono_ns, frame.ingest_mono_ns);
+            assert!(h.frame.publish_mono_ns > 0);
+            assert_eq!(h.dtype(), Some(DType::F32));
+            assert_eq!(h.dims(), &[t_out as u64, l as u64, w as u64]);
+            assert_eq!(h.grid_from_sensor, grid.grid_from_sensor());
+            let g = grad.payload_f32().unwrap();
+            assert_eq!(g.len(), cells);
+            let has_future = k + LEAD < SWEEPS;
+            if has_future {
+                // a real gradient carries its loss in the header
+                assert_eq!(
+                    h.frame.flags & !FrameFlags::HAS_LOSS,
+                    frame.flags,
+                    "frame {k}"
+                );
+                assert!(h.frame.loss().is_some_and(f32::is_finite), "loss {k}");
+                // a flat cost map: every candidate off the expert's cells violates the margin,
+                // so +1 at the expert's cell and -1 at the maximiser's for horizons 1..
+                assert_eq!(
+                    g.iter().filter(|&&v| v == 1.0).count(),
+                    t_out - 1,
+                    "frame {k}"
+                );
+                assert_eq!(
+                    g.iter().filter(|&&v| v == -1.0).count(),
+                    t_out - 1,
+                    "frame {k}"
+                );
+                assert_eq!(g.iter().filter(|&&v| v != 0.0).count(), 2 * (t_out - 1));
+                real += 1;
+            } else {
+                assert_eq!(
+                    h.frame.flags,
+                    frame.flags | FrameFlags::NO_GRADIENT,
+                    "frame {k}"
+                );
+                assert!(g.iter().all(|&v| v == 0.0));
+            }
+        }
+        assert_eq!(real, SWEEPS - LEAD);
+        assert!(
+            grads
+                .receive_timeout(Duration::from_millis(100))
+                .unwrap()
+                .is_none(),
+            "one gradient per forecast"
+        );
+
+        let outcome = stage.join().unwrap();
+        assert_eq!(outcome.exit, StageExit::Clean, "{:?}", outcome.error);
+        assert_eq!(outcome.stats.processed, SWEEPS - 1);
+        assert_eq!(outcome.stats.drops, 0);
+        drop(watcher);
+    }
+    occ_transport::remove_graph_remnants(&config).unwrap();
+    assert_eq!(shm_files(&prefix), Vec::<String>::new());
 }

@@ -167,13 +167,66 @@ fn forecast(args: &ForecastBenchArgs) -> anyhow::Result<()> {
             )
         }
     };
-    output::json_line(&json!({
+    let mut line = json!({
         "bench": format!("forecast.{backend_name}"),
         "threads": if args.model.is_some() { args.threads } else { 1 },
         "profile": profile.name(),
         "input_shape": grid.input_shape(),
         "iters": args.iters,
         "ms_p50": ms_p50,
-    }));
+    });
+    if let Some(model) = &args.model {
+        match ort_ms_p50(model, args.threads, args.iters) {
+            Ok(ort) => {
+                if let (Some(obj), Some(ort_obj)) = (line.as_object_mut(), ort.as_object()) {
+                    for (k, v) in ort_obj {
+                        obj.insert(k.clone(), v.clone());
+                    }
+                    if let Some(o) = ort_obj
+                        .get("ort_ms_p50")
+                        .and_then(serde_json::Value::as_f64)
+                    {
+                        obj.insert("tract_over_ort".into(), json!(ms_p50 / o));
+                    }
+                }
+            }
+            Err(e) => tracing::info!(error = %e, "onnxruntime not timed"),
+        }
+    }
+    output::json_line(&line);
     Ok(())
+}
+
+/// Times `model` with onnxruntime through `scripts/ort_bench.py`, with the Python of
+/// `OCC_PYTHON` (or `python3`); an error when that Python has no onnxruntime.
+fn ort_ms_p50(
+    model: &std::path::Path,
+    threads: usize,
+    iters: usize,
+) -> anyhow::Result<serde_json::Value> {
+    let python = std::env::var("OCC_PYTHON").unwrap_or_else(|_| "python3".to_string());
+    let script =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scripts/ort_bench.py");
+    let out = std::process::Command::new(&python)
+        .arg(&script)
+        .arg(model)
+        .args([
+            "--threads",
+            &threads.to_string(),
+            "--iters",
+            &iters.to_string(),
+        ])
+        .output()
+        .with_context(|| format!("running {python} {}", script.display()))?;
+    if !out.status.success() {
+        bail!(
+            "{python} {}: {}",
+            script.display(),
+            String::from_utf8_lossy(&out.stderr)
+                .lines()
+                .last()
+                .unwrap_or("failed")
+        );
+    }
+    serde_json::from_slice(&out.stdout).context("reading ort_bench.py's JSON")
 }

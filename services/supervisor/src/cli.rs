@@ -35,6 +35,10 @@ pub enum Command {
     Replay(GraphArgs),
     /// Replay a log at real time and report latency per stage and chain: table, JSON, plot.
     Profile(GraphArgs),
+    /// Train the forecaster self-supervised through the graph (lock-step replay of logs).
+    Train(TrainArgs),
+    /// Write a checkpoint (or the seeded initial network) as an ONNX model.
+    Export(ExportArgs),
     /// Build the data-driven candidate bank from the expert trajectories of logs.
     Bank(BankArgs),
     /// Benchmarks; each prints one JSON object per line.
@@ -65,6 +69,45 @@ pub struct GraphArgs {
     /// Folder of the stage binaries (default: next to `occ`).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
+}
+
+/// `occ train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// The train graph file (TOML), e.g. deploy/train.toml.
+    pub graph: PathBuf,
+    /// Logs to train on, replayed in this order every epoch.
+    #[arg(long = "log", required = true, num_args = 1..)]
+    pub logs: Vec<PathBuf>,
+    /// Output folder: checkpoint.safetensors, model.onnx, train.jsonl.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Passes over the logs.
+    #[arg(long, default_value_t = 1)]
+    pub epochs: u32,
+    /// Continue from the checkpoint in --out.
+    #[arg(long)]
+    pub resume: bool,
+    /// Folder of the stage binaries (default: next to `occ`).
+    #[arg(long)]
+    pub bin_dir: Option<PathBuf>,
+}
+
+/// `occ export`.
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// Grid profile the network is built for: cpu or reference.
+    #[arg(long, default_value = "cpu")]
+    pub profile: String,
+    /// A checkpoint (safetensors) of `occ train`; without it, the seeded initial weights.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Seed of the initial weights (without --checkpoint).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output ONNX file.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 /// `occ check`.

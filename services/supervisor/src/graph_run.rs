@@ -17,8 +17,8 @@ use crate::output;
 /// Width and height of the latency plot, pixels.
 const PLOT_SIZE_PX: (u32, u32) = (1000, 420);
 
-/// A graph file resolved for `mode`, with the command line's settings applied.
-pub fn load_graph(path: &Path, mode: Mode, args: &GraphArgs) -> anyhow::Result<Graph> {
+/// A graph file resolved for `mode` (its `[mode.<mode>]` overlay applied).
+pub fn resolve_graph(path: &Path, mode: Mode) -> anyhow::Result<Graph> {
     let base = occ_graph::load(path).map_err(|errors| {
         anyhow::anyhow!(
             "{}: {} error(s) in the graph file (run `occ check {}`):\n{errors}",
@@ -27,7 +27,7 @@ pub fn load_graph(path: &Path, mode: Mode, args: &GraphArgs) -> anyhow::Result<G
             path.display()
         )
     })?;
-    let mut graph = if base.overlay_modes().contains(&mode) || base.mode() != mode {
+    if base.overlay_modes().contains(&mode) || base.mode() != mode {
         base.apply_mode(mode).map_err(|errors| {
             anyhow::anyhow!(
                 "{}: in mode {}: {} error(s):\n{errors}",
@@ -35,10 +35,15 @@ pub fn load_graph(path: &Path, mode: Mode, args: &GraphArgs) -> anyhow::Result<G
                 mode.name(),
                 errors.len()
             )
-        })?
+        })
     } else {
-        base
-    };
+        Ok(base)
+    }
+}
+
+/// A graph file resolved for `mode`, with the command line's settings applied.
+pub fn load_graph(path: &Path, mode: Mode, args: &GraphArgs) -> anyhow::Result<Graph> {
+    let mut graph = resolve_graph(path, mode)?;
     if let Some(log) = &args.log {
         anyhow::ensure!(log.exists(), "--log {}: no such file", log.display());
         graph.set_ingest_log(log.clone());

@@ -6,10 +6,12 @@ mod bank;
 mod bench;
 mod cli;
 mod critic_table;
+mod export;
 mod graph_run;
 mod output;
 mod render;
 mod sim;
+mod train;
 
 pub use cli::{Cli, Command, parse_duration_s};
 
@@ -84,6 +86,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Run(args) => graph_run::run_mode(occ_graph::Mode::Run, &args),
         Command::Replay(args) => graph_run::run_mode(occ_graph::Mode::Replay, &args),
         Command::Profile(args) => graph_run::run_mode(occ_graph::Mode::Profile, &args),
+        Command::Train(args) => train::run_train(&args),
+        Command::Export(args) => export::run(&args),
         Command::Bank(args) => bank::run(&args),
         Command::Bench(args) => bench::run(&args),
     }

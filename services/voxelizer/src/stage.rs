@@ -15,7 +15,9 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use occ_geom::{Grid, Profile};
 use occ_graph::{DEFAULT_MAX_POINTS, MessageType};
 use occ_msg::{DType, FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader, TensorHeader};
-use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, edge_qos, sweep_spec};
+use occ_stage::edges::{
+    DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, grid_edge_spec, sweep_spec_depth,
+};
 use occ_stage::{InputId, Stage, StageContext, StageError, Step};
 use occ_transport::{Publisher, ServiceSpec, Subscriber};
 
@@ -39,22 +41,25 @@ pub struct VoxelizerArgs {
     /// Subscribers each service admits (must agree with the other endpoints).
     #[arg(long, default_value_t = DEFAULT_EDGE_SUBSCRIBERS)]
     pub subscribers: usize,
+    /// Queue depth of each service (the supervisor passes `lead + 2` in train mode).
+    #[arg(long, default_value_t = DEFAULT_QUEUE_DEPTH)]
+    pub queue_depth: usize,
 }
 
-/// The `bev_input` service of `grid`: u8 `[T_in * H, L, W]`, [`edge_qos`].
+/// The `bev_input` service of `grid`: u8 `[T_in * H, L, W]`, two-deep queues.
 pub fn bev_input_spec(
     service: &str,
     grid: &Grid,
     graph_hash: &str,
     subscribers: usize,
 ) -> ServiceSpec {
-    let tensor = MessageType::BevInput.tensor_spec(grid, 0);
-    ServiceSpec::tensor(
+    grid_edge_spec(
+        MessageType::BevInput,
         service,
-        tensor.dtype,
-        &tensor.shape_u64(),
+        grid,
         graph_hash,
-        edge_qos(subscribers),
+        subscribers,
+        DEFAULT_QUEUE_DEPTH,
     )
 }
 
@@ -89,8 +94,21 @@ impl Stage for VoxelizerStage {
             Profile::from_name(&args.profile).map_err(|e| StageError::config("--profile", e))?;
         let grid = Grid::profile(profile);
         let hash = ctx.args().graph_hash.clone();
-        let input_spec = sweep_spec(&args.sweep, args.max_points, &hash, args.subscribers);
-        let output_spec = bev_input_spec(&args.bev_input, &grid, &hash, args.subscribers);
+        let input_spec = sweep_spec_depth(
+            &args.sweep,
+            args.max_points,
+            &hash,
+            args.subscribers,
+            args.queue_depth,
+        );
+        let output_spec = grid_edge_spec(
+            MessageType::BevInput,
+            &args.bev_input,
+            &grid,
+            &hash,
+            args.subscribers,
+            args.queue_depth,
+        );
         let output = ctx.transport().publisher::<TensorHeader>(&output_spec)?;
         let input = ctx.transport().subscriber::<SweepHeader>(&input_spec)?;
         let input_id = ctx.input();

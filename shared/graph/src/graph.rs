@@ -323,6 +323,18 @@ impl Graph {
 }
 
 impl Graph {
+    /// Appends command-line arguments to node `name`'s `args` (a tool such as `occ train`
+    /// passing per-run settings); `false` if there is no such node. The hash does not change.
+    pub fn push_node_args(&mut self, name: &str, args: impl IntoIterator<Item = String>) -> bool {
+        match self.nodes.iter_mut().find(|n| n.name == name) {
+            Some(node) => {
+                node.args.extend(args);
+                true
+            }
+            None => false,
+        }
+    }
+
     /// Sets the pace of every ingest node (`--pace` on the command line). The hash does not
     /// change.
     pub fn set_ingest_pace(&mut self, pace: Pace) {

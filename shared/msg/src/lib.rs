@@ -50,6 +50,20 @@ pub struct FrameHeader {
     pub reserved: u32,
 }
 
+impl FrameHeader {
+    /// Carry `loss` in `reserved` (as `f32` bits) and set [`FrameFlags::HAS_LOSS`]; for the
+    /// gradient messages of training.
+    pub fn set_loss(&mut self, loss: f32) {
+        self.reserved = loss.to_bits();
+        self.flags |= FrameFlags::HAS_LOSS;
+    }
+
+    /// The loss [`Self::set_loss`] stored, if any.
+    pub fn loss(&self) -> Option<f32> {
+        (self.flags & FrameFlags::HAS_LOSS != 0).then(|| f32::from_bits(self.reserved))
+    }
+}
+
 /// Flags of a [`FrameHeader`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FrameFlags;
@@ -59,6 +73,12 @@ impl FrameFlags {
     pub const END_OF_LOG: u32 = 1 << 0;
     /// The history that produced this sample was incomplete (start of a log, or a gap).
     pub const PARTIAL_HISTORY: u32 = 1 << 1;
+    /// A gradient message (training) that carries no gradient for its frame: the loss could
+    /// not be computed (the frame's future sweeps never came). The trainer skips the frame.
+    pub const NO_GRADIENT: u32 = 1 << 2;
+    /// A gradient message whose `reserved` field carries the loss of its frame as `f32` bits
+    /// ([`FrameHeader::set_loss`], [`FrameHeader::loss`]).
+    pub const HAS_LOSS: u32 = 1 << 3;
 }
 
 /// Element type of a tensor payload.
@@ -251,6 +271,15 @@ const _: () = {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_loss_round_trips_through_reserved() {
+        let mut f = FrameHeader::default();
+        assert_eq!(f.loss(), None);
+        f.set_loss(0.625);
+        assert_eq!(f.loss(), Some(0.625));
+        assert_ne!(f.flags & FrameFlags::HAS_LOSS, 0);
+    }
 
     #[test]
     fn tensor_header_reports_shape_and_bytes() {

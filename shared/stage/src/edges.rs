@@ -13,10 +13,19 @@ pub const DEFAULT_EDGE_SUBSCRIBERS: usize = 4;
 /// queue is full (real time: the newest data wins). Producer and consumers of an edge must
 /// agree on it.
 pub fn edge_qos(subscribers: usize) -> QosSpec {
+    edge_qos_depth(subscribers, DEFAULT_QUEUE_DEPTH)
+}
+
+/// Queue depth of a graph edge outside training: two samples per subscriber.
+pub const DEFAULT_QUEUE_DEPTH: usize = 2;
+
+/// [`edge_qos`] with a `depth`-deep queue per subscriber (`--queue-depth`; the supervisor
+/// passes `lead + 2` in train mode, where ingest runs `lead` sweeps ahead of the trainer).
+pub fn edge_qos_depth(subscribers: usize, depth: usize) -> QosSpec {
     QosSpec {
         publishers: 1,
         subscribers: subscribers.max(1),
-        buffer: 2,
+        buffer: depth.max(1),
         history: 0,
         loans: 1,
         borrows: 1,
@@ -31,6 +40,23 @@ pub fn sweep_spec(
     graph_hash: &str,
     subscribers: usize,
 ) -> ServiceSpec {
+    sweep_spec_depth(
+        service,
+        max_points,
+        graph_hash,
+        subscribers,
+        DEFAULT_QUEUE_DEPTH,
+    )
+}
+
+/// [`sweep_spec`] with a `depth`-deep queue ([`edge_qos_depth`]).
+pub fn sweep_spec_depth(
+    service: &str,
+    max_points: usize,
+    graph_hash: &str,
+    subscribers: usize,
+    depth: usize,
+) -> ServiceSpec {
     let grid = occ_geom::Grid::profile(occ_geom::Profile::Cpu);
     let tensor = MessageType::Sweep.tensor_spec(&grid, max_points);
     ServiceSpec::tensor(
@@ -38,6 +64,27 @@ pub fn sweep_spec(
         tensor.dtype,
         &tensor.shape_u64(),
         graph_hash,
-        edge_qos(subscribers),
+        edge_qos_depth(subscribers, depth),
+    )
+}
+
+/// The service of a grid-shaped edge: message type `message` on `grid`
+/// ([`MessageType::tensor_spec`]), [`edge_qos_depth`]. Every producer and consumer of the edge
+/// builds it the same way.
+pub fn grid_edge_spec(
+    message: MessageType,
+    service: &str,
+    grid: &occ_geom::Grid,
+    graph_hash: &str,
+    subscribers: usize,
+    depth: usize,
+) -> ServiceSpec {
+    let tensor = message.tensor_spec(grid, 0);
+    ServiceSpec::tensor(
+        service,
+        tensor.dtype,
+        &tensor.shape_u64(),
+        graph_hash,
+        edge_qos_depth(subscribers, depth),
     )
 }

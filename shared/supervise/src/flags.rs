@@ -5,7 +5,10 @@
 //! one flag per edge named after the message type (`--sweep sweep`, `--bev-input bev_input`,
 //! `--forecast forecast`, ...), and the kind's own section (`[node.ingest]`,
 //! `[node.forecaster]`). In lock-step, ingest is told which nodes pace it (`--credit-from`:
-//! every other node). The recorder gets the graph file (`--graph-file`), to store it in the
+//! every other node). In train mode every queue is `lead + 2` deep (`--queue-depth`) and
+//! ingest may run `lead` sweeps ahead (`--credit-window lead + 1`; lead = the longest horizon
+//! in sweeps), so the critic and the scorer hold a frame's future when its forecast comes.
+//! The recorder gets the graph file (`--graph-file`), to store it in the
 //! recording. The node's `args` come last, and a flag they already name is not generated,
 //! so a graph file can override any derived setting. Other binaries (tools, test doubles)
 //! get only the common arguments and their `args`.
@@ -24,6 +27,11 @@ fn names_flag(args: &[String], flag: &str) -> bool {
             || a.strip_prefix(flag)
                 .is_some_and(|rest| rest.starts_with('='))
     })
+}
+
+/// How many sweeps ingest runs ahead of the trainer in train mode: the longest horizon.
+pub fn train_lead_sweeps(graph: &Graph) -> usize {
+    graph.grid().horizon_sweeps().last().copied().unwrap_or(0)
 }
 
 /// The derived flags of `node` in `graph`, without the node's own `args` (see the module
@@ -71,6 +79,17 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
             if !others.is_empty() {
                 flags.push(("--credit-from".into(), others.join(",")));
             }
+        }
+    }
+    if graph.mode() == occ_graph::Mode::Train {
+        // ingest runs `lead` sweeps ahead so that the critic and the scorer hold a frame's
+        // future when its forecast arrives; every queue is deep enough for that lead
+        let lead = train_lead_sweeps(graph);
+        flags.push(("--queue-depth".into(), (lead + 2).to_string()));
+        match node.kind {
+            NodeKind::Ingest => flags.push(("--credit-window".into(), (lead + 1).to_string())),
+            NodeKind::Scorer => flags.push(("--lead-sweeps".into(), lead.to_string())),
+            _ => {}
         }
     }
     if let Some(forecaster) = &node.forecaster {

@@ -53,6 +53,6 @@ mod spawner;
 mod supervisor;
 
 pub use error::{FailureReason, SuperviseError};
-pub use flags::{service_flag, stage_flags};
+pub use flags::{service_flag, stage_flags, train_lead_sweeps};
 pub use resolve::BinaryResolver;
 pub use supervisor::{ExitInfo, StageReport, StageRunState, StopEscalation, Supervisor, WatchEnd};

@@ -1,0 +1,399 @@
+//! The trainable backend of the forecaster stage (`--backend trainable`, train mode).
+//!
+//! Per frame: the BEV input `k` goes through the network ([`occ_model::Trainer::forward`]),
+//! the forecast is published, and the stage waits for the frame's gradients, one message
+//! each on `--grad-occ` (the critic: d loss / d occupancy logits) and `--grad-cost` (the
+//! scorer: d loss / d residual cost), whichever of the two the graph wires (variant `il`
+//! has no critic gradient). They are scaled by `--occ-weight` / `--cost-weight`, injected
+//! ([`occ_model::Trainer::backward`], gradient accumulation over `--accumulate` frames, then
+//! an Adam step at the scheduled learning rate of `--epoch`), and the frame is done: its
+//! lineage stamp is what lets lock-step ingest publish further. A gradient flagged
+//! `NO_GRADIENT` (the frame's future never came) skips the frame.
+//!
+//! Each trained frame appends a JSON line to `--train-log` (epoch, sweep, losses, lr,
+//! Adam steps). At the end of the log, and on a stop request, the trainer is saved to
+//! `--checkpoint-out` (safetensors); after the last frame the network is also exported to
+//! `--export-onnx` (occ-onnx, batch norm folded). `--model CKPT` resumes a checkpoint;
+//! without it the weights start from the seeded initialisation, and the log says so.
+
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use occ_geom::Grid;
+use occ_graph::MessageType;
+use occ_model::{ModelConfig, TrainConfig, Trainer};
+use occ_msg::{FrameFlags, FrameHeader, TensorHeader};
+use occ_stage::edges::grid_edge_spec;
+use occ_stage::{InputId, StageContext, StageError};
+use occ_transport::Subscriber;
+
+/// The training settings of the forecaster stage.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrainArgs {
+    /// The critic's gradient service (train mode).
+    #[arg(long)]
+    pub grad_occ: Option<String>,
+    /// The scorer's gradient service (train mode).
+    #[arg(long)]
+    pub grad_cost: Option<String>,
+    /// Weight of the critic's loss.
+    #[arg(long, default_value_t = 1.0)]
+    pub occ_weight: f32,
+    /// Weight of the planner's loss.
+    #[arg(long, default_value_t = 1.0)]
+    pub cost_weight: f32,
+    /// Frames whose gradients make one Adam step (the batch).
+    #[arg(long, default_value_t = 8)]
+    pub accumulate: usize,
+    /// Learning rate of epoch 0 (divided by 10 every 5 epochs).
+    #[arg(long, default_value_t = 5e-4)]
+    pub lr: f64,
+    /// The epoch, for the learning-rate schedule.
+    #[arg(long, default_value_t = 0)]
+    pub epoch: usize,
+    /// Seed of the weight initialisation (without --model).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Where to save the trainer (safetensors) at the end and on stop.
+    #[arg(long)]
+    pub checkpoint_out: Option<PathBuf>,
+    /// Where to export the network as ONNX after the last frame.
+    #[arg(long)]
+    pub export_onnx: Option<PathBuf>,
+    /// The JSON-lines training log to append to.
+    #[arg(long)]
+    pub train_log: Option<PathBuf>,
+}
+
+/// One awaited gradient.
+#[derive(Debug)]
+struct GradInput {
+    /// Whether this is the occupancy head's gradient (else the residual cost's).
+    occupancy: bool,
+    subscriber: Subscriber<TensorHeader>,
+    id: InputId,
+    weight: f32,
+    /// The gradient of the awaited frame, once it came: `None` inside = NO_GRADIENT.
+    got: Option<Option<(Vec<f32>, Option<f32>)>>,
+}
+
+/// The frame whose gradients are awaited.
+#[derive(Debug, Clone, Copy)]
+struct Awaiting {
+    frame: FrameHeader,
+}
+
+/// The trainer inside the forecaster stage.
+pub struct TrainableBackend {
+    trainer: Trainer,
+    grid: Grid,
+    grads: Vec<GradInput>,
+    awaiting: Option<Awaiting>,
+    input_f32: Vec<f32>,
+    args: TrainArgs,
+    trained: u64,
+    skipped: u64,
+    saved: bool,
+}
+
+impl std::fmt::Debug for TrainableBackend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TrainableBackend")
+            .field("trained", &self.trained)
+            .field("skipped", &self.skipped)
+            .finish_non_exhaustive()
+    }
+}
+
+/// The model config of a grid: the paper's network for `reference`, the small one otherwise.
+pub fn model_config(grid: &Grid, reference: bool) -> ModelConfig {
+    let channels = grid.input_channels();
+    if reference {
+        ModelConfig::reference(channels, grid.horizons())
+    } else {
+        ModelConfig::cpu(channels, grid.horizons())
+    }
+}
+
+impl TrainableBackend {
+    /// Builds (or resumes, with `model`) the trainer and subscribes to the gradients.
+    pub fn open(
+        ctx: &mut StageContext,
+        grid: &Grid,
+        reference: bool,
+        model: Option<&PathBuf>,
+        args: &TrainArgs,
+        subscribers: usize,
+        depth: usize,
+    ) -> Result<Self, StageError> {
+        let config = model_config(grid, reference);
+        let train = TrainConfig {
+            lr: args.lr,
+            accumulate: args.accumulate,
+            seed: args.seed,
+            ..TrainConfig::default()
+        };
+        let mut trainer = match model {
+            Some(path) => Trainer::load(path, &config, train)
+                .map_err(|e| StageError::config(format!("--model {}", path.display()), e))?,
+            None => {
+                tracing::warn!(
+                    seed = args.seed,
+                    "no --model: training starts from random weights"
+                );
+                Trainer::new(&config, train).map_err(|e| StageError::config("model", e))?
+            }
+        };
+        trainer.set_epoch(args.epoch);
+        let hash = ctx.args().graph_hash.clone();
+        let mut grads = Vec::new();
+        for (service, message, weight) in [
+            (&args.grad_occ, MessageType::GradOcc, args.occ_weight),
+            (&args.grad_cost, MessageType::GradCost, args.cost_weight),
+        ] {
+            if let Some(service) = service {
+                let spec = grid_edge_spec(message, service, grid, &hash, subscribers, depth);
+                let subscriber = ctx.transport().subscriber::<TensorHeader>(&spec)?;
+                grads.push(GradInput {
+                    occupancy: message == MessageType::GradOcc,
+                    subscriber,
+                    id: ctx.input(),
+                    weight,
+                    got: None,
+                });
+            }
+        }
+        if grads.is_empty() {
+            return Err(StageError::config(
+                "--grad-occ / --grad-cost",
+                "the trainable backend needs at least one gradient service",
+            ));
+        }
+        tracing::info!(
+            epoch = args.epoch,
+            lr = trainer.lr(),
+            steps = trainer.steps(),
+            params = config.param_count(),
+            gradients = grads.len(),
+            "trainer ready"
+        );
+        Ok(Self {
+            trainer,
+            grid: grid.clone(),
+            grads,
+            awaiting: None,
+            input_f32: Vec::new(),
+            args: args.clone(),
+            trained: 0,
+            skipped: 0,
+            saved: false,
+        })
+    }
+
+    /// Whether a frame's gradients are awaited (no new input may be taken).
+    pub fn is_awaiting(&self) -> bool {
+        self.awaiting.is_some()
+    }
+
+    /// Forward of one BEV input into the two heads; the frame is then awaited.
+    pub fn forward(
+        &mut self,
+        frame: FrameHeader,
+        input_u8: &[u8],
+        logits: &mut [f32],
+        residual: &mut [f32],
+    ) -> Result<(), StageError> {
+        self.input_f32.clear();
+        self.input_f32
+            .extend(input_u8.iter().map(|&v| f32::from(v)));
+        let (occ, cost) = self
+            .trainer
+            .forward(&self.input_f32, self.grid.length, self.grid.width)
+            .map_err(|e| StageError::runtime("forward", e))?;
+        if occ.len() != logits.len() || cost.len() != residual.len() {
+            return Err(StageError::runtime(
+                "forward",
+                format!(
+                    "the network gave {} + {} values, the forecast holds {} + {}",
+                    occ.len(),
+                    cost.len(),
+                    logits.len(),
+                    residual.len()
+                ),
+            ));
+        }
+        logits.copy_from_slice(&occ);
+        residual.copy_from_slice(&cost);
+        self.awaiting = Some(Awaiting { frame });
+        for g in &mut self.grads {
+            g.got = None;
+        }
+        Ok(())
+    }
+
+    /// Waits (bounded) for the awaited frame's gradients; when all came, back-propagates
+    /// them and returns the frame (whose stamp the stage then publishes).
+    pub fn poll_gradients(
+        &mut self,
+        ctx: &mut StageContext,
+    ) -> Result<Option<FrameHeader>, StageError> {
+        let Some(awaiting) = self.awaiting else {
+            return Ok(None);
+        };
+        let want = awaiting.frame.sweep_id;
+        for g in &mut self.grads {
+            while g.got.is_none() {
+                let timeout = ctx.wait_budget().min(Duration::from_millis(50));
+                let Some(sample) = ctx.receive(&g.subscriber, g.id, timeout)? else {
+                    break;
+                };
+                let h = *sample.header();
+                if h.frame.sweep_id < want {
+                    tracing::warn!(got = h.frame.sweep_id, want, "stale gradient dropped");
+                    continue;
+                }
+                if h.frame.sweep_id > want {
+                    return Err(StageError::runtime(
+                        "gradients",
+                        format!(
+                            "service {:?} sent the gradient of sweep {} while sweep {want} is awaited",
+                            g.subscriber.service(),
+                            h.frame.sweep_id
+                        ),
+                    ));
+                }
+                if h.frame.flags & FrameFlags::NO_GRADIENT != 0 {
+                    g.got = Some(None);
+                } else {
+                    let values = sample.payload_f32()?;
+                    g.got = Some(Some((
+                        values.iter().map(|v| v * g.weight).collect(),
+                        h.frame.loss(),
+                    )));
+                }
+            }
+            if g.got.is_none() {
+                return Ok(None);
+            }
+        }
+        self.awaiting = None;
+        let cells = self.grid.horizons() * self.grid.cells();
+        let mut grad_occ = vec![0.0f32; cells];
+        let mut grad_cost = vec![0.0f32; cells];
+        let mut losses: Vec<Option<f32>> = Vec::new();
+        let mut any = false;
+        for g in &mut self.grads {
+            match g.got.take().flatten() {
+                Some((values, loss)) => {
+                    any = true;
+                    losses.push(loss.map(|l| l * g.weight));
+                    let target = if g.occupancy {
+                        &mut grad_occ
+                    } else {
+                        &mut grad_cost
+                    };
+                    if values.len() != target.len() {
+                        return Err(StageError::runtime(
+                            "gradients",
+                            format!(
+                                "a gradient of {} values, the heads hold {}",
+                                values.len(),
+                                target.len()
+                            ),
+                        ));
+                    }
+                    target.copy_from_slice(&values);
+                }
+                None => losses.push(None),
+            }
+        }
+        if !any {
+            self.skipped += 1;
+            tracing::debug!(sweep_id = want, "no gradient for this frame: skipped");
+            return Ok(Some(awaiting.frame));
+        }
+        let stepped = self
+            .trainer
+            .backward(&grad_occ, &grad_cost)
+            .map_err(|e| StageError::runtime("backward", e))?;
+        self.trained += 1;
+        let loss: f32 = losses.iter().flatten().sum();
+        self.log_line(
+            want,
+            &losses,
+            loss,
+            matches!(stepped, occ_model::Backward::Stepped),
+        )?;
+        Ok(Some(awaiting.frame))
+    }
+
+    fn log_line(
+        &self,
+        sweep_id: u64,
+        losses: &[Option<f32>],
+        loss: f32,
+        stepped: bool,
+    ) -> Result<(), StageError> {
+        let Some(path) = &self.args.train_log else {
+            return Ok(());
+        };
+        let fmt = |v: Option<f32>| v.map_or_else(|| "null".to_string(), |l| format!("{l}"));
+        let line = format!(
+            "{{\"epoch\":{},\"sample\":{},\"sweep_id\":{},\"loss\":{},\"losses\":[{}],\"lr\":{},\"steps\":{},\"stepped\":{}}}\n",
+            self.args.epoch,
+            self.trained,
+            sweep_id,
+            if loss.is_finite() {
+                format!("{loss}")
+            } else {
+                "null".to_string()
+            },
+            losses.iter().map(|l| fmt(*l)).collect::<Vec<_>>().join(","),
+            self.trainer.lr(),
+            self.trainer.steps(),
+            stepped
+        );
+        let mut file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(|e| StageError::runtime(format!("--train-log {}", path.display()), e))?;
+        file.write_all(line.as_bytes())
+            .map_err(|e| StageError::runtime(format!("--train-log {}", path.display()), e))
+    }
+
+    /// Saves the checkpoint (once) and, with `export`, the ONNX model.
+    pub fn finish(&mut self, export: bool) -> Result<(), StageError> {
+        if self.saved {
+            return Ok(());
+        }
+        self.saved = true;
+        if self.trainer.pending() > 0 {
+            self.trainer.step();
+        }
+        if let Some(path) = &self.args.checkpoint_out {
+            self.trainer.save(path).map_err(|e| {
+                StageError::runtime(format!("--checkpoint-out {}", path.display()), e)
+            })?;
+            tracing::info!(path = %path.display(), steps = self.trainer.steps(), "checkpoint saved");
+        }
+        if export && let Some(path) = &self.args.export_onnx {
+            let [c, l, w] = self.grid.input_shape();
+            let spec = self
+                .trainer
+                .eval_net()
+                .to_spec([1, c, l, w])
+                .map_err(|e| StageError::runtime("export", e))?;
+            occ_onnx::write_onnx(&spec, path)
+                .map_err(|e| StageError::runtime(format!("--export-onnx {}", path.display()), e))?;
+            tracing::info!(path = %path.display(), "ONNX model exported");
+        }
+        tracing::info!(
+            trained = self.trained,
+            skipped = self.skipped,
+            "training run done"
+        );
+        Ok(())
+    }
+}

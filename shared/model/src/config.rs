@@ -1,0 +1,285 @@
+//! The network's shape: widths, depths, and what they cost (parameters, multiply-adds).
+
+use serde::{Deserialize, Serialize};
+
+use crate::ModelError;
+
+/// What the network's outputs are trained as. A label only: the network is the same.
+///
+/// - [`Variant::Ours`]: occupancy logits, turned into freespace by differentiable raycasting
+///   (the critic), plus the residual cost for planning.
+/// - [`Variant::Ff`]: the paper's FF baseline: the same network, its occupancy head read
+///   directly as *freespace* logits (no raycast) and trained on ground-truth freespace with
+///   the same BCE; the cost head is used as in `Ours`.
+/// - [`Variant::Il`]: the IL baseline (max-margin planning, L2 margin only): the same network,
+///   only the cost head is trained; the occupancy head is ignored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+pub enum Variant {
+    /// Occupancy through raycasting, plus cost (the paper's method).
+    #[default]
+    Ours,
+    /// Freespace forecasting directly (no raycast).
+    Ff,
+    /// Imitation learning: cost only.
+    Il,
+}
+
+/// The network's hyper-parameters (see ALGORITHMS.md §8 and [`crate::ForecastNet`]).
+///
+/// Blocks 1-4 run at 1, 1/2, 1/4 and 1/8 of the input resolution, block 5 at 1/4; each
+/// decoder goes 1/4 -> 1/2 (`decoder_channels[0]`) -> 1 (`decoder_channels[1]`) and ends in
+/// a 1x1 convolution to `horizons` channels.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// Input channels (history sweeps x height bins).
+    pub in_channels: usize,
+    /// Output channels of each head (forecast horizons).
+    pub horizons: usize,
+    /// Conv3x3-BN-ReLU layers in each encoder block.
+    pub block_layers: [usize; 5],
+    /// Output channels of each encoder block.
+    pub block_channels: [usize; 5],
+    /// Channels of the decoder at 1/2 and at full resolution.
+    pub decoder_channels: [usize; 2],
+    /// What the heads are trained as (a label; does not change the network).
+    #[serde(default)]
+    pub variant: Variant,
+}
+
+/// Kernel of each head's final convolution (1x1: the head is a per-cell linear read-out).
+pub const HEAD_KERNEL: usize = 1;
+
+/// Batch-norm epsilon of every layer (burn's default).
+pub const BN_EPSILON: f64 = 1e-5;
+
+/// Batch-norm momentum of the running statistics (burn's default, PyTorch's too).
+pub const BN_MOMENTUM: f64 = 0.1;
+
+impl ModelConfig {
+    /// The paper's network: blocks of [2, 2, 3, 6, 5] layers, [32, 64, 128, 256, 256]
+    /// channels, decoders 128 then 64.
+    #[must_use]
+    pub fn reference(in_channels: usize, horizons: usize) -> Self {
+        Self {
+            in_channels,
+            horizons,
+            block_layers: [2, 2, 3, 6, 5],
+            block_channels: [32, 64, 128, 256, 256],
+            decoder_channels: [128, 64],
+            variant: Variant::Ours,
+        }
+    }
+
+    /// The `cpu` profile's network, sized to about 1.6 GMAC per 256 x 160 frame with 45
+    /// inputs (ARCHITECTURE.md, "The cpu profile"): blocks of [1, 2, 2, 3, 2] layers,
+    /// [16, 32, 64, 96, 64] channels, decoders 32 then 16.
+    #[must_use]
+    pub fn cpu(in_channels: usize, horizons: usize) -> Self {
+        Self {
+            in_channels,
+            horizons,
+            block_layers: [1, 2, 2, 3, 2],
+            block_channels: [16, 32, 64, 96, 64],
+            decoder_channels: [32, 16],
+            variant: Variant::Ours,
+        }
+    }
+
+    /// The same config with another variant label.
+    #[must_use]
+    pub fn with_variant(mut self, variant: Variant) -> Self {
+        self.variant = variant;
+        self
+    }
+
+    /// Checks every width and depth is at least 1.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] naming the first zero.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        let zero = |what: &str| Err(ModelError::Config(format!("{what} must be at least 1")));
+        if self.in_channels == 0 {
+            return zero("in_channels");
+        }
+        if self.horizons == 0 {
+            return zero("horizons");
+        }
+        if let Some(i) = self.block_layers.iter().position(|&n| n == 0) {
+            return zero(&format!("block_layers[{i}]"));
+        }
+        if let Some(i) = self.block_channels.iter().position(|&n| n == 0) {
+            return zero(&format!("block_channels[{i}]"));
+        }
+        if let Some(i) = self.decoder_channels.iter().position(|&n| n == 0) {
+            return zero(&format!("decoder_channels[{i}]"));
+        }
+        Ok(())
+    }
+
+    /// Channels into block 5: blocks 1-4 concatenated.
+    #[must_use]
+    pub fn concat_channels(&self) -> usize {
+        self.block_channels[..4].iter().sum()
+    }
+
+    /// Every layer with weights, in network order: `(kind, in, out, kernel, resolution
+    /// divisor of its *output*)`. The two decoders appear once each.
+    fn layers(&self) -> Vec<Layer> {
+        let mut layers = Vec::new();
+        let mut prev = self.in_channels;
+        for b in 0..5 {
+            let divisor = [1, 2, 4, 8, 4][b];
+            let first_in = if b == 4 { self.concat_channels() } else { prev };
+            for l in 0..self.block_layers[b] {
+                let cin = if l == 0 {
+                    first_in
+                } else {
+                    self.block_channels[b]
+                };
+                layers.push(Layer::conv(cin, self.block_channels[b], 3, divisor, true));
+            }
+            prev = self.block_channels[b];
+        }
+        let [d0, d1] = self.decoder_channels;
+        for _ in 0..2 {
+            layers.push(Layer::up(self.block_channels[4], d0, 2));
+            layers.push(Layer::conv(d0, d0, 3, 2, true));
+            layers.push(Layer::up(d0, d1, 1));
+            layers.push(Layer::conv(d1, d1, 3, 1, true));
+            layers.push(Layer::conv(d1, self.horizons, HEAD_KERNEL, 1, false));
+        }
+        layers
+    }
+
+    /// Trainable parameters: convolution weights, head biases, batch-norm scale and shift
+    /// (not the running statistics, which burn's `num_params` also counts).
+    #[must_use]
+    pub fn param_count(&self) -> usize {
+        self.layers()
+            .iter()
+            .map(|l| {
+                let weights = l.cin * l.cout * l.kernel * l.kernel;
+                if l.bn {
+                    weights + 2 * l.cout
+                } else {
+                    weights + l.cout
+                }
+            })
+            .sum()
+    }
+
+    /// Batch-norm running statistics (mean and variance of each normalised channel).
+    #[must_use]
+    pub fn running_stat_count(&self) -> usize {
+        self.layers()
+            .iter()
+            .filter(|l| l.bn)
+            .map(|l| 2 * l.cout)
+            .sum()
+    }
+
+    /// Multiply-accumulates of one forward pass on a `height` x `width` input (convolutions
+    /// only; batch norm, ReLU, pooling and resizing are a few per element and not counted).
+    /// `height` and `width` should be divisible by 8.
+    #[must_use]
+    pub fn macs(&self, height: usize, width: usize) -> u64 {
+        let cells = (height * width) as u64;
+        self.layers()
+            .iter()
+            .map(|l| {
+                let out_cells = cells / (l.divisor * l.divisor) as u64;
+                // A transposed conv with stride = kernel touches each output cell once per
+                // input channel: the same count as a conv with a 1x1 kernel at the output.
+                let taps = if l.transposed {
+                    1
+                } else {
+                    (l.kernel * l.kernel) as u64
+                };
+                out_cells * taps * (l.cin * l.cout) as u64
+            })
+            .sum()
+    }
+
+    /// The config as JSON (stored in checkpoints).
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] if serialisation fails (it does not for this type).
+    pub fn to_json(&self) -> Result<String, ModelError> {
+        serde_json::to_string(self).map_err(|e| ModelError::Config(e.to_string()))
+    }
+
+    /// Parses [`ModelConfig::to_json`]'s output.
+    ///
+    /// # Errors
+    /// [`ModelError::Config`] with serde's message.
+    pub fn from_json(json: &str) -> Result<Self, ModelError> {
+        serde_json::from_str(json).map_err(|e| ModelError::Config(e.to_string()))
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Layer {
+    cin: usize,
+    cout: usize,
+    kernel: usize,
+    divisor: usize,
+    bn: bool,
+    transposed: bool,
+}
+
+impl Layer {
+    fn conv(cin: usize, cout: usize, kernel: usize, divisor: usize, bn: bool) -> Self {
+        Self {
+            cin,
+            cout,
+            kernel,
+            divisor,
+            bn,
+            transposed: false,
+        }
+    }
+
+    fn up(cin: usize, cout: usize, divisor: usize) -> Self {
+        Self {
+            cin,
+            cout,
+            kernel: 2,
+            divisor,
+            bn: true,
+            transposed: true,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reference_counts() {
+        let c = ModelConfig::reference(540, 7);
+        assert_eq!(c.param_count(), 8_003_470);
+        assert_eq!(c.concat_channels(), 480);
+        // 183 GMAC at 704 x 400.
+        assert_eq!(c.macs(400, 704), 183_035_494_400);
+    }
+
+    #[test]
+    fn cpu_budget() {
+        let c = ModelConfig::cpu(45, 7);
+        let macs = c.macs(160, 256);
+        assert!((1_000_000_000..2_000_000_000).contains(&macs), "{macs}");
+        assert_eq!(macs, 1_561_722_880);
+        assert_eq!(c.param_count(), 498_846);
+    }
+
+    #[test]
+    fn json_round_trip_and_validate() {
+        let c = ModelConfig::cpu(45, 7).with_variant(Variant::Ff);
+        assert_eq!(ModelConfig::from_json(&c.to_json().unwrap()).unwrap(), c);
+        let mut bad = c.clone();
+        bad.block_channels[2] = 0;
+        let err = bad.validate().unwrap_err().to_string();
+        assert!(err.contains("block_channels[2]"), "{err}");
+    }
+}

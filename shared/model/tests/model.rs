@@ -1,0 +1,636 @@
+//! occ-model: shapes, parameter counts, injected-gradient backward, Adam overfit,
+//! checkpoints, and the export IR against a naive interpreter.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers outside #[test] functions
+
+use std::collections::HashMap;
+
+use occ_model::burn::module::{Module, ModuleVisitor, Param};
+use occ_model::burn::optim::GradientsParams;
+use occ_model::burn::tensor::{Tensor, TensorData};
+use occ_model::{
+    Backward, ForecastNet, ModelConfig, ModelError, TrainConfig, Trainer, cpu_device, train_device,
+};
+use occ_onnx::{NetSpec, Op};
+
+const H: usize = 16;
+const W: usize = 16;
+
+fn tiny() -> ModelConfig {
+    ModelConfig {
+        in_channels: 3,
+        horizons: 2,
+        block_layers: [2, 1, 1, 2, 1],
+        block_channels: [4, 4, 8, 8, 8],
+        decoder_channels: [8, 4],
+        variant: occ_model::Variant::Ours,
+    }
+}
+
+fn train_config(lr: f64, accumulate: usize) -> TrainConfig {
+    TrainConfig {
+        lr,
+        lr_decay_every_epochs: 5,
+        lr_decay: 0.1,
+        accumulate,
+        seed: 7,
+    }
+}
+
+/// A deterministic pseudo-random sequence in [-1, 1).
+fn noise(n: usize, seed: u64) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+fn sample(c: &ModelConfig) -> Vec<f32> {
+    noise(c.in_channels * H * W, 1)
+        .into_iter()
+        .map(|v| if v > 0.2 { 1.0 } else { 0.0 })
+        .collect()
+}
+
+/// Every parameter's value (and whether it is trainable), keyed by parameter id.
+struct Collect {
+    values: Vec<(u64, bool, Vec<f32>)>,
+}
+
+impl ModuleVisitor for Collect {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let v = param.val().into_data().try_into_vec::<f32>().unwrap();
+        self.values
+            .push((param.id.val(), param.is_require_grad(), v));
+    }
+}
+
+fn params(net: &ForecastNet) -> Vec<(u64, bool, Vec<f32>)> {
+    let mut c = Collect { values: Vec::new() };
+    net.visit(&mut c);
+    c.values
+}
+
+/// Gradient of every trainable parameter, keyed by id.
+struct Grads<'a> {
+    grads: &'a GradientsParams,
+    out: HashMap<u64, Vec<f32>>,
+}
+
+impl ModuleVisitor for Grads<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(g) = self.grads.get::<D>(param.id) {
+            self.out
+                .insert(param.id.val(), g.into_data().try_into_vec::<f32>().unwrap());
+        }
+    }
+}
+
+fn grads_of(net: &ForecastNet, grads: &GradientsParams) -> HashMap<u64, Vec<f32>> {
+    let mut g = Grads {
+        grads,
+        out: HashMap::new(),
+    };
+    net.visit(&mut g);
+    g.out
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn output_shapes_and_input_checks() {
+    let c = tiny();
+    let net = ForecastNet::new(&c, &cpu_device()).unwrap();
+    let x = Tensor::<4>::from_data(
+        TensorData::new(noise(2 * 3 * H * W, 3), [2, 3, H, W]),
+        &cpu_device(),
+    );
+    let (occ, cost) = net.forward(x);
+    assert_eq!(occ.dims(), [2, 2, H, W]);
+    assert_eq!(cost.dims(), [2, 2, H, W]);
+
+    let (occ, cost) = net.infer(&sample(&c), H, W).unwrap();
+    assert_eq!((occ.len(), cost.len()), (2 * H * W, 2 * H * W));
+    assert!(occ.iter().chain(&cost).all(|v| v.is_finite()));
+
+    // 24 x 16: divisible by 8, not square.
+    let (occ, _) = net.infer(&noise(3 * 24 * 16, 4), 24, 16).unwrap();
+    assert_eq!(occ.len(), 2 * 24 * 16);
+
+    let err = net.infer(&sample(&c)[1..], H, W).unwrap_err();
+    assert!(matches!(err, ModelError::InputLen { .. }), "{err}");
+    let err = net.infer(&noise(3 * 12 * 16, 5), 12, 16).unwrap_err();
+    assert!(err.to_string().contains("multiples of 8"), "{err}");
+}
+
+#[test]
+fn parameter_counts() {
+    assert_eq!(ModelConfig::reference(540, 7).param_count(), 8_003_470);
+    let c = tiny();
+    let net = ForecastNet::new(&c, &train_device()).unwrap();
+    let all = params(&net);
+    let trainable: usize = all.iter().filter(|p| p.1).map(|p| p.2.len()).sum();
+    let running: usize = all.iter().filter(|p| !p.1).map(|p| p.2.len()).sum();
+    assert_eq!(trainable, c.param_count());
+    assert_eq!(running, c.running_stat_count());
+    // burn's count includes the running statistics.
+    assert_eq!(net.num_params(), c.param_count() + c.running_stat_count());
+}
+
+#[test]
+fn seeded_initialisation_is_deterministic() {
+    let c = tiny();
+    let a = params(&ForecastNet::new_seeded(&c, &cpu_device(), 5).unwrap());
+    let b = params(&ForecastNet::new_seeded(&c, &train_device(), 5).unwrap());
+    let other = params(&ForecastNet::new_seeded(&c, &cpu_device(), 6).unwrap());
+    assert_eq!(a.len(), b.len());
+    for (x, y) in a.iter().zip(&b) {
+        assert_eq!(x.2, y.2);
+    }
+    assert_ne!(a[0].2, other[0].2);
+    // Conv weights are uniform in +-1/sqrt(fan_in): first layer fan-in 3 x 3 x 3.
+    let bound = 1.0 / 27f32.sqrt();
+    assert!(
+        a[0].2.iter().all(|v| v.abs() <= bound) && a[0].2.iter().any(|v| v.abs() > 0.5 * bound)
+    );
+}
+
+#[test]
+fn injected_gradient_equals_explicit_loss_gradient() {
+    let c = tiny();
+    let mut trainer = Trainer::new(&c, train_config(1e-3, 4)).unwrap();
+    let input = sample(&c);
+    let n = 2 * H * W;
+    let t_occ = noise(n, 11);
+    let t_cost = noise(n, 12);
+
+    // Explicit loss through burn: L = sum((occ - t)^2) / (2 n) + sum((cost - t)^2) / (2 n).
+    let net = trainer.net().clone();
+    let x = Tensor::<4>::from_data(
+        TensorData::new(input.clone(), [1, 3, H, W]),
+        &train_device(),
+    );
+    let (occ, cost) = net.forward(x);
+    let target = |t: &[f32]| {
+        Tensor::<4>::from_data(TensorData::new(t.to_vec(), [1, 2, H, W]), &train_device())
+    };
+    let loss = occ
+        .sub(target(&t_occ))
+        .powi_scalar(2)
+        .sum()
+        .add(cost.sub(target(&t_cost)).powi_scalar(2).sum())
+        .div_scalar(2.0 * n as f32);
+    let explicit = GradientsParams::from_grads(loss.backward(), &net);
+    let explicit = grads_of(&net, &explicit);
+
+    // Injected: dL/d occ = (occ - t) / n, computed by hand from the trainer's forward.
+    let (occ, cost) = trainer.forward(&input, H, W).unwrap();
+    let g_occ: Vec<f32> = occ
+        .iter()
+        .zip(&t_occ)
+        .map(|(o, t)| (o - t) / n as f32)
+        .collect();
+    let g_cost: Vec<f32> = cost
+        .iter()
+        .zip(&t_cost)
+        .map(|(o, t)| (o - t) / n as f32)
+        .collect();
+    let injected = trainer.param_grads(&g_occ, &g_cost).unwrap();
+    let injected = grads_of(trainer.net(), &injected);
+
+    assert_eq!(explicit.len(), injected.len());
+    assert!(!explicit.is_empty());
+    for (id, e) in &explicit {
+        let i = &injected[id];
+        let scale = e.iter().fold(1e-3_f32, |m, v| m.max(v.abs()));
+        assert!(
+            max_abs_diff(e, i) <= 1e-4 * scale,
+            "param {id:x}: {}",
+            max_abs_diff(e, i)
+        );
+    }
+
+    // Each forward allows one backward.
+    assert!(matches!(
+        trainer.backward(&g_occ, &g_cost),
+        Err(ModelError::NoForward)
+    ));
+    trainer.forward(&input, H, W).unwrap();
+    let err = trainer.backward(&g_occ[1..], &g_cost).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            ModelError::GradLen {
+                output: "occupancy_logits",
+                ..
+            }
+        ),
+        "{err}"
+    );
+}
+
+fn mse(out: &[f32], t: &[f32]) -> (f32, Vec<f32>) {
+    let n = out.len() as f32;
+    let loss = out
+        .iter()
+        .zip(t)
+        .map(|(o, t)| (o - t) * (o - t))
+        .sum::<f32>()
+        / (2.0 * n);
+    (loss, out.iter().zip(t).map(|(o, t)| (o - t) / n).collect())
+}
+
+#[test]
+fn adam_steps_overfit_one_sample() {
+    let c = tiny();
+    let mut trainer = Trainer::new(&c, train_config(1e-2, 1)).unwrap();
+    let input = sample(&c);
+    let t_occ = noise(2 * H * W, 21);
+    let t_cost = noise(2 * H * W, 22);
+    let mut losses = Vec::new();
+    for _ in 0..25 {
+        let (occ, cost) = trainer.forward(&input, H, W).unwrap();
+        let (l1, g1) = mse(&occ, &t_occ);
+        let (l2, g2) = mse(&cost, &t_cost);
+        losses.push(l1 + l2);
+        assert_eq!(trainer.backward(&g1, &g2).unwrap(), Backward::Stepped);
+    }
+    assert_eq!(trainer.steps(), 25);
+    let (first, last) = (losses[0], losses[losses.len() - 1]);
+    assert!(last < 0.5 * first, "loss {first} -> {last}: {losses:?}");
+}
+
+#[test]
+fn accumulation_averages_and_lr_schedule() {
+    let c = tiny();
+    let input = sample(&c);
+    let t = noise(2 * H * W, 31);
+    let run = |accumulate: usize, samples: usize| {
+        let mut trainer = Trainer::new(&c, train_config(1e-2, accumulate)).unwrap();
+        let mut outcome = Vec::new();
+        for _ in 0..samples {
+            let (occ, cost) = trainer.forward(&input, H, W).unwrap();
+            let (_, g1) = mse(&occ, &t);
+            let (_, g2) = mse(&cost, &t);
+            outcome.push(trainer.backward(&g1, &g2).unwrap());
+        }
+        (trainer, outcome)
+    };
+    let (one, _) = run(1, 1);
+    let (two, outcome) = run(2, 2);
+    assert_eq!(outcome, vec![Backward::Accumulated(1), Backward::Stepped]);
+    // The mean of two identical gradients is the gradient: the same Adam step.
+    for (a, b) in params(one.net())
+        .iter()
+        .zip(params(two.net()).iter())
+        .filter(|(a, _)| a.1)
+    {
+        assert!(max_abs_diff(&a.2, &b.2) < 1e-6, "param {:x}", a.0);
+    }
+
+    let (mut three, _) = run(3, 1);
+    assert_eq!(three.pending(), 1);
+    assert!(three.step());
+    assert!(!three.step());
+    assert_eq!((three.pending(), three.steps()), (0, 1));
+
+    let mut s = Trainer::new(&c, TrainConfig::default()).unwrap();
+    for (epoch, lr) in [(0, 5e-4), (4, 5e-4), (5, 5e-5), (14, 5e-6)] {
+        s.set_epoch(epoch);
+        assert!((s.lr() - lr).abs() < 1e-12, "epoch {epoch}: {}", s.lr());
+    }
+}
+
+/// Two Adam steps on a fixed sample: non-trivial weights, BN statistics and Adam moments.
+fn trained(c: &ModelConfig) -> Trainer {
+    let mut trainer = Trainer::new(c, train_config(1e-2, 1)).unwrap();
+    let input = sample(c);
+    let t = noise(2 * H * W, 41);
+    for _ in 0..2 {
+        let (occ, cost) = trainer.forward(&input, H, W).unwrap();
+        trainer
+            .backward(&mse(&occ, &t).1, &mse(&cost, &t).1)
+            .unwrap();
+    }
+    trainer.set_epoch(3);
+    trainer
+}
+
+fn step_once(trainer: &mut Trainer, c: &ModelConfig) {
+    let (occ, cost) = trainer.forward(&sample(c), H, W).unwrap();
+    let t = noise(2 * H * W, 51);
+    trainer
+        .backward(&mse(&occ, &t).1, &mse(&cost, &t).1)
+        .unwrap();
+}
+
+#[test]
+fn checkpoint_round_trip_resumes() {
+    let c = tiny();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("net.safetensors");
+    let mut trainer = trained(&c);
+    trainer.save(&path).unwrap();
+    assert!(dir.path().join("net.safetensors.adam").exists());
+
+    let mut resumed = Trainer::load(&path, &c, train_config(1e-2, 1)).unwrap();
+    assert_eq!((resumed.epoch(), resumed.steps()), (3, 2));
+    let input = sample(&c);
+    let before = trainer.eval_net().infer(&input, H, W).unwrap();
+    assert_eq!(resumed.eval_net().infer(&input, H, W).unwrap(), before);
+    let inference = ForecastNet::load(&path, &c, &cpu_device()).unwrap();
+    assert_eq!(inference.infer(&input, H, W).unwrap(), before);
+
+    // Adam's moments resumed: one more step gives the same weights.
+    step_once(&mut trainer, &c);
+    step_once(&mut resumed, &c);
+    for (a, b) in params(trainer.net())
+        .iter()
+        .zip(params(resumed.net()).iter())
+    {
+        // Running statistics have burn's random ids; parameters have fixed ones.
+        assert!(!a.1 || a.0 == b.0);
+        assert!(max_abs_diff(&a.2, &b.2) < 1e-6, "param {:x}", a.0);
+    }
+
+    // A weights-only checkpoint starts Adam afresh.
+    let weights = dir.path().join("weights.safetensors");
+    trainer.eval_net().save(&weights).unwrap();
+    let fresh = Trainer::load(&weights, &c, train_config(1e-2, 1)).unwrap();
+    assert_eq!((fresh.epoch(), fresh.steps()), (0, 0));
+}
+
+#[test]
+fn bad_checkpoints_are_refused() {
+    let c = tiny();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("net.safetensors");
+    trained(&c).save(&path).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+
+    let check = |p: &std::path::Path, config: &ModelConfig, needle: &str| {
+        let err = Trainer::load(p, config, train_config(1e-2, 1)).unwrap_err();
+        let msg = err.to_string();
+        assert!(matches!(err, ModelError::Checkpoint { .. }), "{msg}");
+        assert!(
+            msg.contains(&p.display().to_string()) || msg.contains("net.safetensors"),
+            "{msg}"
+        );
+        assert!(msg.contains(needle), "{msg}");
+    };
+
+    let truncated = dir.path().join("truncated.safetensors");
+    std::fs::write(&truncated, &bytes[..bytes.len() / 2]).unwrap();
+    check(&truncated, &c, "truncated");
+    std::fs::write(&truncated, &bytes[..4]).unwrap();
+    check(&truncated, &c, "truncated");
+
+    check(&dir.path().join("missing.safetensors"), &c, "cannot read");
+
+    let mut other = c.clone();
+    other.block_channels[4] = 16;
+    check(&path, &other, "config mismatch");
+
+    // A stale optimizer file.
+    let adam = dir.path().join("net.safetensors.adam");
+    let mut stale = std::fs::read(&adam).unwrap();
+    let last = stale.len() - 1;
+    stale[last] ^= 0xff;
+    std::fs::write(&adam, &stale).unwrap();
+    check(&path, &c, "does not belong");
+    std::fs::remove_file(&adam).unwrap();
+    check(&path, &c, "optimizer state");
+}
+
+// ---- the export IR, run by a naive interpreter ----
+
+#[derive(Clone)]
+struct Map {
+    c: usize,
+    h: usize,
+    w: usize,
+    v: Vec<f32>,
+}
+
+impl Map {
+    fn at(&self, c: usize, y: usize, x: usize) -> f32 {
+        self.v[(c * self.h + y) * self.w + x]
+    }
+}
+
+fn bn_relu(mut m: Map, bn: &Option<occ_onnx::BatchNorm>, relu: bool) -> Map {
+    let hw = m.h * m.w;
+    for c in 0..m.c {
+        for v in &mut m.v[c * hw..(c + 1) * hw] {
+            if let Some(b) = bn {
+                *v = (*v - b.mean[c]) / (b.var[c] + b.eps).sqrt() * b.gamma[c] + b.beta[c];
+            }
+            if relu {
+                *v = v.max(0.0);
+            }
+        }
+    }
+    m
+}
+
+fn naive(spec: &NetSpec, input: Map) -> HashMap<String, Map> {
+    let mut env: HashMap<String, Map> = HashMap::new();
+    env.insert(spec.input.clone(), input);
+    for node in &spec.nodes {
+        let x = &env[&node.inputs[0]];
+        let out = match &node.op {
+            Op::Conv { conv, bn, relu } => {
+                assert_eq!(conv.in_channels, x.c);
+                let [kh, kw] = conv.kernel;
+                let [ph, pw] = conv.padding;
+                assert_eq!(conv.stride, [1, 1]);
+                let (h, w) = (x.h + 2 * ph + 1 - kh, x.w + 2 * pw + 1 - kw);
+                let mut v = vec![0.0; conv.out_channels * h * w];
+                for o in 0..conv.out_channels {
+                    for y in 0..h {
+                        for xx in 0..w {
+                            let mut acc = conv.bias.as_ref().map_or(0.0, |b| b[o]);
+                            for i in 0..x.c {
+                                for ky in 0..kh {
+                                    for kx in 0..kw {
+                                        let (sy, sx) = (
+                                            (y + ky) as isize - ph as isize,
+                                            (xx + kx) as isize - pw as isize,
+                                        );
+                                        if sy < 0
+                                            || sx < 0
+                                            || sy >= x.h as isize
+                                            || sx >= x.w as isize
+                                        {
+                                            continue;
+                                        }
+                                        let wt = conv.weight[((o * x.c + i) * kh + ky) * kw + kx];
+                                        acc += wt * x.at(i, sy as usize, sx as usize);
+                                    }
+                                }
+                            }
+                            v[(o * h + y) * w + xx] = acc;
+                        }
+                    }
+                }
+                bn_relu(
+                    Map {
+                        c: conv.out_channels,
+                        h,
+                        w,
+                        v,
+                    },
+                    bn,
+                    *relu,
+                )
+            }
+            Op::ConvTranspose { conv, bn, relu } => {
+                assert_eq!(conv.in_channels, x.c);
+                assert_eq!(
+                    (conv.kernel, conv.stride, conv.padding),
+                    ([2, 2], [2, 2], [0, 0])
+                );
+                let (h, w) = (2 * x.h, 2 * x.w);
+                let oc = conv.out_channels;
+                let mut v = vec![0.0; oc * h * w];
+                // out[o, 2y+ky, 2x+kx] += in[i, y, x] * weight[i, o, ky, kx]
+                for i in 0..x.c {
+                    for y in 0..x.h {
+                        for xx in 0..x.w {
+                            for o in 0..oc {
+                                for ky in 0..2 {
+                                    for kx in 0..2 {
+                                        let wt = conv.weight[((i * oc + o) * 2 + ky) * 2 + kx];
+                                        v[(o * h + 2 * y + ky) * w + 2 * xx + kx] +=
+                                            wt * x.at(i, y, xx);
+                                    }
+                                }
+                            }
+                        }
+                    }
+                }
+                if let Some(b) = &conv.bias {
+                    for o in 0..oc {
+                        for e in &mut v[o * h * w..(o + 1) * h * w] {
+                            *e += b[o];
+                        }
+                    }
+                }
+                bn_relu(Map { c: oc, h, w, v }, bn, *relu)
+            }
+            Op::MaxPool { size } => {
+                let (h, w) = (x.h / size, x.w / size);
+                let mut v = Vec::with_capacity(x.c * h * w);
+                for c in 0..x.c {
+                    for y in 0..h {
+                        for xx in 0..w {
+                            let mut m = f32::NEG_INFINITY;
+                            for dy in 0..*size {
+                                for dx in 0..*size {
+                                    m = m.max(x.at(c, y * size + dy, xx * size + dx));
+                                }
+                            }
+                            v.push(m);
+                        }
+                    }
+                }
+                Map { c: x.c, h, w, v }
+            }
+            Op::UpsampleNearest { factor } => {
+                let (h, w) = (x.h * factor, x.w * factor);
+                let mut v = Vec::with_capacity(x.c * h * w);
+                for c in 0..x.c {
+                    for y in 0..h {
+                        for xx in 0..w {
+                            v.push(x.at(c, y / factor, xx / factor));
+                        }
+                    }
+                }
+                Map { c: x.c, h, w, v }
+            }
+            Op::Concat => {
+                let parts: Vec<&Map> = node.inputs.iter().map(|n| &env[n]).collect();
+                let (h, w) = (parts[0].h, parts[0].w);
+                assert!(parts.iter().all(|p| p.h == h && p.w == w));
+                Map {
+                    c: parts.iter().map(|p| p.c).sum(),
+                    h,
+                    w,
+                    v: parts.iter().flat_map(|p| p.v.iter().copied()).collect(),
+                }
+            }
+            Op::CastF32 => x.clone(),
+        };
+        env.insert(node.name.clone(), out);
+    }
+    env
+}
+
+#[test]
+fn to_spec_matches_burn_forward() {
+    let c = tiny();
+    let net = trained(&c).eval_net();
+    let spec = net.to_spec([1, 3, H, W]).unwrap();
+    assert_eq!(spec.input, "bev_input");
+    assert!(!spec.input_u8);
+    assert_eq!(spec.outputs, vec!["occupancy_logits", "residual_cost"]);
+    let names: std::collections::HashSet<_> = spec.nodes.iter().map(|n| n.name.as_str()).collect();
+    assert_eq!(names.len(), spec.nodes.len(), "node names are unique");
+    // conv layers + 3 pools + 3 resizes + concat.
+    let layers = c.block_layers.iter().sum::<usize>() + 2 * 5;
+    assert_eq!(spec.nodes.len(), layers + 3 + 3 + 1);
+
+    // BN running statistics are non-trivial after training, so their order is tested.
+    let Op::Conv { bn: Some(bn), .. } = &spec.nodes[0].op else {
+        panic!("first node")
+    };
+    assert!(
+        bn.mean.iter().any(|m| m.abs() > 1e-4) && bn.var.iter().any(|v| (v - 1.0).abs() > 1e-4)
+    );
+
+    let input = sample(&c);
+    let env = naive(
+        &spec,
+        Map {
+            c: 3,
+            h: H,
+            w: W,
+            v: input.clone(),
+        },
+    );
+
+    // The first conv + BN + ReLU layer alone.
+    let x = Tensor::<4>::from_data(TensorData::new(input.clone(), [1, 3, H, W]), &cpu_device());
+    let first = net.blocks[0].layers[0]
+        .bn
+        .forward(net.blocks[0].layers[0].conv.forward(x));
+    let first = occ_model::burn::tensor::activation::relu(first)
+        .into_data()
+        .try_into_vec::<f32>()
+        .unwrap();
+    assert!(
+        max_abs_diff(&first, &env["enc1_0"].v) < 1e-5,
+        "{}",
+        max_abs_diff(&first, &env["enc1_0"].v)
+    );
+
+    // The whole network.
+    let (occ, cost) = net.infer(&input, H, W).unwrap();
+    let d_occ = max_abs_diff(&occ, &env["occupancy_logits"].v);
+    let d_cost = max_abs_diff(&cost, &env["residual_cost"].v);
+    assert!(d_occ < 1e-4 && d_cost < 1e-4, "{d_occ} {d_cost}");
+
+    assert!(net.to_spec([2, 3, H, W]).is_err());
+    assert!(net.to_spec([1, 4, H, W]).is_err());
+}
