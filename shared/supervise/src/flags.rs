@@ -29,6 +29,10 @@ fn names_flag(args: &[String], flag: &str) -> bool {
     })
 }
 
+/// Lock-step credit timeout in train mode: 10 minutes (a training step on a CPU can take
+/// seconds; passing the trainer over would overflow the queues).
+pub const TRAIN_CREDIT_TIMEOUT_MS: u64 = 600_000;
+
 /// How many sweeps ingest runs ahead of the trainer in train mode: the longest horizon.
 pub fn train_lead_sweeps(graph: &Graph) -> usize {
     graph.grid().horizon_sweeps().last().copied().unwrap_or(0)
@@ -87,7 +91,14 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
         let lead = train_lead_sweeps(graph);
         flags.push(("--queue-depth".into(), (lead + 2).to_string()));
         match node.kind {
-            NodeKind::Ingest => flags.push(("--credit-window".into(), (lead + 1).to_string())),
+            NodeKind::Ingest => {
+                flags.push(("--credit-window".into(), (lead + 1).to_string()));
+                // a training step may take long: never pass the trainer over
+                flags.push((
+                    "--credit-timeout-ms".into(),
+                    TRAIN_CREDIT_TIMEOUT_MS.to_string(),
+                ));
+            }
             NodeKind::Scorer => flags.push(("--lead-sweeps".into(), lead.to_string())),
             _ => {}
         }
