@@ -39,7 +39,6 @@ use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use occ_geom::{Grid, Profile};
 use occ_graph::{DEFAULT_MAX_POINTS, MessageType};
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
@@ -188,14 +187,7 @@ pub fn tensor_spec(
 }
 
 /// The sensor pose a sweep header carries (`world_from_sensor`).
-pub fn pose_of(header: &SweepHeader) -> occ_geom::Pose {
-    let [tx, ty, tz] = header.world_from_sensor_translation_m;
-    let [qx, qy, qz, qw] = header.world_from_sensor_rotation_xyzw;
-    Isometry3::from_parts(
-        Translation3::new(tx, ty, tz),
-        UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)),
-    )
-}
+pub use occ_stage::edges::sweep_pose as pose_of;
 
 /// A forecast whose gradient message is not yet sent (train mode).
 #[derive(Debug)]

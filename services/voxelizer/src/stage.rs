@@ -11,7 +11,6 @@
 
 use std::time::Duration;
 
-use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use occ_geom::{Grid, Profile};
 use occ_graph::{DEFAULT_MAX_POINTS, MessageType};
 use occ_msg::{DType, FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader, TensorHeader};
@@ -63,15 +62,8 @@ pub fn bev_input_spec(
     )
 }
 
-/// The sensor pose a sweep header carries.
-pub fn pose_of(header: &SweepHeader) -> occ_geom::Pose {
-    let [tx, ty, tz] = header.world_from_sensor_translation_m;
-    let [qx, qy, qz, qw] = header.world_from_sensor_rotation_xyzw;
-    Isometry3::from_parts(
-        Translation3::new(tx, ty, tz),
-        UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)),
-    )
-}
+/// The sensor pose a sweep header carries (`world_from_sensor`).
+pub use occ_stage::edges::sweep_pose as pose_of;
 
 /// The voxelizer stage.
 #[derive(Debug)]

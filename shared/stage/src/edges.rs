@@ -88,3 +88,14 @@ pub fn grid_edge_spec(
         edge_qos_depth(subscribers, depth),
     )
 }
+
+/// The sensor pose a sweep header carries (`world_from_sensor`).
+pub fn sweep_pose(header: &occ_msg::SweepHeader) -> occ_geom::Pose {
+    use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+    let [tx, ty, tz] = header.world_from_sensor_translation_m;
+    let [qx, qy, qz, qw] = header.world_from_sensor_rotation_xyzw;
+    Isometry3::from_parts(
+        Translation3::new(tx, ty, tz),
+        UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)),
+    )
+}
