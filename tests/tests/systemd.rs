@@ -53,6 +53,13 @@ fn occ_run_sends_ready_watchdog_and_stopping() {
     );
     let graph_path = dir.path().join("onboard.toml");
     std::fs::write(&graph_path, graph).unwrap();
+    // the graph's model path is relative to the graph file: ship the model beside it
+    std::fs::create_dir_all(dir.path().join("models")).unwrap();
+    std::fs::copy(
+        deploy("models/cpu.onnx"),
+        dir.path().join("models/cpu.onnx"),
+    )
+    .unwrap();
     let socket_path = dir.path().join("notify.sock");
     let socket = UnixDatagram::bind(&socket_path).unwrap();
     socket

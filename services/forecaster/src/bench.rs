@@ -5,6 +5,14 @@ use occ_geom::Grid;
 
 use crate::{Backend, ForecastError};
 
+/// The benchmark's input: about 5 % of the grid's voxels set, spread deterministically.
+pub fn bench_input(grid: &Grid) -> Vec<u8> {
+    let [c, l, w] = grid.input_shape();
+    (0..c * l * w)
+        .map(|i| u8::from((i.wrapping_mul(2_654_435_761) >> 7) % 20 == 0))
+        .collect()
+}
+
 /// Runs `backend` `iters` times (at least once, after one untimed warm-up) on a fixed
 /// synthetic input of the grid's shape and returns the median time per forecast, in
 /// milliseconds (`ms_p50`).
@@ -12,10 +20,7 @@ use crate::{Backend, ForecastError};
 /// The input has about 5 % of its voxels set, spread deterministically, so a model sees
 /// non-trivial data; the output buffers are allocated once, as a shared-memory sample is.
 pub fn bench(backend: &mut dyn Backend, grid: &Grid, iters: usize) -> Result<f64, ForecastError> {
-    let [c, l, w] = grid.input_shape();
-    let input: Vec<u8> = (0..c * l * w)
-        .map(|i| u8::from((i.wrapping_mul(2_654_435_761) >> 7) % 20 == 0))
-        .collect();
+    let input = bench_input(grid);
     let [t, l, w] = grid.forecast_shape();
     let mut logits = vec![0.0_f32; t * l * w];
     let mut residual = vec![0.0_f32; t * l * w];

@@ -19,9 +19,9 @@ mod persistence;
 pub mod stage;
 pub mod trainable;
 
-pub use bench::bench;
+pub use bench::{bench, bench_input};
 pub use error::ForecastError;
-pub use onnx::{InputType, OnnxForecaster};
+pub use onnx::{InputType, OnnxForecaster, OpTime};
 pub use persistence::{GROUND_CUTOFF_Z_M, PERSISTENCE_LOGIT, Persistence};
 
 /// A forecaster: one BEV input in, one forecast out, written into caller-provided slices

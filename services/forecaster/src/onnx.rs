@@ -248,6 +248,61 @@ impl OnnxForecaster {
     pub fn threads(&self) -> usize {
         self.threads
     }
+
+    /// Runs one forecast on `input_u8` timing every node of tract's optimised plan: per
+    /// operator name (`Conv`, `Deconv`, `MaxPool`, ...), the milliseconds spent and the
+    /// node count, most expensive first. For `occ bench forecast --ops`.
+    ///
+    /// # Errors
+    /// As [`Backend::forecast`].
+    pub fn profile_ops(&mut self, input_u8: &[u8]) -> Result<Vec<OpTime>, ForecastError> {
+        let tensor = self.input_tensor(input_u8)?;
+        let mut by_op: std::collections::BTreeMap<String, (f64, usize)> = Default::default();
+        self.state
+            .run_plan_with_eval(tvec!(tensor.into()), |ctx, state, node, inputs| {
+                let watch = occ_clock::Stopwatch::start();
+                let out = tract_onnx::tract_core::plan::eval(ctx, state, node, inputs);
+                let entry = by_op.entry(node.op().name().to_string()).or_default();
+                entry.0 += watch.elapsed_s() * 1e3;
+                entry.1 += 1;
+                out
+            })
+            .map_err(|e| ForecastError::Run {
+                reason: format!("{e:#}"),
+            })?;
+        let mut ops: Vec<OpTime> = by_op
+            .into_iter()
+            .map(|(op, (ms, nodes))| OpTime { op, ms, nodes })
+            .collect();
+        ops.sort_by(|a, b| b.ms.total_cmp(&a.ms));
+        Ok(ops)
+    }
+
+    fn input_tensor(&mut self, input_u8: &[u8]) -> Result<Tensor, ForecastError> {
+        let run_err = |e: TractError| ForecastError::Run {
+            reason: format!("{e:#}"),
+        };
+        match self.input_type {
+            InputType::U8 => Tensor::from_shape(&self.input_shape, input_u8),
+            InputType::F32 => {
+                self.scratch.clear();
+                self.scratch.extend(input_u8.iter().map(|&v| f32::from(v)));
+                Tensor::from_shape(&self.input_shape, &self.scratch)
+            }
+        }
+        .map_err(run_err)
+    }
+}
+
+/// Time spent in one kind of operator of a plan ([`OnnxForecaster::profile_ops`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct OpTime {
+    /// tract's operator name.
+    pub op: String,
+    /// Milliseconds, summed over its nodes.
+    pub ms: f64,
+    /// Nodes of the plan with this operator.
+    pub nodes: usize,
 }
 
 /// The executor tract runs a plan on. tract-linalg (feature `multithread-mm`) threads
@@ -295,15 +350,7 @@ impl Backend for OnnxForecaster {
         let run_err = |e: TractError| ForecastError::Run {
             reason: format!("{e:#}"),
         };
-        let tensor = match self.input_type {
-            InputType::U8 => Tensor::from_shape(&self.input_shape, input_u8),
-            InputType::F32 => {
-                self.scratch.clear();
-                self.scratch.extend(input_u8.iter().map(|&v| f32::from(v)));
-                Tensor::from_shape(&self.input_shape, &self.scratch)
-            }
-        }
-        .map_err(run_err)?;
+        let tensor = self.input_tensor(input_u8)?;
         let outputs = self.state.run(tvec!(tensor.into())).map_err(run_err)?;
         match outputs.as_slice() {
             [logits, residual] => {

@@ -64,6 +64,15 @@ pub struct TrainArgs {
     /// The JSON-lines training log to append to.
     #[arg(long)]
     pub train_log: Option<PathBuf>,
+    /// What the network is trained for: ours, ff or il (a label stored in the checkpoint
+    /// and the exported model; the gradients the graph wires make the difference).
+    #[arg(long, default_value = "ours", value_parser = parse_variant)]
+    pub variant: occ_model::Variant,
+}
+
+fn parse_variant(name: &str) -> Result<occ_model::Variant, String> {
+    occ_model::Variant::from_name(name)
+        .ok_or_else(|| format!("unknown variant {name:?} (expected ours, ff or il)"))
 }
 
 /// One awaited gradient.
@@ -127,7 +136,7 @@ impl TrainableBackend {
         subscribers: usize,
         depth: usize,
     ) -> Result<Self, StageError> {
-        let config = model_config(grid, reference);
+        let config = model_config(grid, reference).with_variant(args.variant);
         let train = TrainConfig {
             lr: args.lr,
             accumulate: args.accumulate,

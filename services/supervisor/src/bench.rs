@@ -154,10 +154,20 @@ fn forecast(args: &ForecastBenchArgs) -> anyhow::Result<()> {
         Some(model) => {
             let mut backend = occ_forecaster::OnnxForecaster::load(model, &grid, args.threads)
                 .with_context(|| format!("loading {}", model.display()))?;
-            (
-                "onnx",
-                occ_forecaster::bench(&mut backend, &grid, args.iters)?,
-            )
+            let ms_p50 = occ_forecaster::bench(&mut backend, &grid, args.iters)?;
+            if args.ops {
+                let input = occ_forecaster::bench_input(&grid);
+                for op in backend.profile_ops(&input)? {
+                    output::json_line(&json!({
+                        "bench": "forecast.onnx.op",
+                        "threads": args.threads,
+                        "op": op.op,
+                        "ms": op.ms,
+                        "nodes": op.nodes,
+                    }));
+                }
+            }
+            ("onnx", ms_p50)
         }
         None => {
             let mut backend = occ_forecaster::Persistence::new(&grid);

@@ -37,6 +37,9 @@ pub enum Command {
     Profile(GraphArgs),
     /// Train the forecaster self-supervised through the graph (lock-step replay of logs).
     Train(TrainArgs),
+    /// The paper's metrics of a model (Table 1 per horizon, planning at 1/2/3 s), measured
+    /// by replaying logs through the graph; figures and recordings on request.
+    Eval(EvalArgs),
     /// Write a checkpoint (or the seeded initial network) as an ONNX model.
     Export(ExportArgs),
     /// Build the data-driven candidate bank from the expert trajectories of logs.
@@ -88,6 +91,41 @@ pub struct TrainArgs {
     /// Continue from the checkpoint in --out.
     #[arg(long)]
     pub resume: bool,
+    /// Folder of the stage binaries (default: next to `occ`).
+    #[arg(long)]
+    pub bin_dir: Option<PathBuf>,
+}
+
+/// `occ eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// The eval graph file (TOML), e.g. deploy/eval.toml.
+    pub graph: PathBuf,
+    /// Logs to evaluate on (also accepted as --log).
+    pub logs: Vec<PathBuf>,
+    /// More logs (the same as the positional ones).
+    #[arg(long = "log", num_args = 1..)]
+    pub log: Vec<PathBuf>,
+    /// The ONNX model the forecaster runs, or `persistence` for the baseline.
+    #[arg(long)]
+    pub model: String,
+    /// How the model's head is read: ours or il (occupancy logits), ff (freespace logits).
+    /// Default: what the model's metadata says, else ours.
+    #[arg(long)]
+    pub variant: Option<String>,
+    /// Write the report (JSON) here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Draw figures (PNG) of chosen frames into this folder.
+    #[arg(long)]
+    pub figures: Option<PathBuf>,
+    /// The sweeps to draw (ids, comma-separated; default: three evaluated forecasts per log).
+    #[arg(long, value_delimiter = ',')]
+    pub frames: Option<Vec<u64>>,
+    /// Keep the recording (forecasts and ground-truth freespace as foxglove.Grid, plans,
+    /// metrics) here; with several logs, FILE_<k>.mcap per log.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
     /// Folder of the stage binaries (default: next to `occ`).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
@@ -206,6 +244,10 @@ pub struct DemoArgs {
     /// Replay pace: realtime (the default), x<N> or lockstep.
     #[arg(long, default_value = "realtime")]
     pub pace: String,
+    /// The forecaster's ONNX model, or `persistence`; default: the shipped `cpu` model
+    /// (deploy/models/cpu.onnx, built into occ).
+    #[arg(long)]
+    pub model: Option<String>,
     /// Folder of the stage binaries (default: next to `occ`).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
@@ -251,6 +293,10 @@ pub struct ForecastBenchArgs {
     /// tract threads (ONNX only).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Also time every operator of tract's optimised plan once (ONNX only): one line per
+    /// operator kind, `"bench": "forecast.onnx.op"`, with `ms` and `nodes`.
+    #[arg(long)]
+    pub ops: bool,
 }
 
 /// `occ bench transport`.

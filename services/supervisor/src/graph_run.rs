@@ -149,6 +149,37 @@ pub fn run_graph(
     Ok(GraphOutcome { report, finished })
 }
 
+/// Runs `graph` under a supervisor until every stage finished (the end of a lock-step
+/// replay) or a stop signal came, calling `tick` about every 250 ms (progress bars).
+/// Returns whether a stop signal ended it. The stages are stopped either way.
+pub fn run_to_end(
+    graph: &Graph,
+    binaries: BinaryResolver,
+    clock: Arc<dyn Clock>,
+    what: &str,
+    mut tick: impl FnMut(&Supervisor),
+) -> anyhow::Result<bool> {
+    let mut sup =
+        Supervisor::new(graph, binaries, clock)?.with_stage_log(crate::stage_log_filter());
+    sup.start()
+        .with_context(|| format!("starting the {what} graph"))?;
+    let stopped = loop {
+        let stopped =
+            sup.watch_until(Duration::from_millis(250), |_| occ_stage::stop_signalled())?;
+        tick(&sup);
+        let finished = sup
+            .stages()
+            .iter()
+            .all(|s| s.state == StageRunState::Finished);
+        if stopped || finished {
+            break stopped;
+        }
+    };
+    sup.stop()
+        .with_context(|| format!("stopping the {what} graph"))?;
+    Ok(stopped)
+}
+
 /// What a graph holds in `/dev/shm`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct ShmUsage {

@@ -6,6 +6,7 @@ mod bank;
 mod bench;
 mod cli;
 mod critic_table;
+mod eval;
 mod export;
 mod graph_run;
 mod output;
@@ -87,6 +88,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Replay(args) => graph_run::run_mode(occ_graph::Mode::Replay, &args),
         Command::Profile(args) => graph_run::run_mode(occ_graph::Mode::Profile, &args),
         Command::Train(args) => train::run_train(&args),
+        Command::Eval(args) => eval::run_eval(&args),
         Command::Export(args) => export::run(&args),
         Command::Bank(args) => bank::run(&args),
         Command::Bench(args) => bench::run(&args),

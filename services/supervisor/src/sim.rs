@@ -146,7 +146,12 @@ pub fn run_inspect(args: &InspectArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The graph `occ demo` runs, with `@LOG@`, `@RECORDING@`, `@PREFIX@` and `@PACE@` to fill.
+/// The shipped `cpu` model (RESULTS.md; `scripts/train_shipped.sh` trained it), which
+/// `occ demo` writes next to its recording and runs.
+const SHIPPED_MODEL: &[u8] = include_bytes!("../../../deploy/models/cpu.onnx");
+
+/// The graph `occ demo` runs, with `@LOG@`, `@RECORDING@`, `@PREFIX@`, `@PACE@` and `@MODEL@`
+/// to fill.
 const DEMO_GRAPH: &str = include_str!("demo_graph.toml");
 
 /// A TOML basic string's contents for `text` (quotes and backslashes escaped).
@@ -180,6 +185,16 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
         .with_context(|| format!("resolving {}", args.out.display()))?;
     let recording = out.join("recording.mcap");
     let graph_path = out.join("graph.toml");
+    let model = match args.model.as_deref() {
+        None => {
+            let shipped = out.join("model.onnx");
+            std::fs::write(&shipped, SHIPPED_MODEL)
+                .with_context(|| format!("writing {}", shipped.display()))?;
+            Some(shipped)
+        }
+        Some("persistence") => None,
+        Some(path) => Some(std::path::absolute(path).with_context(|| format!("--model {path}"))?),
+    };
     let text = DEMO_GRAPH
         .replace(
             "@LOG@",
@@ -190,15 +205,29 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
         )
         .replace("@RECORDING@", &toml_escape(&recording.to_string_lossy()))
         .replace("@PREFIX@", &format!("occ_demo_{}_", std::process::id()))
-        .replace("@PACE@", &args.pace);
+        .replace("@PACE@", &args.pace)
+        .replace(
+            "@MODEL@",
+            &toml_escape(&model.as_deref().unwrap_or(Path::new("")).to_string_lossy()),
+        );
     std::fs::write(&graph_path, text)
         .with_context(|| format!("writing {}", graph_path.display()))?;
-    let graph = occ_graph::load(&graph_path).map_err(|errors| {
+    let mut graph = occ_graph::load(&graph_path).map_err(|errors| {
         anyhow::anyhow!(
             "{}: the demo graph is invalid:\n{errors}",
             graph_path.display()
         )
     })?;
+    if model.is_none() {
+        graph.set_forecaster_model(occ_graph::Backend::Persistence, None);
+    }
+    output::line(&format!(
+        "forecaster: {}",
+        model.as_ref().map_or_else(
+            || "the persistence baseline".to_string(),
+            |m| format!("the ONNX model {} (tract)", m.display())
+        )
+    ));
     output::line("");
     output::line(&format!(
         "replaying {} through the graph ({}; pace {}):",

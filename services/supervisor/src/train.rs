@@ -11,13 +11,11 @@
 use std::io::{BufRead as _, Seek as _};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::time::Duration;
 
 use anyhow::Context as _;
-use indicatif::{ProgressBar, ProgressStyle};
 use occ_clock::{Clock, Stopwatch, SystemMonotonicClock};
 use occ_graph::{Backend, Mode};
-use occ_supervise::{StageRunState, Supervisor};
+use occ_supervise::Supervisor;
 
 use crate::cli::TrainArgs;
 use crate::output;
@@ -63,17 +61,6 @@ fn last_record(path: &Path, offset: &mut u64) -> Option<serde_json::Value> {
     last
 }
 
-fn bar(total: u64) -> ProgressBar {
-    let bar = ProgressBar::new(total);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} samples ({per_sec}, eta {eta}) {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar()),
-    );
-    bar
-}
-
 /// `occ train`.
 pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     let base = crate::graph_run::resolve_graph(&args.graph, Mode::Train)?;
@@ -114,7 +101,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
         let _ = std::fs::remove_file(&files.log);
     }
     let total: u64 = sweeps.iter().sum::<u64>() * u64::from(args.epochs);
-    let progress = bar(total);
+    let progress = output::progress_bar(total, "samples");
     let clock: Arc<dyn Clock> = Arc::new(SystemMonotonicClock::new());
     occ_stage::install_stop_handlers().context("installing the SIGINT/SIGTERM handlers")?;
     let watch = Stopwatch::start();
@@ -152,17 +139,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
                 extra.push(files.onnx.display().to_string());
             }
             graph.push_node_args(&forecaster, extra);
-            let mut sup = Supervisor::new(
-                &graph,
-                crate::graph_run::binaries(args.bin_dir.as_ref()),
-                Arc::clone(&clock),
-            )?
-            .with_stage_log(crate::stage_log_filter());
-            sup.start()
-                .with_context(|| format!("starting the train graph on {}", log.display()))?;
-            loop {
-                let stopped =
-                    sup.watch_until(Duration::from_millis(250), |_| occ_stage::stop_signalled())?;
+            let tick = |sup: &Supervisor| {
                 let processed = sup
                     .stage(&forecaster)
                     .and_then(|s| s.last_status)
@@ -178,17 +155,17 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
                             .unwrap_or(f64::NAN)
                     ));
                 }
-                let finished = sup
-                    .stages()
-                    .iter()
-                    .all(|s| s.state == StageRunState::Finished);
-                if stopped || finished {
-                    break;
-                }
-            }
-            sup.stop().context("stopping the train graph")?;
+            };
+            let stopped = crate::graph_run::run_to_end(
+                &graph,
+                crate::graph_run::binaries(args.bin_dir.as_ref()),
+                Arc::clone(&clock),
+                "train",
+                tick,
+            )
+            .with_context(|| format!("training on {}", log.display()))?;
             done_before += log_sweeps;
-            if occ_stage::stop_signalled() {
+            if stopped {
                 progress.abandon_with_message("stopped; the checkpoint holds the last saved state");
                 return Ok(());
             }

@@ -335,6 +335,58 @@ impl Graph {
         }
     }
 
+    /// Sets every forecaster node's backend and model file (`occ eval --model`). The hash
+    /// does not change.
+    pub fn set_forecaster_model(&mut self, backend: crate::Backend, model: Option<PathBuf>) {
+        for n in &mut self.nodes {
+            if let Some(f) = &mut n.forecaster {
+                f.backend = backend;
+                f.model = model.clone();
+            }
+        }
+    }
+
+    /// Sets every forecaster node's variant. The hash does not change.
+    pub fn set_forecaster_variant(&mut self, variant: crate::Variant) {
+        for n in &mut self.nodes {
+            if let Some(f) = &mut n.forecaster {
+                f.variant = variant;
+            }
+        }
+    }
+
+    /// The variant of the graph's forecaster (the first forecaster node's; `ours` without one).
+    pub fn forecaster_variant(&self) -> crate::Variant {
+        self.nodes
+            .iter()
+            .find_map(|n| n.forecaster.as_ref().map(|f| f.variant))
+            .unwrap_or_default()
+    }
+
+    /// Sets `flag value` in node `name`'s `args`, replacing the flag's earlier values
+    /// (`--flag v` or `--flag=v`); `false` if there is no such node. The hash does not change.
+    pub fn set_node_flag(&mut self, name: &str, flag: &str, value: &str) -> bool {
+        let Some(node) = self.nodes.iter_mut().find(|n| n.name == name) else {
+            return false;
+        };
+        let mut kept = Vec::with_capacity(node.args.len() + 2);
+        let mut args = std::mem::take(&mut node.args).into_iter();
+        while let Some(a) = args.next() {
+            if a == flag {
+                let _ = args.next();
+            } else if !a
+                .strip_prefix(flag)
+                .is_some_and(|rest| rest.starts_with('='))
+            {
+                kept.push(a);
+            }
+        }
+        kept.push(flag.to_string());
+        kept.push(value.to_string());
+        node.args = kept;
+        true
+    }
+
     /// Sets the pace of every ingest node (`--pace` on the command line). The hash does not
     /// change.
     pub fn set_ingest_pace(&mut self, pace: Pace) {

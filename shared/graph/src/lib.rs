@@ -80,7 +80,7 @@ pub use graph::{GRAPH_HASH_VERSION, Graph};
 pub use model::{
     Backend, Chain, Edge, ForecasterConfig, IngestConfig, METRICS_PER_HORIZON, MessageType, Mode,
     Node, NodeKind, PLAN_WAYPOINT_VALUES, Pace, Restart, RestartPolicy, SWEEP_POINT_VALUES,
-    Service, Source, TensorSpec, TransportConfig,
+    Service, Source, TensorSpec, TransportConfig, Variant,
 };
 pub use validate::{
     DEFAULT_BACKOFF_MAX_MS, DEFAULT_BACKOFF_MS, DEFAULT_HEARTBEAT_MS,

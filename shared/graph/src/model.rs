@@ -347,15 +347,67 @@ impl Backend {
     }
 }
 
+/// What the forecaster's network is trained for (`[node.forecaster] variant`, ALGORITHMS.md
+/// §9): the paper's method and its two baselines. The supervisor derives the critic's loss
+/// and which gradients flow from it.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Variant {
+    /// Occupancy logits, rendered into freespace by differentiable raycasting (raymax BCE),
+    /// plus the planner's max-margin loss.
+    #[default]
+    Ours,
+    /// The FF baseline: the head predicts freespace logits directly, trained with the same
+    /// BCE (no raycast), plus the planner's loss. The critic scores the head as freespace.
+    Ff,
+    /// The IL baseline: the planner's max-margin loss alone (no critic gradient).
+    Il,
+}
+
+impl Variant {
+    /// Every variant.
+    pub const ALL: [Variant; 3] = [Variant::Ours, Variant::Ff, Variant::Il];
+
+    /// The name as written in graph files and on command lines.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Variant::Ours => "ours",
+            Variant::Ff => "ff",
+            Variant::Il => "il",
+        }
+    }
+
+    /// Parses a name.
+    pub fn from_name(name: &str) -> Option<Variant> {
+        Variant::ALL.into_iter().find(|v| v.name() == name)
+    }
+
+    /// Whether the head is read as freespace logits (FF) rather than occupancy logits.
+    pub const fn head_is_freespace(self) -> bool {
+        matches!(self, Variant::Ff)
+    }
+}
+
+impl std::fmt::Display for Variant {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// Settings of a forecaster node (`[node.forecaster]`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct ForecasterConfig {
     /// Implementation (default `persistence`).
     pub backend: Backend,
-    /// Model file: ONNX for `onnx`, a checkpoint for `trainable`.
+    /// Model file: ONNX for `onnx`, a checkpoint for `trainable`; a relative path in the
+    /// graph file is taken relative to the graph file's folder.
     pub model: Option<PathBuf>,
     /// Inference threads (default 1).
     pub threads: usize,
+    /// What the network is (trained) for (default `ours`).
+    pub variant: Variant,
 }
 
 /// Whether the supervisor restarts a node that exits with a failure.

@@ -74,6 +74,7 @@ pub(crate) struct RawForecaster {
     pub backend: Option<Backend>,
     pub model: Option<PathBuf>,
     pub threads: Option<u64>,
+    pub variant: Option<crate::model::Variant>,
 }
 
 impl RawForecaster {
@@ -82,6 +83,7 @@ impl RawForecaster {
             backend: top.backend.or(self.backend),
             model: top.model.clone().or_else(|| self.model.clone()),
             threads: top.threads.or(self.threads),
+            variant: top.variant.or(self.variant),
         }
     }
 }

@@ -601,10 +601,16 @@ fn resolve_node(cx: &mut Ctx<'_>, i: usize, raw: &RawNode) -> Option<Node> {
                 };
                 cx.node(i, Some(n), "forecaster.threads", e);
             }
+            // a relative model path is relative to the graph file, wherever occ runs
+            let model = r.model.map(|m| match cx.map.file.parent() {
+                Some(dir) if m.is_relative() => dir.join(m),
+                _ => m,
+            });
             forecaster = Some(ForecasterConfig {
                 backend,
-                model: r.model,
+                model,
                 threads: usize::try_from(threads).unwrap_or(1),
+                variant: r.variant.unwrap_or_default(),
             });
         }
     }

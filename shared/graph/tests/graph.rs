@@ -911,3 +911,43 @@ fn a_broken_producer_does_not_make_its_consumers_orphans() {
     assert_eq!(errs.len(), 1, "{errs}");
     assert!(matches!(errs.errors[0].kind, ErrorKind::UnknownKind { .. }));
 }
+
+#[test]
+fn forecaster_variant_model_path_and_tool_overrides() {
+    let text = BASE.replace(
+        "outputs = [{ service = \"forecast\", message = \"forecast\" }]\n",
+        "outputs = [{ service = \"forecast\", message = \"forecast\" }]\n[node.forecaster]\nbackend = \"onnx\"\nmodel = \"models/m.onnx\"\nvariant = \"ff\"\n",
+    );
+    let mut g = parse(Path::new("deploy/x.toml"), &text).unwrap();
+    assert_eq!(g.forecaster_variant(), occ_graph::Variant::Ff);
+    let f = g.node("forecaster").unwrap().forecaster.clone().unwrap();
+    // a relative model path is relative to the graph file
+    assert_eq!(f.model, Some(PathBuf::from("deploy/models/m.onnx")));
+    g.set_forecaster_model(Backend::Persistence, None);
+    g.set_forecaster_variant(occ_graph::Variant::Il);
+    let f = g.node("forecaster").unwrap().forecaster.clone().unwrap();
+    assert_eq!(
+        (f.backend, f.model, f.variant),
+        (Backend::Persistence, None, occ_graph::Variant::Il)
+    );
+
+    assert!(g.push_node_args(
+        "forecaster",
+        [
+            "--out".to_string(),
+            "a".to_string(),
+            "--out=b".to_string(),
+            "--keep".to_string()
+        ]
+    ));
+    assert!(g.set_node_flag("forecaster", "--out", "c"));
+    assert_eq!(g.node("forecaster").unwrap().args, ["--keep", "--out", "c"]);
+    assert!(!g.set_node_flag("nobody", "--out", "c"));
+
+    let bad = text.replace("variant = \"ff\"", "variant = \"raycast\"");
+    let err = parse(Path::new(FILE), &bad).unwrap_err().to_string();
+    assert!(
+        err.contains("variant") && err.contains("forecaster"),
+        "{err}"
+    );
+}

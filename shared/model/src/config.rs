@@ -4,25 +4,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::ModelError;
 
-/// What the network's outputs are trained as. A label only: the network is the same.
-///
-/// - [`Variant::Ours`]: occupancy logits, turned into freespace by differentiable raycasting
-///   (the critic), plus the residual cost for planning.
-/// - [`Variant::Ff`]: the paper's FF baseline: the same network, its occupancy head read
-///   directly as *freespace* logits (no raycast) and trained on ground-truth freespace with
-///   the same BCE; the cost head is used as in `Ours`.
-/// - [`Variant::Il`]: the IL baseline (max-margin planning, L2 margin only): the same network,
-///   only the cost head is trained; the occupancy head is ignored.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
-pub enum Variant {
-    /// Occupancy through raycasting, plus cost (the paper's method).
-    #[default]
-    Ours,
-    /// Freespace forecasting directly (no raycast).
-    Ff,
-    /// Imitation learning: cost only.
-    Il,
-}
+/// What the network's outputs are trained as: the graph file's `[node.forecaster] variant`
+/// (a label here: the network is the same). With [`Variant::Ff`] the occupancy head is read
+/// directly as freespace logits; with [`Variant::Il`] only the cost head is trained.
+pub use occ_graph::Variant;
 
 /// The network's hyper-parameters (see ALGORITHMS.md §8 and [`crate::ForecastNet`]).
 ///
@@ -70,17 +55,18 @@ impl ModelConfig {
         }
     }
 
-    /// The `cpu` profile's network, sized to about 1.6 GMAC per 256 x 160 frame with 45
-    /// inputs (ARCHITECTURE.md, "The cpu profile"): blocks of [1, 2, 2, 3, 2] layers,
-    /// [16, 32, 64, 96, 64] channels, decoders 32 then 16.
+    /// The `cpu` profile's network, sized to about 0.5 GMAC per 256 x 160 frame with 45
+    /// inputs, so that the forecast fits the profile's 100 ms sweep-to-plan budget on two
+    /// cores next to the other stages (ARCHITECTURE.md, "The cpu profile"): blocks of
+    /// [1, 2, 2, 3, 2] layers, [8, 16, 32, 48, 32] channels, decoders 16 then 8.
     #[must_use]
     pub fn cpu(in_channels: usize, horizons: usize) -> Self {
         Self {
             in_channels,
             horizons,
             block_layers: [1, 2, 2, 3, 2],
-            block_channels: [16, 32, 64, 96, 64],
-            decoder_channels: [32, 16],
+            block_channels: [8, 16, 32, 48, 32],
+            decoder_channels: [16, 8],
             variant: Variant::Ours,
         }
     }
@@ -268,9 +254,9 @@ mod tests {
     fn cpu_budget() {
         let c = ModelConfig::cpu(45, 7);
         let macs = c.macs(160, 256);
-        assert!((1_000_000_000..2_000_000_000).contains(&macs), "{macs}");
-        assert_eq!(macs, 1_561_722_880);
-        assert_eq!(c.param_count(), 498_846);
+        assert!((300_000_000..700_000_000).contains(&macs), "{macs}");
+        assert_eq!(macs, 459_079_680);
+        assert_eq!(c.param_count(), 126_806);
     }
 
     #[test]

@@ -22,6 +22,11 @@ pub const OCCUPANCY_OUTPUT: &str = "occupancy_logits";
 /// Name of the residual cost output.
 pub const COST_OUTPUT: &str = "residual_cost";
 
+/// The model's `metadata_props` key holding its variant (`ours`, `ff`, `il`).
+pub const METADATA_VARIANT: &str = "occ.variant";
+/// The model's `metadata_props` key holding its [`crate::ModelConfig`] as JSON.
+pub const METADATA_CONFIG: &str = "occ.model_config";
+
 impl ForecastNet {
     /// Describes the network in eval mode (batch norm with its running statistics) as a
     /// [`NetSpec`] with input `bev_input` of `input_shape` = `[1, C, H, W]` (f32) and outputs
@@ -83,6 +88,13 @@ impl ForecastNet {
             input_u8: false,
             nodes,
             outputs: vec![OCCUPANCY_OUTPUT.to_string(), COST_OUTPUT.to_string()],
+            metadata: vec![
+                (
+                    METADATA_VARIANT.to_string(),
+                    self.config().variant.name().to_string(),
+                ),
+                (METADATA_CONFIG.to_string(), self.config().to_json()?),
+            ],
         })
     }
 }

@@ -25,7 +25,7 @@ use std::path::PathBuf;
 pub use burn;
 pub use burn::tensor::Device;
 pub use config::{ModelConfig, Variant};
-pub use export::{COST_OUTPUT, INPUT_NAME, OCCUPANCY_OUTPUT};
+pub use export::{COST_OUTPUT, INPUT_NAME, METADATA_CONFIG, METADATA_VARIANT, OCCUPANCY_OUTPUT};
 pub use net::{Block, ConvBnRelu, Decoder, ForecastNet, UpBnRelu};
 pub use train::{Backward, TrainConfig, Trainer};
 

@@ -634,3 +634,72 @@ fn to_spec_matches_burn_forward() {
     assert!(net.to_spec([2, 3, H, W]).is_err());
     assert!(net.to_spec([1, 4, H, W]).is_err());
 }
+
+/// tract's output on the exported file against burn's forward, for a profile's network:
+/// one Adam step first, so the folded batch norms carry non-trivial running statistics.
+/// The spatial size is reduced (the network is fully convolutional); the channels, widths
+/// and depths are the profile's.
+fn assert_tract_parity(c: &ModelConfig, h: usize, w: usize) {
+    let mut trainer = Trainer::new(c, train_config(1e-3, 1)).unwrap();
+    let input: Vec<f32> = noise(c.in_channels * h * w, 3)
+        .into_iter()
+        .map(|v| if v > 0.6 { 1.0 } else { 0.0 })
+        .collect();
+    let (occ, cost) = trainer.forward(&input, h, w).unwrap();
+    let t = noise(occ.len(), 5);
+    trainer
+        .backward(&mse(&occ, &t).1, &mse(&cost, &t).1)
+        .unwrap();
+    let net = trainer.eval_net();
+    let (want_occ, want_cost) = net.infer(&input, h, w).unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("net.onnx");
+    let spec = net.to_spec([1, c.in_channels, h, w]).unwrap();
+    occ_onnx::write_onnx(&spec, &path).unwrap();
+    let meta = occ_onnx::read_metadata(&path).unwrap();
+    assert!(meta.contains(&(occ_model::METADATA_VARIANT.to_string(), "ours".to_string())));
+    let config = meta
+        .iter()
+        .find(|(k, _)| k == occ_model::METADATA_CONFIG)
+        .map(|(_, v)| ModelConfig::from_json(v).unwrap());
+    assert_eq!(config.as_ref(), Some(c));
+    use tract_onnx::prelude::*;
+    let plan = tract_onnx::onnx()
+        .model_for_path(&path)
+        .unwrap()
+        .into_optimized()
+        .unwrap()
+        .into_runnable()
+        .unwrap();
+    let x = tract_onnx::prelude::Tensor::from_shape(&[1, c.in_channels, h, w], &input).unwrap();
+    let outs = plan.run(tvec!(x.into())).unwrap();
+    assert_eq!(outs.len(), 2);
+    for (name, got, want) in [
+        ("occupancy_logits", &outs[0], &want_occ),
+        ("residual_cost", &outs[1], &want_cost),
+    ] {
+        assert_eq!(got.shape(), &[1, c.horizons, h, w], "{name} shape");
+        let got = got.try_as_plain_ram().unwrap();
+        let got = got.as_slice::<f32>().unwrap();
+        let err = occ_onnx::reference::max_relative_error(got, want);
+        assert!(
+            err <= 1e-4,
+            "{name}: tract vs burn relative error {err:e} > 1e-4"
+        );
+        assert!(
+            want.iter().any(|v| v.abs() > 1e-3),
+            "{name}: burn's output is all zero; the comparison would prove nothing"
+        );
+    }
+}
+
+#[test]
+fn tract_matches_burn_on_the_cpu_profile_network() {
+    assert_tract_parity(&ModelConfig::cpu(45, 7), 64, 40);
+}
+
+#[test]
+fn tract_matches_burn_on_the_reference_profile_network() {
+    assert_tract_parity(&ModelConfig::reference(540, 7), 32, 24);
+}

@@ -39,6 +39,14 @@ pub enum OnnxError {
         /// The value.
         value: f32,
     },
+    /// Reading an ONNX file failed.
+    #[error("reading {path}: {reason}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
     /// Writing the ONNX file failed.
     #[error("writing {path}: {reason}")]
     Write {

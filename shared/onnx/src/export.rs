@@ -320,8 +320,35 @@ pub fn to_model_proto(spec: &NetSpec) -> Result<pb::ModelProto, OnnxError> {
             version: OPSET,
         }],
         graph: Some(graph),
+        metadata_props: spec
+            .metadata
+            .iter()
+            .map(|(key, value)| pb::StringStringEntryProto {
+                key: key.clone(),
+                value: value.clone(),
+            })
+            .collect(),
         ..Default::default()
     })
+}
+
+/// The `metadata_props` of an ONNX file (what [`NetSpec::metadata`] wrote).
+///
+/// # Errors
+/// [`OnnxError::Read`] naming the file if it cannot be read or is not an ONNX model.
+pub fn read_metadata(path: &Path) -> Result<Vec<(String, String)>, OnnxError> {
+    let read = |reason: String| OnnxError::Read {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes = std::fs::read(path).map_err(|e| read(e.to_string()))?;
+    let model = pb::ModelProto::decode(bytes.as_slice())
+        .map_err(|e| read(format!("not an ONNX model: {e}")))?;
+    Ok(model
+        .metadata_props
+        .into_iter()
+        .map(|p| (p.key, p.value))
+        .collect())
 }
 
 /// The spec's ONNX model, encoded (the bytes of an `.onnx` file).

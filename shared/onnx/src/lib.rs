@@ -17,5 +17,5 @@ pub mod spec;
 pub mod synthetic;
 
 pub use error::OnnxError;
-pub use export::{OPSET, to_model_proto, to_onnx_bytes, write_onnx};
+pub use export::{OPSET, read_metadata, to_model_proto, to_onnx_bytes, write_onnx};
 pub use spec::{BatchNorm, Conv2d, ConvTranspose2d, NetSpec, Node, Op};

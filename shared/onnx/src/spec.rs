@@ -123,4 +123,7 @@ pub struct NetSpec {
     pub nodes: Vec<Node>,
     /// Output tensor names, in order (for the forecaster: occupancy logits, residual cost).
     pub outputs: Vec<String>,
+    /// Key-value pairs written as the model's `metadata_props` (occ writes `occ.variant`
+    /// and `occ.model_config`).
+    pub metadata: Vec<(String, String)>,
 }

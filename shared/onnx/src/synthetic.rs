@@ -274,5 +274,6 @@ pub fn network(topology: &Topology, seed: u64) -> NetSpec {
         input_u8: t.input_u8,
         nodes: net.nodes,
         outputs,
+        metadata: Vec::new(),
     }
 }

@@ -36,6 +36,7 @@ fn spec(input_shape: [usize; 4], nodes: Vec<Node>, outputs: &[&str]) -> NetSpec 
         input_u8: false,
         nodes,
         outputs: outputs.iter().map(|s| s.to_string()).collect(),
+        metadata: vec![("occ.test".to_string(), "1".to_string())],
     }
 }
 
@@ -100,6 +101,34 @@ fn assert_parity(spec: &NetSpec, seed: u64) {
         );
         assert!(w.iter().any(|&v| v != 0.0), "output {k} is all zeros");
     }
+}
+
+#[test]
+fn metadata_round_trips_and_a_non_model_is_refused() {
+    let mut rng = Rng::new(9);
+    let s = spec(
+        [1, 2, 8, 8],
+        vec![node(
+            "c",
+            conv_op(random_conv(&mut rng, 2, 3, 3, 1, 1, true), None, false),
+            &["x"],
+        )],
+        &["c"],
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.onnx");
+    write_onnx(&s, &path).unwrap();
+    assert_eq!(
+        occ_onnx::read_metadata(&path).unwrap(),
+        vec![("occ.test".to_string(), "1".to_string())]
+    );
+    let junk = dir.path().join("junk.onnx");
+    std::fs::write(&junk, b"\xff\xff\xff\xffnot protobuf").unwrap();
+    let err = occ_onnx::read_metadata(&junk).unwrap_err().to_string();
+    assert!(
+        err.contains("junk.onnx") && err.contains("not an ONNX model"),
+        "{err}"
+    );
 }
 
 #[test]

@@ -8,12 +8,15 @@
 //! every other node). In train mode every queue is `lead + 2` deep (`--queue-depth`) and
 //! ingest may run `lead` sweeps ahead (`--credit-window lead + 1`; lead = the longest horizon
 //! in sweeps), so the critic and the scorer hold a frame's future when its forecast comes.
+//! The forecaster's `variant` goes to the forecaster (`--variant`), to the critic when the
+//! head is read as freespace (`ff`: `--variant ff`), and `il` leaves the critic's gradient
+//! edge unwired (neither `--grad-occ` flag is passed).
 //! The recorder gets the graph file (`--graph-file`), to store it in the
 //! recording. The node's `args` come last, and a flag they already name is not generated,
 //! so a graph file can override any derived setting. Other binaries (tools, test doubles)
 //! get only the common arguments and their `args`.
 
-use occ_graph::{Backend, Graph, MessageType, Node, NodeKind, Pace};
+use occ_graph::{Backend, Graph, MessageType, Node, NodeKind, Pace, Variant};
 
 /// The flag of a message type's service: `--bev-input` for `bev_input`.
 pub fn service_flag(message: MessageType) -> String {
@@ -58,10 +61,16 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
     if consumes_sweeps {
         flags.push(("--max-points".into(), graph.max_points().to_string()));
     }
+    let variant = graph.forecaster_variant();
     for edge in node.inputs.iter().chain(&node.outputs) {
-        if !edge.message.is_feedback() || graph.mode() == occ_graph::Mode::Train {
+        // IL trains on the planner's loss alone: the critic's gradient is not wired
+        let unwired = edge.message == MessageType::GradOcc && variant == Variant::Il;
+        if (!edge.message.is_feedback() || graph.mode() == occ_graph::Mode::Train) && !unwired {
             flags.push((service_flag(edge.message), edge.service.clone()));
         }
+    }
+    if node.kind == NodeKind::Critic && variant.head_is_freespace() {
+        flags.push(("--variant".into(), variant.name().into()));
     }
     if let Some(ingest) = &node.ingest {
         flags.push(("--source".into(), ingest.source.name().into()));
@@ -114,6 +123,7 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
             flags.push(("--model".into(), model.display().to_string()));
         }
         flags.push(("--threads".into(), forecaster.threads.to_string()));
+        flags.push(("--variant".into(), forecaster.variant.name().into()));
     }
     if node.kind == NodeKind::Recorder {
         flags.push(("--graph-file".into(), graph.file().display().to_string()));
@@ -181,5 +191,76 @@ inputs = [{ service = "bev", message = "bev_input" }]
         assert_eq!(service_flag(MessageType::BevInput), "--bev-input");
         assert!(names_flag(&["--pace=x2".into()], "--pace"));
         assert!(!names_flag(&["--paces".into()], "--pace"));
+    }
+
+    const TRAIN: &str = r#"
+[graph]
+name = "t"
+mode = "train"
+grid = "cpu"
+[[node]]
+name = "ingest"
+kind = "ingest"
+outputs = [{ service = "sweep", message = "sweep" }]
+[node.ingest]
+source = "log"
+pace = "lockstep"
+[[node]]
+name = "voxelizer"
+kind = "voxelizer"
+inputs = [{ service = "sweep", message = "sweep" }]
+outputs = [{ service = "bev", message = "bev_input" }]
+[[node]]
+name = "forecaster"
+kind = "forecaster"
+inputs = [
+    { service = "bev", message = "bev_input" },
+    { service = "g_occ", message = "grad_occ" },
+    { service = "g_cost", message = "grad_cost" },
+]
+outputs = [{ service = "fc", message = "forecast" }]
+[node.forecaster]
+backend = "trainable"
+variant = "VARIANT"
+[[node]]
+name = "critic"
+kind = "critic"
+inputs = [{ service = "fc", message = "forecast" }]
+outputs = [{ service = "g_occ", message = "grad_occ" }]
+[[node]]
+name = "scorer"
+kind = "scorer"
+inputs = [{ service = "fc", message = "forecast" }]
+outputs = [{ service = "g_cost", message = "grad_cost" }]
+"#;
+
+    #[test]
+    fn variants_set_the_critic_loss_and_the_wired_gradients() {
+        let flags = |variant: &str, node: &str| {
+            let g = graph(&TRAIN.replace("VARIANT", variant));
+            assert_eq!(g.forecaster_variant().name(), variant);
+            stage_flags(&g, g.node(node).expect("node")).join(" ")
+        };
+        let f = flags("ours", "forecaster");
+        assert!(
+            f.contains("--grad-occ g_occ") && f.contains("--grad-cost g_cost"),
+            "{f}"
+        );
+        assert!(f.contains("--variant ours"), "{f}");
+        assert!(!flags("ours", "critic").contains("--variant"));
+        let c = flags("ff", "critic");
+        assert!(
+            c.contains("--variant ff") && c.contains("--grad-occ g_occ"),
+            "{c}"
+        );
+        for node in ["forecaster", "critic"] {
+            let il = flags("il", node);
+            assert!(
+                !il.contains("--grad-occ"),
+                "il wires no critic gradient: {il}"
+            );
+        }
+        assert!(flags("il", "forecaster").contains("--grad-cost g_cost"));
+        assert!(flags("il", "scorer").contains("--grad-cost g_cost"));
     }
 }

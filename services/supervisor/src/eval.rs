@@ -1,0 +1,787 @@
+//! `occ eval GRAPH.toml --model M.onnx --log FILE... [--json F] [--figures DIR] [--record F]`:
+//! the paper's metrics of a forecaster, measured through the graph.
+//!
+//! Each log is replayed in lock-step (nothing dropped) through the eval graph with the
+//! forecaster running `--model` (an ONNX file, or `persistence` for the baseline). The
+//! online critic scores every forecast whose future sweeps exist (ALGORITHMS.md §5) and
+//! the scorer plans on it; the recorder writes it all. From the recordings and the logs
+//! this command then computes:
+//! - Table 1: BCE, F1, AP and abs-rel per horizon, each averaged over the forecasts of all
+//!   logs (per horizon, over the forecasts with a finite value), then over the horizons;
+//! - Tables 2 and 3: L2 distance of the plan from the expert (the logged future poses) and
+//!   point and box collision rates with the logged object boxes at 1, 2 and 3 s
+//!   (ALGORITHMS.md §7, [`occ_plan::PlanningMetrics`]);
+//! - figures for chosen frames (PNG, [`crate::render::eval_figure_png`]);
+//! - the recordings themselves (`--record`): forecasts and ground-truth freespace as
+//!   `foxglove.Grid`, plans, per-forecast metrics, so others can check the figures.
+//!
+//! An ONNX model exported by occ says in its metadata whether its head is occupancy (`ours`,
+//! `il`) or freespace (`ff`); the critic is told (`--variant` overrides).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use anyhow::Context as _;
+use foxglove::messages as fg;
+use occ_clock::{Clock, SystemMonotonicClock};
+use occ_geom::{Grid, ObjectBox, yaw_of};
+use occ_graph::{Backend, Mode, NodeKind, Pace, Variant};
+use occ_log::{LogReader, LogTopics};
+use occ_plan::{PlanningMetrics, PlanningReport, Waypoint, boxes_in_reference, expert_trajectory};
+use occ_recorder::{ForecastMetrics, TOPIC_FREESPACE, TOPIC_METRICS, TOPIC_OCCUPANCY, TOPIC_PLAN};
+use prost::Message as _;
+use serde::Serialize;
+
+use crate::cli::EvalArgs;
+use crate::output;
+
+/// Figures drawn per log when `--frames` is not given.
+const DEFAULT_FIGURES_PER_LOG: usize = 3;
+
+/// The model `occ eval` runs: an ONNX file or the persistence baseline.
+#[derive(Debug, Clone)]
+struct ModelChoice {
+    backend: Backend,
+    path: Option<PathBuf>,
+    variant: Variant,
+    label: String,
+}
+
+fn model_choice(args: &EvalArgs) -> anyhow::Result<ModelChoice> {
+    let forced = match &args.variant {
+        Some(name) => Some(
+            Variant::from_name(name)
+                .ok_or_else(|| anyhow::anyhow!("--variant {name:?}: expected ours, ff or il"))?,
+        ),
+        None => None,
+    };
+    if args.model == "persistence" {
+        return Ok(ModelChoice {
+            backend: Backend::Persistence,
+            path: None,
+            variant: forced.unwrap_or(Variant::Ours),
+            label: "persistence".to_string(),
+        });
+    }
+    let path =
+        std::path::absolute(&args.model).with_context(|| format!("--model {}", args.model))?;
+    anyhow::ensure!(
+        path.is_file(),
+        "--model {}: no such file (an ONNX model, or `persistence`)",
+        path.display()
+    );
+    let metadata =
+        occ_onnx::read_metadata(&path).with_context(|| format!("--model {}", path.display()))?;
+    let stored = metadata
+        .iter()
+        .find(|(k, _)| k == occ_model::METADATA_VARIANT)
+        .and_then(|(_, v)| Variant::from_name(v));
+    Ok(ModelChoice {
+        backend: Backend::Onnx,
+        variant: forced.or(stored).unwrap_or(Variant::Ours),
+        label: path.display().to_string(),
+        path: Some(path),
+    })
+}
+
+/// Where the recording of log `k` of `n` goes.
+fn record_path(record: Option<&Path>, tmp: &Path, k: usize, n: usize) -> PathBuf {
+    match record {
+        Some(p) if n == 1 => p.to_path_buf(),
+        Some(p) => {
+            let stem = p
+                .file_stem()
+                .map_or_else(|| "eval".into(), |s| s.to_string_lossy().into_owned());
+            p.with_file_name(format!("{stem}_{k}.mcap"))
+        }
+        None => tmp.join(format!("eval_{k}.mcap")),
+    }
+}
+
+/// What one recording holds that the evaluation needs.
+#[derive(Debug, Default)]
+struct Recorded {
+    /// Per-forecast critic metrics (not the run summary), in sweep order.
+    metrics: Vec<ForecastMetrics>,
+    /// Plans by sweep id: sensor time and waypoints in the sweep's sensor frame.
+    plans: BTreeMap<u64, (i64, Vec<Waypoint>)>,
+}
+
+fn mcap_messages(bytes: &[u8], path: &Path) -> anyhow::Result<Vec<(String, u64, Vec<u8>)>> {
+    let stream = mcap::MessageStream::new(bytes)
+        .with_context(|| format!("{}: not an MCAP file", path.display()))?;
+    let mut out = Vec::new();
+    for (i, m) in stream.enumerate() {
+        let m = m.with_context(|| format!("{}: record after message {i}", path.display()))?;
+        out.push((m.channel.topic.clone(), m.log_time, m.data.into_owned()));
+    }
+    Ok(out)
+}
+
+/// A plan decoded from its `foxglove.SceneUpdate`: the line strip's points and the arrows'
+/// yaws (an arrow points along +x, a heading of 0 faces +y).
+fn decode_plan(update: &fg::SceneUpdate) -> Option<(u64, Vec<Waypoint>)> {
+    let entity = update.entities.first()?;
+    let sweep_id = entity
+        .metadata
+        .iter()
+        .find(|kv| kv.key == "sweep_id")
+        .and_then(|kv| kv.value.parse().ok())?;
+    let line = entity.lines.first()?;
+    if line.points.len() != entity.arrows.len() {
+        return None;
+    }
+    let waypoints = line
+        .points
+        .iter()
+        .zip(&entity.arrows)
+        .map(|(p, a)| {
+            let q = a.pose.as_ref().and_then(|pose| pose.orientation.as_ref());
+            let yaw = q.map_or(f64::NAN, |q| {
+                let quat = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                    q.w, q.x, q.y, q.z,
+                ));
+                yaw_of(&nalgebra::Isometry3::from_parts(
+                    nalgebra::Translation3::identity(),
+                    quat,
+                ))
+            });
+            Waypoint::new(p.x, p.y, yaw - std::f64::consts::FRAC_PI_2)
+        })
+        .collect();
+    Some((sweep_id, waypoints))
+}
+
+fn read_recording(path: &Path) -> anyhow::Result<Recorded> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut out = Recorded::default();
+    for (i, (topic, log_time, data)) in mcap_messages(&bytes, path)?.into_iter().enumerate() {
+        if topic == TOPIC_METRICS {
+            let m = ForecastMetrics::decode(data.as_slice())
+                .with_context(|| format!("{}: message {i} on {TOPIC_METRICS}", path.display()))?;
+            if !m.summary {
+                out.metrics.push(m);
+            }
+        } else if topic == TOPIC_PLAN {
+            let update = fg::SceneUpdate::decode(data.as_slice())
+                .with_context(|| format!("{}: message {i} on {TOPIC_PLAN}", path.display()))?;
+            // the recorder writes every message at its sweep's sensor time
+            let time_ns = i64::try_from(log_time).unwrap_or(i64::MAX);
+            match decode_plan(&update) {
+                Some((sweep_id, wps)) => {
+                    out.plans.insert(sweep_id, (time_ns, wps));
+                }
+                None => tracing::warn!(
+                    message = i,
+                    "a plan in {} is malformed; skipped",
+                    path.display()
+                ),
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The grids of one frame, read back from a recording.
+#[derive(Debug, Clone, Default)]
+pub struct FrameGrids {
+    /// Occupancy probability per horizon, `[T][L * W]`, 0..=255 (the head as recorded).
+    pub occupancy_u8: Vec<Vec<u8>>,
+    /// Ground-truth freespace per horizon, `[T][L * W]`: -1 free, 0 unknown, 1 occupied.
+    pub freespace: Vec<Vec<i8>>,
+}
+
+/// Splits a recorded `foxglove.Grid` into its fields' planes (one byte per value).
+fn grid_planes(grid: &fg::Grid) -> Vec<Vec<u8>> {
+    let stride = grid.cell_stride as usize;
+    let fields = grid.fields.len();
+    if stride == 0 || fields == 0 {
+        return Vec::new();
+    }
+    (0..fields)
+        .map(|f| {
+            grid.data
+                .chunks_exact(stride)
+                .map(|cell| cell[f.min(stride - 1)])
+                .collect()
+        })
+        .collect()
+}
+
+/// The grids of the frames at `times_ns` (sensor times).
+fn read_frames(path: &Path, times_ns: &BTreeSet<i64>) -> anyhow::Result<BTreeMap<i64, FrameGrids>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut out: BTreeMap<i64, FrameGrids> = BTreeMap::new();
+    for (topic, log_time, data) in mcap_messages(&bytes, path)? {
+        let t = i64::try_from(log_time).unwrap_or(i64::MAX);
+        if !times_ns.contains(&t) || (topic != TOPIC_OCCUPANCY && topic != TOPIC_FREESPACE) {
+            continue;
+        }
+        let grid = fg::Grid::decode(data.as_slice())
+            .with_context(|| format!("{}: a grid on {topic}", path.display()))?;
+        let planes = grid_planes(&grid);
+        let entry = out.entry(t).or_default();
+        if topic == TOPIC_OCCUPANCY {
+            entry.occupancy_u8 = planes;
+        } else {
+            entry.freespace = planes
+                .into_iter()
+                .map(|p| p.into_iter().map(|b| i8::from_le_bytes([b])).collect())
+                .collect();
+        }
+    }
+    Ok(out)
+}
+
+/// Table 1 accumulated over forecasts: per horizon, the sums and counts of each metric.
+#[derive(Debug, Clone)]
+struct ForecastTable {
+    horizons_ms: Vec<u32>,
+    sums: [Vec<f64>; 4],
+    counts: [Vec<u64>; 4],
+}
+
+/// The metric names, in the critic's column order.
+const METRICS: [&str; 4] = ["bce", "f1", "ap", "abs_rel"];
+
+impl ForecastTable {
+    fn new(horizons_ms: Vec<u32>) -> Self {
+        let n = horizons_ms.len();
+        Self {
+            horizons_ms,
+            sums: std::array::from_fn(|_| vec![0.0; n]),
+            counts: std::array::from_fn(|_| vec![0; n]),
+        }
+    }
+
+    fn add(&mut self, m: &ForecastMetrics) {
+        for (h, row) in m.horizons.iter().enumerate().take(self.horizons_ms.len()) {
+            for (k, v) in [row.bce, row.f1, row.ap, row.abs_rel]
+                .into_iter()
+                .enumerate()
+            {
+                if v.is_finite() {
+                    self.sums[k][h] += f64::from(v);
+                    self.counts[k][h] += 1;
+                }
+            }
+        }
+    }
+
+    /// Per metric: the per-horizon means (`None` without a finite value).
+    fn means(&self, k: usize) -> Vec<Option<f64>> {
+        self.sums[k]
+            .iter()
+            .zip(&self.counts[k])
+            .map(|(&s, &n)| (n > 0).then(|| s / n as f64))
+            .collect()
+    }
+}
+
+fn mean_of(v: &[Option<f64>]) -> Option<f64> {
+    let vals: Vec<f64> = v.iter().flatten().copied().collect();
+    (!vals.is_empty()).then(|| vals.iter().sum::<f64>() / vals.len() as f64)
+}
+
+/// The evaluation report (`--json`; DESIGN.md's keys).
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    /// The graph file.
+    pub graph: String,
+    /// The model file, or `persistence`.
+    pub model: String,
+    /// How the head was read: `ours`/`il` occupancy, `ff` freespace.
+    pub variant: String,
+    /// The logs, in order.
+    pub logs: Vec<String>,
+    /// Forecasts the critic evaluated (all logs).
+    pub forecasts_evaluated: u64,
+    /// The forecast horizons, seconds.
+    pub horizons_s: Vec<f64>,
+    /// Table 1, per horizon (`null` where no forecast had a finite value).
+    pub f1: Vec<Option<f64>>,
+    /// Average precision per horizon.
+    pub ap: Vec<Option<f64>>,
+    /// Binary cross-entropy per horizon.
+    pub bce: Vec<Option<f64>>,
+    /// Relative distance error per horizon.
+    pub abs_rel: Vec<Option<f64>>,
+    /// Means over the horizons, and the planning means.
+    pub mean: BTreeMap<String, Option<f64>>,
+    /// Planning metric horizons, seconds (1, 2, 3).
+    pub planning_horizons_s: Vec<f64>,
+    /// Plan-to-expert L2 at 1, 2, 3 s, metres.
+    pub l2_m: Vec<Option<f64>>,
+    /// Point collision rate at 1, 2, 3 s, percent.
+    pub point_collision_pct: Vec<Option<f64>>,
+    /// Box collision rate at 1, 2, 3 s, percent.
+    pub box_collision_pct: Vec<Option<f64>>,
+    /// The planning report in full (samples, skips, expert collisions).
+    pub planning: PlanningReport,
+    /// Plans without an expert trajectory (the log ends within 3 s), not counted.
+    pub plans_without_expert: u64,
+    /// The recordings written (kept with `--record`).
+    pub recordings: Vec<String>,
+    /// The figures written.
+    pub figures: Vec<String>,
+    /// Wall time of the evaluation, seconds.
+    pub wall_s: f64,
+}
+
+impl EvalReport {
+    fn table(&self) -> String {
+        let f = |v: Option<f64>| v.map_or_else(|| "-".to_string(), |v| format!("{v:.3}"));
+        let mut s = format!(
+            "freespace forecasting (ALGORITHMS.md §5), {} forecasts, model {} ({})\n{:>10}  {:>7}  {:>7}  {:>7}  {:>7}\n",
+            self.forecasts_evaluated,
+            self.model,
+            self.variant,
+            "horizon_s",
+            "bce",
+            "f1",
+            "ap",
+            "abs_rel"
+        );
+        for (h, t) in self.horizons_s.iter().enumerate() {
+            let at = |v: &[Option<f64>]| f(v.get(h).copied().flatten());
+            s.push_str(&format!(
+                "{t:>10.1}  {:>7}  {:>7}  {:>7}  {:>7}\n",
+                at(&self.bce),
+                at(&self.f1),
+                at(&self.ap),
+                at(&self.abs_rel)
+            ));
+        }
+        let m = |k: &str| f(self.mean.get(k).copied().flatten());
+        s.push_str(&format!(
+            "{:>10}  {:>7}  {:>7}  {:>7}  {:>7}\n\nplanning (ALGORITHMS.md §7), {} plans\n{:>10}  {:>7}  {:>9}  {:>9}\n",
+            "mean",
+            m("bce"),
+            m("f1"),
+            m("ap"),
+            m("abs_rel"),
+            self.planning.samples,
+            "horizon_s",
+            "l2_m",
+            "point_%",
+            "box_%"
+        ));
+        for (h, t) in self.planning_horizons_s.iter().enumerate() {
+            let at = |v: &[Option<f64>]| f(v.get(h).copied().flatten());
+            s.push_str(&format!(
+                "{t:>10.1}  {:>7}  {:>9}  {:>9}\n",
+                at(&self.l2_m),
+                at(&self.point_collision_pct),
+                at(&self.box_collision_pct)
+            ));
+        }
+        s.push_str(&format!(
+            "{:>10}  {:>7}  {:>9}  {:>9}",
+            "mean",
+            m("l2_m"),
+            m("point_collision_pct"),
+            m("box_collision_pct")
+        ));
+        s
+    }
+}
+
+/// Adds a log's plans to the planning metrics; returns the plans without an expert.
+fn add_plans(
+    metrics: &mut PlanningMetrics,
+    grid: &Grid,
+    reader: &LogReader,
+    plans: &BTreeMap<u64, (i64, Vec<Waypoint>)>,
+) -> anyhow::Result<u64> {
+    let horizons_ns: Vec<i64> = grid
+        .config()
+        .horizons_ms
+        .iter()
+        .map(|&ms| i64::try_from(ms).unwrap_or(i64::MAX / 2_000_000) * 1_000_000)
+        .collect();
+    let mut without = 0u64;
+    for (t0_ns, plan) in plans.values() {
+        let at = |t: i64| reader.world_from_sensor(t);
+        let Ok(expert) = expert_trajectory(at, *t0_ns, &horizons_ns) else {
+            without += 1;
+            continue;
+        };
+        let Some(world_from_ref) = reader.world_from_sensor(*t0_ns) else {
+            without += 1;
+            continue;
+        };
+        let boxes: Vec<Vec<ObjectBox>> = horizons_ns
+            .iter()
+            .map(|h| boxes_in_reference(&world_from_ref, reader.boxes_at(t0_ns + h)))
+            .collect();
+        metrics
+            .add(grid, plan, &expert, &boxes)
+            .context("planning metrics")?;
+    }
+    Ok(without)
+}
+
+/// The sweeps to draw for one log: `--frames`, or evenly spaced evaluated forecasts.
+fn chosen_frames(args: &EvalArgs, rec: &Recorded) -> Vec<u64> {
+    if let Some(frames) = &args.frames {
+        return frames.clone();
+    }
+    let evaluated: Vec<u64> = rec.metrics.iter().map(|m| m.sweep_id).collect();
+    if evaluated.is_empty() {
+        return Vec::new();
+    }
+    let n = DEFAULT_FIGURES_PER_LOG.min(evaluated.len());
+    (0..n)
+        .map(|k| evaluated[(2 * k + 1) * evaluated.len() / (2 * n)])
+        .collect()
+}
+
+/// `occ eval`.
+pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
+    let logs: Vec<PathBuf> = args.logs.iter().chain(&args.log).cloned().collect();
+    anyhow::ensure!(
+        !logs.is_empty(),
+        "no log to evaluate on: give LOG... or --log FILE"
+    );
+    let model = model_choice(args)?;
+    let base = crate::graph_run::resolve_graph(&args.graph, Mode::Eval)?;
+    let recorder = base
+        .nodes()
+        .iter()
+        .find(|n| n.kind == NodeKind::Recorder)
+        .map(|n| n.name.clone())
+        .ok_or_else(|| {
+            anyhow::anyhow!(
+                "{}: the eval graph needs a recorder node",
+                args.graph.display()
+            )
+        })?;
+    for kind in [NodeKind::Forecaster, NodeKind::Critic, NodeKind::Scorer] {
+        anyhow::ensure!(
+            base.nodes().iter().any(|n| n.kind == kind),
+            "{}: the eval graph needs a {} node",
+            args.graph.display(),
+            kind.name()
+        );
+    }
+    let mut readers = Vec::new();
+    for log in &logs {
+        let reader = LogReader::open(log, &LogTopics::default())
+            .with_context(|| format!("--log {}", log.display()))?;
+        readers.push(reader);
+    }
+    let grid = base.grid().clone();
+    let horizons_ms: Vec<u32> = grid
+        .config()
+        .horizons_ms
+        .iter()
+        .map(|&h| u32::try_from(h).unwrap_or(u32::MAX))
+        .collect();
+    let tmp = tempfile::tempdir().context("creating a folder for the recordings")?;
+    if let Some(dir) = &args.figures {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    occ_stage::install_stop_handlers().context("installing the SIGINT/SIGTERM handlers")?;
+    let clock: Arc<dyn Clock> = Arc::new(SystemMonotonicClock::new());
+    let watch = occ_clock::Stopwatch::start();
+    let total: u64 = readers.iter().map(|r| r.cloud_count() as u64).sum();
+    let bar = output::progress_bar(total, "sweeps");
+    let mut table = ForecastTable::new(horizons_ms);
+    let mut planning =
+        PlanningMetrics::new(&grid).context("planning metrics for the graph's grid")?;
+    let mut plans_without_expert = 0u64;
+    let mut recordings = Vec::new();
+    let mut figures = Vec::new();
+    let mut done_before = 0u64;
+    let mut evaluated = 0u64;
+    for (k, (log, reader)) in logs.iter().zip(&readers).enumerate() {
+        bar.set_prefix(format!("eval {}/{} {}", k + 1, logs.len(), log.display()));
+        let rec_path = record_path(args.record.as_deref(), tmp.path(), k, logs.len());
+        let rec_path = std::path::absolute(&rec_path).unwrap_or(rec_path);
+        let mut graph = base.clone();
+        graph.set_ingest_pace(Pace::Lockstep);
+        graph.set_ingest_log(std::path::absolute(log).unwrap_or_else(|_| log.clone()));
+        graph.set_forecaster_model(model.backend, model.path.clone());
+        graph.set_forecaster_variant(model.variant);
+        graph.set_node_flag(&recorder, "--out", &rec_path.display().to_string());
+        // every forecast's grids: the figures and the recording need them
+        graph.set_node_flag(&recorder, "--grids-every", "1");
+        let forecaster = graph
+            .nodes()
+            .iter()
+            .find(|n| n.kind == NodeKind::Forecaster)
+            .map(|n| n.name.clone())
+            .unwrap_or_default();
+        let sweeps = reader.cloud_count() as u64;
+        let stopped = crate::graph_run::run_to_end(
+            &graph,
+            crate::graph_run::binaries(args.bin_dir.as_ref()),
+            Arc::clone(&clock),
+            "eval",
+            |sup| {
+                let processed = sup
+                    .stage(&forecaster)
+                    .and_then(|s| s.last_status)
+                    .map_or(0, |s| s.processed);
+                bar.set_position(done_before + processed.min(sweeps));
+            },
+        )
+        .with_context(|| format!("evaluating on {}", log.display()))?;
+        anyhow::ensure!(!stopped, "stopped before the end of {}", log.display());
+        done_before += sweeps;
+        let rec = read_recording(&rec_path)?;
+        evaluated += rec.metrics.len() as u64;
+        for m in &rec.metrics {
+            table.add(m);
+        }
+        plans_without_expert += add_plans(&mut planning, &grid, reader, &rec.plans)?;
+        if let Some(dir) = &args.figures {
+            figures.extend(draw_figures(
+                dir,
+                &grid,
+                log,
+                reader,
+                &rec,
+                &rec_path,
+                &chosen_frames(args, &rec),
+                model.variant,
+            )?);
+        }
+        if args.record.is_some() {
+            recordings.push(rec_path.display().to_string());
+        }
+    }
+    bar.finish_and_clear();
+    let horizons_s: Vec<f64> = table
+        .horizons_ms
+        .iter()
+        .map(|&h| f64::from(h) / 1000.0)
+        .collect();
+    let per: Vec<Vec<Option<f64>>> = (0..METRICS.len()).map(|k| table.means(k)).collect();
+    let plan = planning.report();
+    let mut mean = BTreeMap::new();
+    for (k, name) in METRICS.iter().enumerate() {
+        mean.insert((*name).to_string(), mean_of(&per[k]));
+    }
+    mean.insert("l2_m".to_string(), plan.mean.l2_m);
+    mean.insert(
+        "point_collision_pct".to_string(),
+        plan.mean.point_collision_pct,
+    );
+    mean.insert("box_collision_pct".to_string(), plan.mean.box_collision_pct);
+    let report = EvalReport {
+        graph: args.graph.display().to_string(),
+        model: model.label.clone(),
+        variant: model.variant.name().to_string(),
+        logs: logs.iter().map(|l| l.display().to_string()).collect(),
+        forecasts_evaluated: evaluated,
+        horizons_s,
+        bce: per[0].clone(),
+        f1: per[1].clone(),
+        ap: per[2].clone(),
+        abs_rel: per[3].clone(),
+        mean,
+        planning_horizons_s: plan.horizons_s.clone(),
+        l2_m: plan.l2_m.clone(),
+        point_collision_pct: plan.point_collision_pct.clone(),
+        box_collision_pct: plan.box_collision_pct.clone(),
+        planning: plan,
+        plans_without_expert,
+        recordings,
+        figures,
+        wall_s: watch.elapsed_s(),
+    };
+    output::line(&report.table());
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&report).context("encoding the report")?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("occ: evaluation report written to {}", path.display());
+    }
+    for f in &report.figures {
+        eprintln!("occ: figure {f}");
+    }
+    for r in &report.recordings {
+        eprintln!("occ: recording {r} (open it in Foxglove)");
+    }
+    anyhow::ensure!(
+        evaluated > 0,
+        "no forecast was evaluated: are the logs longer than the longest horizon ({} ms)?",
+        table.horizons_ms.last().copied().unwrap_or(0)
+    );
+    Ok(())
+}
+
+/// Draws the chosen frames of one log; returns the files written.
+#[allow(clippy::too_many_arguments)]
+fn draw_figures(
+    dir: &Path,
+    grid: &Grid,
+    log: &Path,
+    reader: &LogReader,
+    rec: &Recorded,
+    rec_path: &Path,
+    frames: &[u64],
+    variant: Variant,
+) -> anyhow::Result<Vec<String>> {
+    let stem = log
+        .file_stem()
+        .map_or_else(|| "log".to_string(), |s| s.to_string_lossy().into_owned());
+    let times: BTreeMap<u64, i64> = frames
+        .iter()
+        .filter_map(|id| rec.plans.get(id).map(|(t, _)| (*id, *t)))
+        .collect();
+    for id in frames {
+        if !times.contains_key(id) {
+            tracing::warn!(
+                sweep_id = id,
+                "no plan was recorded for sweep {id} of {}: no figure",
+                log.display()
+            );
+        }
+    }
+    let wanted: BTreeSet<i64> = times.values().copied().collect();
+    let grids = read_frames(rec_path, &wanted)?;
+    let horizons_ns: Vec<i64> = grid
+        .config()
+        .horizons_ms
+        .iter()
+        .map(|&ms| i64::try_from(ms).unwrap_or(0) * 1_000_000)
+        .collect();
+    let mut written = Vec::new();
+    for (id, t0_ns) in times {
+        let Some(frame) = grids.get(&t0_ns) else {
+            continue;
+        };
+        let Some(sweep) = reader.sweeps_from(t0_ns).next().and_then(Result::ok) else {
+            continue;
+        };
+        let plan = rec
+            .plans
+            .get(&id)
+            .map(|(_, w)| w.clone())
+            .unwrap_or_default();
+        let expert = expert_trajectory(|t| reader.world_from_sensor(t), t0_ns, &horizons_ns).ok();
+        let boxes = boxes_in_reference(&sweep.world_from_sensor, reader.boxes_at(t0_ns));
+        let path = dir.join(format!("{stem}_sweep{id:05}.png"));
+        crate::render::eval_figure_png(
+            grid,
+            &crate::render::EvalFrame {
+                points_sensor: &sweep.points_sensor,
+                boxes_ref: &boxes,
+                grids: frame,
+                plan: &plan,
+                expert: expert.as_deref(),
+                head_is_freespace: variant.head_is_freespace(),
+            },
+            &path,
+        )?;
+        written.push(path.display().to_string());
+    }
+    Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_go_where_asked_with_one_file_per_log() {
+        let tmp = Path::new("/tmp/x");
+        assert_eq!(
+            record_path(Some(Path::new("a/r.mcap")), tmp, 0, 1),
+            PathBuf::from("a/r.mcap")
+        );
+        assert_eq!(
+            record_path(Some(Path::new("a/r.mcap")), tmp, 1, 2),
+            PathBuf::from("a/r_1.mcap")
+        );
+        assert_eq!(
+            record_path(None, tmp, 2, 3),
+            PathBuf::from("/tmp/x/eval_2.mcap")
+        );
+    }
+
+    #[test]
+    fn a_plan_round_trips_through_its_scene_update() {
+        let update = fg::SceneUpdate {
+            deletions: Vec::new(),
+            entities: vec![fg::SceneEntity {
+                metadata: vec![fg::KeyValuePair {
+                    key: "sweep_id".into(),
+                    value: "12".into(),
+                }],
+                lines: vec![fg::LinePrimitive {
+                    points: vec![
+                        fg::Point3 {
+                            x: 0.0,
+                            y: 0.0,
+                            z: 0.0,
+                        },
+                        fg::Point3 {
+                            x: 1.0,
+                            y: 5.0,
+                            z: 0.0,
+                        },
+                    ],
+                    ..Default::default()
+                }],
+                arrows: [0.0f64, 0.3]
+                    .iter()
+                    .map(|h| {
+                        let q = nalgebra::UnitQuaternion::from_euler_angles(
+                            0.0,
+                            0.0,
+                            h + std::f64::consts::FRAC_PI_2,
+                        );
+                        fg::ArrowPrimitive {
+                            pose: Some(fg::Pose {
+                                position: None,
+                                orientation: Some(fg::Quaternion {
+                                    x: q.i,
+                                    y: q.j,
+                                    z: q.k,
+                                    w: q.w,
+                                }),
+                            }),
+                            ..Default::default()
+                        }
+                    })
+                    .collect(),
+                ..Default::default()
+            }],
+        };
+        let (id, w) = decode_plan(&update).unwrap();
+        assert_eq!(id, 12);
+        assert_eq!(w.len(), 2);
+        assert!((w[1].x_m - 1.0).abs() < 1e-12 && (w[1].y_m - 5.0).abs() < 1e-12);
+        assert!(w[0].heading_rad.abs() < 1e-9, "{:?}", w[0]);
+        assert!((w[1].heading_rad - 0.3).abs() < 1e-9, "{:?}", w[1]);
+    }
+
+    #[test]
+    fn table_means_skip_non_finite_values() {
+        use occ_recorder::HorizonMetrics;
+        let row = |f1: f32| HorizonMetrics {
+            horizon_ms: 0,
+            bce: 0.5,
+            f1,
+            ap: 0.7,
+            abs_rel: f32::NAN,
+        };
+        let mut t = ForecastTable::new(vec![0, 500]);
+        for f1 in [0.2, 0.4] {
+            t.add(&ForecastMetrics {
+                sweep_id: 0,
+                sensor_time_ns: 0,
+                summary: false,
+                horizons: vec![row(f1), row(f32::NAN)],
+            });
+        }
+        let f1 = t.means(1);
+        assert!((f1[0].unwrap() - 0.3).abs() < 1e-6);
+        assert_eq!(f1[1], None);
+        assert_eq!(t.means(3), vec![None, None]);
+        assert!((mean_of(&f1).unwrap() - 0.3).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,321 @@
+//! End-to-end tests of learning: `occ eval` (the paper's metrics through the graph, figures,
+//! a recording), a model whose shapes do not fit the graph, and `occ train` with its
+//! checkpoint, resume, refusal of a corrupt checkpoint, and the exported model evaluated.
+//! Every command runs the real binaries on the shipped graph files of `deploy/`, each test
+//! with its own transport prefix.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test helpers outside #[test] functions
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use occ_clock::Stopwatch;
+
+/// Longest a command may take before the test kills it.
+const COMMAND_TIMEOUT: Duration = Duration::from_secs(240);
+
+/// The output of a finished command.
+struct Finished {
+    ok: bool,
+    stdout: String,
+    stderr: String,
+}
+
+/// Runs `occ ARGS` in `dir` to its end (killed after [`COMMAND_TIMEOUT`]).
+fn occ(dir: &Path, args: &[&str]) -> Finished {
+    occ_tests::require_stage_binaries();
+    let out = dir.join("stdout.txt");
+    let err = dir.join("stderr.txt");
+    let mut child = Command::new(occ_tests::bin("occ"))
+        .args(args)
+        .current_dir(dir)
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(&out).unwrap())
+        .stderr(std::fs::File::create(&err).unwrap())
+        .spawn()
+        .unwrap();
+    let watch = Stopwatch::start();
+    let status = loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            break status;
+        }
+        if watch.elapsed() > COMMAND_TIMEOUT {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!(
+                "occ {args:?} did not end within {COMMAND_TIMEOUT:?}:\n{}",
+                std::fs::read_to_string(&err).unwrap_or_default()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    Finished {
+        ok: status.success(),
+        stdout: std::fs::read_to_string(&out).unwrap_or_default(),
+        stderr: std::fs::read_to_string(&err).unwrap_or_default(),
+    }
+}
+
+fn assert_ok(f: &Finished, what: &str) {
+    assert!(
+        f.ok,
+        "{what} failed:\nstdout:\n{}\nstderr:\n{}",
+        f.stdout, f.stderr
+    );
+}
+
+/// A shipped graph file (`deploy/NAME`) copied into `dir` with its own transport prefix.
+fn graph(dir: &Path, name: &str, tag: &str) -> PathBuf {
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../deploy")
+        .join(name);
+    let text = std::fs::read_to_string(&shipped).unwrap();
+    let (before, rest) = text
+        .split_once("prefix = \"")
+        .expect("a [transport] prefix");
+    let (_, after) = rest.split_once('"').unwrap();
+    let prefix = format!("occt_{tag}_{}_", std::process::id());
+    let path = dir.join(name);
+    std::fs::write(&path, format!("{before}prefix = \"{prefix}\"{after}")).unwrap();
+    path
+}
+
+/// `occ sim` of an urban log of `seconds` into `dir`.
+fn simulate(dir: &Path, seconds: &str, seed: &str) -> PathBuf {
+    let log = dir.join(format!("urban_{seed}.mcap"));
+    let f = occ(
+        dir,
+        &[
+            "sim",
+            "--scenario",
+            "urban",
+            "--seed",
+            seed,
+            "--duration",
+            seconds,
+            "--out",
+            log.to_str().unwrap(),
+        ],
+    );
+    assert_ok(&f, "occ sim");
+    log
+}
+
+fn read_json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn floats(v: &serde_json::Value, key: &str) -> Vec<f64> {
+    v[key]
+        .as_array()
+        .unwrap_or_else(|| panic!("{key} is a list: {v}"))
+        .iter()
+        .map(|x| x.as_f64().unwrap_or(f64::NAN))
+        .collect()
+}
+
+/// Messages per topic of an MCAP file.
+fn topic_counts(path: &Path) -> std::collections::BTreeMap<String, usize> {
+    let bytes = std::fs::read(path).unwrap();
+    let mut counts = std::collections::BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        *counts.entry(m.unwrap().channel.topic.clone()).or_insert(0) += 1;
+    }
+    counts
+}
+
+#[test]
+fn eval_reports_the_papers_metrics_with_figures_and_a_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let log = simulate(d, "4", "1");
+    let g = graph(d, "replay.toml", "eval");
+    let json = d.join("eval.json");
+    let figures = d.join("figures");
+    let record = d.join("eval.mcap");
+    let f = occ(
+        d,
+        &[
+            "eval",
+            g.to_str().unwrap(),
+            "--model",
+            "persistence",
+            log.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+            "--figures",
+            figures.to_str().unwrap(),
+            "--record",
+            record.to_str().unwrap(),
+        ],
+    );
+    assert_ok(&f, "occ eval --model persistence");
+    assert!(
+        f.stdout.contains("abs_rel") && f.stdout.contains("box_%"),
+        "{}",
+        f.stdout
+    );
+
+    let r = read_json(&json);
+    // 40 sweeps; a forecast is scored when the sweep 3 s later exists: sweeps 0..=9.
+    assert_eq!(r["forecasts_evaluated"], 10, "{r}");
+    assert_eq!(
+        floats(&r, "horizons_s"),
+        vec![0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+    );
+    for key in ["f1", "ap", "bce", "abs_rel"] {
+        let v = floats(&r, key);
+        assert_eq!(v.len(), 7, "{key}");
+        assert!(v.iter().all(|x| x.is_finite() && *x >= 0.0), "{key}: {v:?}");
+        assert!(r["mean"][key].as_f64().unwrap().is_finite(), "mean {key}");
+    }
+    for key in ["f1", "ap"] {
+        assert!(floats(&r, key).iter().all(|x| *x <= 1.0), "{key}");
+    }
+    // persistence at horizon 0 is the present sweep's own occupancy: far better than chance
+    assert!(floats(&r, "f1")[0] > 0.8, "{r}");
+    assert_eq!(floats(&r, "planning_horizons_s"), vec![1.0, 2.0, 3.0]);
+    for key in ["l2_m", "point_collision_pct", "box_collision_pct"] {
+        assert_eq!(floats(&r, key).len(), 3, "{key}");
+    }
+    // plans of sweeps 0..=9 have an expert 3 s ahead; the others do not
+    assert_eq!(r["planning"]["samples"], 10, "{r}");
+    assert_eq!(r["plans_without_expert"], 30, "{r}");
+    assert!(
+        floats(&r, "l2_m")
+            .iter()
+            .all(|x| x.is_finite() && *x >= 0.0)
+    );
+
+    let pngs = r["figures"].as_array().unwrap();
+    assert_eq!(pngs.len(), 3, "{r}");
+    for p in pngs {
+        let bytes = std::fs::read(p.as_str().unwrap()).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+        // 8 panels of 160 columns with 4-pixel gaps
+        let width = u32::from_be_bytes(bytes[16..20].try_into().unwrap());
+        assert_eq!(width, 8 * 160 + 7 * 4);
+    }
+    let counts = topic_counts(&record);
+    assert_eq!(counts["/occ/forecast/occupancy"], 40, "{counts:?}");
+    assert_eq!(counts["/occ/freespace"], 10, "{counts:?}");
+    assert_eq!(counts["/occ/plan"], 40, "{counts:?}");
+}
+
+#[test]
+fn a_model_whose_shapes_do_not_fit_the_graph_is_refused_with_both_shapes() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let log = simulate(d, "1", "2");
+    let model = d.join("reference.onnx");
+    let f = occ(
+        d,
+        &[
+            "export",
+            "--profile",
+            "reference",
+            "--out",
+            model.to_str().unwrap(),
+        ],
+    );
+    assert_ok(&f, "occ export --profile reference");
+    let g = graph(d, "replay.toml", "shape");
+    let f = occ(
+        d,
+        &[
+            "eval",
+            g.to_str().unwrap(),
+            "--model",
+            model.to_str().unwrap(),
+            log.to_str().unwrap(),
+        ],
+    );
+    assert!(
+        !f.ok,
+        "a reference model in the cpu graph must be refused:\n{}",
+        f.stdout
+    );
+    assert!(
+        f.stderr.contains("[1, 540, 704, 400]") && f.stderr.contains("[1, 45, 256, 160]"),
+        "both shapes in the message:\n{}",
+        f.stderr
+    );
+}
+
+#[test]
+fn train_resumes_refuses_a_corrupt_checkpoint_and_exports_a_model_that_eval_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // 35 sweeps: the 5 frames whose 3 s future is in the log get gradients
+    let log = simulate(d, "3.5", "3");
+    let g = graph(d, "train.toml", "train");
+    let out = d.join("run");
+    let train = |extra: &[&str]| {
+        let mut args = vec![
+            "train",
+            g.to_str().unwrap(),
+            "--log",
+            log.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        occ(d, &args)
+    };
+    let f = train(&[]);
+    assert_ok(&f, "occ train");
+    let lines = |p: &Path| std::fs::read_to_string(p).unwrap().lines().count();
+    let log_file = out.join("train.jsonl");
+    assert_eq!(lines(&log_file), 5, "one line per trained frame");
+    let first: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(&log_file)
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap(),
+    )
+    .unwrap();
+    assert!(first["loss"].as_f64().unwrap().is_finite(), "{first}");
+    let checkpoint = out.join("checkpoint.safetensors");
+    assert!(checkpoint.is_file() && out.join("model.onnx").is_file());
+
+    // a second run must say whether it continues
+    let f = train(&[]);
+    assert!(!f.ok && f.stderr.contains("--resume"), "{}", f.stderr);
+    let f = train(&["--resume"]);
+    assert_ok(&f, "occ train --resume");
+    assert_eq!(lines(&log_file), 10, "the resumed run appends to the log");
+
+    // the exported model runs in the eval graph; its metadata says it is `ours`
+    let json = d.join("eval.json");
+    let model = out.join("model.onnx");
+    let f = occ(
+        d,
+        &[
+            "eval",
+            graph(d, "replay.toml", "evalm").to_str().unwrap(),
+            "--model",
+            model.to_str().unwrap(),
+            log.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ],
+    );
+    assert_ok(&f, "occ eval of the trained model");
+    let r = read_json(&json);
+    assert_eq!(r["variant"], "ours");
+    assert_eq!(r["forecasts_evaluated"], 5, "{r}");
+
+    // a truncated checkpoint is reported, and training does not start from scratch
+    let bytes = std::fs::read(&checkpoint).unwrap();
+    std::fs::write(&checkpoint, &bytes[..bytes.len() / 2]).unwrap();
+    let f = train(&["--resume"]);
+    assert!(!f.ok, "a corrupt checkpoint must stop the training");
+    assert!(
+        f.stderr.contains("checkpoint.safetensors"),
+        "the file is named:\n{}",
+        f.stderr
+    );
+    assert_eq!(lines(&log_file), 10, "nothing was trained");
+}
