@@ -106,6 +106,11 @@ pub struct ScorerArgs {
     /// history); default: the grid's longest horizon in sweeps.
     #[arg(long)]
     pub lead_sweeps: Option<usize>,
+    /// What the forecast's first head is: `ours`/`il` occupancy logits, `ff` freespace
+    /// logits (the FF baseline), which the scorer negates into occupancy logits for its
+    /// cost map.
+    #[arg(long, default_value = "ours", value_parser = ["ours", "ff", "il"])]
+    pub variant: String,
 }
 
 impl Default for ScorerArgs {
@@ -123,6 +128,7 @@ impl Default for ScorerArgs {
             grad_cost: None,
             queue_depth: DEFAULT_QUEUE_DEPTH,
             lead_sweeps: None,
+            variant: "ours".into(),
         }
     }
 }
@@ -352,6 +358,10 @@ pub struct ScorerStage {
     warned_grid: bool,
     sequence: u64,
     fallbacks: u64,
+    /// The head holds freespace logits (`--variant ff`): planned on their negation.
+    head_is_freespace: bool,
+    /// The forecast with its first head negated (FF only).
+    negated: Vec<f32>,
 }
 
 impl ScorerStage {
@@ -518,6 +528,8 @@ impl Stage for ScorerStage {
             warned_grid: false,
             sequence: 0,
             fallbacks: 0,
+            head_is_freespace: args.variant == "ff",
+            negated: Vec::new(),
         })
     }
 
@@ -556,7 +568,22 @@ impl Stage for ScorerStage {
             // the length check below names both sizes; the shape is only logged
             tracing::debug!(sweep_id, dims = ?header.dims(), "forecast header shape differs");
         }
-        let payload = sample.payload_f32();
+        let mut negated = std::mem::take(&mut self.negated);
+        let mut payload = sample.payload_f32();
+        if self.head_is_freespace
+            && let Ok(forecast) = &payload
+        {
+            // occupancy logit = -freespace logit: sigmoid(-f) = 1 - P(free)
+            let heads = forecast.len() / 2;
+            negated.clear();
+            negated.extend(
+                forecast
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &v)| if i < heads { -v } else { v }),
+            );
+            payload = Ok(negated.as_slice());
+        }
         let planned = match &payload {
             Ok(forecast) => self
                 .scorer
@@ -626,6 +653,7 @@ impl Stage for ScorerStage {
         // train mode: the gradient comes after the plan
         self.gradient_of(ctx, &header, payload.ok(), plan_ok)?;
         drop(sample);
+        self.negated = negated;
         if header.frame.flags & FrameFlags::END_OF_LOG != 0 {
             if let Some(train) = self.train.as_mut() {
                 train.resolve(ctx, &self.scorer, true)?;
