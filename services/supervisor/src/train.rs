@@ -41,8 +41,9 @@ impl TrainFiles {
     }
 }
 
-/// The last complete line of the training log, parsed, and where reading stopped.
-fn last_record(path: &Path, offset: &mut u64) -> Option<serde_json::Value> {
+/// The last complete line of the training log, parsed, and where reading stopped; `lines`
+/// counts the complete lines read (one per trained sample).
+fn last_record(path: &Path, offset: &mut u64, lines: &mut u64) -> Option<serde_json::Value> {
     let mut file = std::fs::File::open(path).ok()?;
     file.seek(std::io::SeekFrom::Start(*offset)).ok()?;
     let mut reader = std::io::BufReader::new(file);
@@ -53,6 +54,7 @@ fn last_record(path: &Path, offset: &mut u64) -> Option<serde_json::Value> {
             break;
         }
         *offset += line.len() as u64;
+        *lines += 1;
         if let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) {
             last = Some(v);
         }
@@ -106,7 +108,9 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     occ_stage::install_stop_handlers().context("installing the SIGINT/SIGTERM handlers")?;
     let watch = Stopwatch::start();
     let mut done_before = 0u64;
-    let mut log_offset = 0u64;
+    // a resumed run counts only the samples it appends
+    let mut log_offset = std::fs::metadata(&files.log).map_or(0, |m| m.len());
+    let mut trained = 0u64;
     let mut last_loss = None;
     let runs = args.logs.len() * args.epochs as usize;
     let mut run = 0usize;
@@ -145,7 +149,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
                     .and_then(|s| s.last_status)
                     .map_or(0, |s| s.processed);
                 progress.set_position((done_before + processed.min(log_sweeps)).min(total));
-                if let Some(rec) = last_record(&files.log, &mut log_offset) {
+                if let Some(rec) = last_record(&files.log, &mut log_offset, &mut trained) {
                     last_loss = rec.get("loss").and_then(serde_json::Value::as_f64);
                     progress.set_message(format!(
                         "loss {:.4} lr {:.1e}",
@@ -173,13 +177,13 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     }
     progress.finish();
     let wall_s = watch.elapsed_s();
+    let _ = last_record(&files.log, &mut log_offset, &mut trained);
     output::line(&format!(
-        "trained {} epoch(s) over {} log(s): {} samples in {:.1} s ({:.2} samples/s), last loss {}",
+        "trained {} epoch(s) over {} log(s): {total} sweeps, {trained} trained samples (the rest had no 3 s future) in {:.1} s ({:.2} samples/s), last loss {}",
         args.epochs,
         args.logs.len(),
-        total,
         wall_s,
-        total as f64 / wall_s.max(1e-9),
+        trained as f64 / wall_s.max(1e-9),
         last_loss.map_or_else(|| "-".to_string(), |l| format!("{l:.4}"))
     ));
     output::line(&format!(
