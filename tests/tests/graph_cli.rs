@@ -605,7 +605,14 @@ fn lockstep_replay_loses_no_sweep() {
     let dir = tempfile::tempdir().unwrap();
     let log = simulate(dir.path());
     let sweeps = sweep_times(&log).len();
-    let (run, rec, report) = lockstep_replay(dir.path(), &log, "lossless", None);
+    // A 1.5 s credit timeout: far above one sweep's wait, below the sum of the 40 waits
+    // (a timeout that counted from the first wait, not each sweep's, passed nodes over).
+    let (run, rec, report) = lockstep_replay(
+        dir.path(),
+        &log,
+        "lossless",
+        Some(r#"args = ["--credit-timeout-ms", "1500"]"#),
+    );
     assert!(
         !run.stderr.contains("no credit in time"),
         "a credit timed out:\n{}",

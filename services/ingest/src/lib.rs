@@ -238,7 +238,13 @@ impl Credits {
                 Err(e) => return Err(e.into()),
             }
         }
-        self.ready_for(sweep_id)
+        let ready = self.ready_for(sweep_id)?;
+        if ready {
+            // the next sweep's wait starts from zero: the timeout bounds one sweep's wait,
+            // not the sum of all of them
+            self.waiting_since_ns = None;
+        }
+        Ok(ready)
     }
 }
 
