@@ -18,17 +18,15 @@
 //!
 //! The metrics follow the variant: for `Ff` they score `sigmoid(f)` itself as the freespace
 //! probability of each cell ([`FreespaceEvaluator`]), not a raymax of it. Passing `-f` to
-//! occ-raycast's `ForecastEvaluator` (which expects occupancy logits) would give every cell
-//! the running maximum of `1 - sigmoid(f)` along its ray instead: a different reading of the
-//! head than the one it is trained on. The gradients are not weighted (the paper weights the
+//! occ-raycast's `ForecastEvaluator::evaluate` (which expects occupancy logits) would give
+//! every cell the running maximum of `1 - sigmoid(f)` along its ray instead: a different
+//! reading of the head than the one it is trained on; `evaluate_head` with `Head::Freespace`
+//! reads it as trained. The gradients are not weighted (the paper weights the
 //! forecasting loss 1e4 against the planning loss: that is the trainer's business).
 
-use occ_metrics::{MetricsAccumulator, SampleInput, SampleMetrics};
-use occ_raycast::evaluate::EvaluateError;
-use occ_raycast::{
-    DistanceLoss, FREE, FreespaceWorkspace, GridDims, OCCUPIED, RaycastError, Raymax, Rays,
-    RenderWorkspace, gt_freespace_with, render_distance,
-};
+use occ_metrics::{MetricsAccumulator, SampleMetrics};
+use occ_raycast::evaluate::{EvaluateError, ForecastEvaluator, Head};
+use occ_raycast::{FREE, GridDims, OCCUPIED, RaycastError, Rays};
 
 /// What the critic's loss is taken on: the network variant being trained.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
@@ -73,21 +71,6 @@ pub struct Gradient {
     pub cells: usize,
     /// d(loss)/d(head), `[T, L, W]`.
     pub grad_occ: Vec<f32>,
-}
-
-/// `ln(1 + e^x)` without overflow.
-fn softplus(x: f32) -> f32 {
-    x.max(0.0) + (-x.abs()).exp().ln_1p()
-}
-
-/// `1 / (1 + e^-x)` from one `exp(-|x|)`, stable for any x.
-fn sigmoid(x: f32) -> f32 {
-    let e = (-x.abs()).exp();
-    if x >= 0.0 {
-        1.0 / (1.0 + e)
-    } else {
-        e / (1.0 + e)
-    }
 }
 
 /// The FF loss (module documentation): BCE of `sigmoid(freespace_logits)` against
@@ -158,20 +141,10 @@ pub fn freespace_bce(
 /// rendered from the densities `softplus(-3 f)` (the sharpened P(not free) of each cell,
 /// `1 - sigmoid(f)`, as §5 takes it, without raymax) over the rays that end on the freespace
 /// contour. The traversed cells are those some ray crosses up to the grid edge, as for the
-/// raymax variant (taken from a raymax forward, whose values are not used).
-///
-/// The same steps as occ-raycast's `ForecastEvaluator` otherwise, on the same rays.
+/// raymax variant. occ-raycast's `ForecastEvaluator` with [`Head::Freespace`].
 #[derive(Debug, Default)]
 pub struct FreespaceEvaluator {
-    raymax: Raymax,
-    gt_ws: FreespaceWorkspace,
-    render_ws: RenderWorkspace,
-    gt: Vec<i8>,
-    densities: Vec<f32>,
-    contour: Vec<Rays>,
-    labels: Vec<bool>,
-    scores: Vec<f32>,
-    measured_m: Vec<f32>,
+    inner: ForecastEvaluator,
 }
 
 impl FreespaceEvaluator {
@@ -182,12 +155,12 @@ impl FreespaceEvaluator {
 
     /// The ground-truth freespace `[T, L, W]` of the last evaluation.
     pub fn gt_freespace(&self) -> &[i8] {
-        &self.gt
+        self.inner.gt_freespace()
     }
 
     /// `[T, L, W]`: whether some ray of the last evaluation traverses the cell.
     pub fn traversed(&self) -> &[bool] {
-        &self.raymax.mask
+        &self.inner.raymax().mask
     }
 
     /// Evaluates freespace logits `[T, L, W]` against `rays[t]`, the rays of the sweep at
@@ -200,76 +173,8 @@ impl FreespaceEvaluator {
         rays: &[Rays],
         acc: &mut MetricsAccumulator,
     ) -> Result<Vec<SampleMetrics>, EvaluateError> {
-        let horizons = rays.len();
-        if acc.horizons() != horizons {
-            return Err(EvaluateError::Horizons {
-                accumulator: acc.horizons(),
-                forecast: horizons,
-            });
-        }
-        let cells = dims.cells();
-        self.gt.resize(cells * horizons, 0);
-        gt_freespace_with(dims, rays, &mut self.gt_ws, &mut self.gt)?;
-        // the traversed cells (the raymax values are not used)
-        self.raymax.forward(dims, freespace_logits, rays)?;
-        self.densities.clear();
-        self.densities
-            .extend(freespace_logits.iter().map(|&f| softplus(-3.0 * f)));
-        self.contour.resize_with(horizons, Rays::new);
-        for (t, (r, out)) in rays.iter().zip(self.contour.iter_mut()).enumerate() {
-            out.clear();
-            let gt_t = &self.gt[t * cells..(t + 1) * cells];
-            for i in 0..r.len() {
-                if !r.obstacle[i] {
-                    continue;
-                }
-                let (ex, ey) = (r.ex[i].floor(), r.ey[i].floor());
-                let inside = ex >= 0.0
-                    && ey >= 0.0
-                    && (ex as usize) < dims.width
-                    && (ey as usize) < dims.length;
-                if inside && gt_t.get(ey as usize * dims.width + ex as usize) == Some(&OCCUPIED) {
-                    out.push((r.ox[i], r.oy[i]), (r.ex[i], r.ey[i]), true);
-                }
-            }
-        }
-        let rendered = render_distance(
-            dims,
-            &self.densities,
-            &self.contour,
-            DistanceLoss::AbsRel,
-            &mut self.render_ws,
-            None,
-        )?;
-        let mut samples = Vec::with_capacity(horizons);
-        for t in 0..horizons {
-            let range = t * cells..(t + 1) * cells;
-            self.labels.clear();
-            self.labels
-                .extend(self.gt[range.clone()].iter().map(|&g| g == FREE));
-            self.scores.clear();
-            self.scores
-                .extend(freespace_logits[range.clone()].iter().map(|&f| sigmoid(f)));
-            let r = &self.contour[t];
-            self.measured_m.clear();
-            self.measured_m.extend((0..r.len()).map(|i| {
-                ((r.ex[i] - r.ox[i]).hypot(r.ey[i] - r.oy[i]) as f64 * dims.cell_m) as f32
-            }));
-            let empty = Vec::new();
-            let predicted = rendered.distance_m.get(t).unwrap_or(&empty);
-            let sample = acc.add(
-                t,
-                &SampleInput {
-                    labels_free: &self.labels,
-                    scores_free: &self.scores,
-                    traversed: &self.raymax.mask[range],
-                    predicted_distance_m: predicted,
-                    measured_distance_m: &self.measured_m,
-                },
-            )?;
-            samples.push(sample);
-        }
-        Ok(samples)
+        self.inner
+            .evaluate_head(dims, Head::Freespace, freespace_logits, rays, acc)
     }
 }
 

@@ -89,6 +89,21 @@ impl ForecastEvaluator {
         rays: &[Rays],
         acc: &mut MetricsAccumulator,
     ) -> Result<Vec<SampleMetrics>, EvaluateError> {
+        self.evaluate_head(dims, Head::Occupancy, occ_logits, rays, acc)
+    }
+
+    /// [`ForecastEvaluator::evaluate`] of a head read as `head` says: occupancy logits
+    /// (raymaxed along the rays) or freespace logits (the FF baseline: scored as
+    /// `sigmoid(f)` and rendered from `softplus(-3 f)`, no raymax). The traversed cells
+    /// come from the raymax forward either way.
+    pub fn evaluate_head(
+        &mut self,
+        dims: &GridDims,
+        head: Head,
+        logits: &[f32],
+        rays: &[Rays],
+        acc: &mut MetricsAccumulator,
+    ) -> Result<Vec<SampleMetrics>, EvaluateError> {
         let horizons = rays.len();
         if acc.horizons() != horizons {
             return Err(EvaluateError::Horizons {
@@ -99,18 +114,23 @@ impl ForecastEvaluator {
         let cells = dims.cells();
         self.gt.resize(cells * horizons, 0);
         gt_freespace_with(dims, rays, &mut self.gt_ws, &mut self.gt)?;
-        self.raymax.forward(dims, occ_logits, rays)?;
+        self.raymax.forward(dims, logits, rays)?;
 
         // Sharpened densities for the renderer.
         self.densities.clear();
-        self.densities.extend(
-            self.raymax
-                .freespace_logits
-                .iter()
-                .zip(&self.raymax.mask)
-                .zip(occ_logits)
-                .map(|((&f, &m), &o)| softplus(3.0 * if m { f } else { o })),
-        );
+        match head {
+            Head::Occupancy => self.densities.extend(
+                self.raymax
+                    .freespace_logits
+                    .iter()
+                    .zip(&self.raymax.mask)
+                    .zip(logits)
+                    .map(|((&f, &m), &o)| softplus(3.0 * if m { f } else { o })),
+            ),
+            Head::Freespace => self
+                .densities
+                .extend(logits.iter().map(|&f| softplus(-3.0 * f))),
+        }
         // Rays ending on the freespace contour.
         self.contour.resize_with(horizons, Rays::new);
         for (t, (r, out)) in rays.iter().zip(self.contour.iter_mut()).enumerate() {
@@ -146,13 +166,18 @@ impl ForecastEvaluator {
             self.labels
                 .extend(self.gt[range.clone()].iter().map(|&g| g == FREE));
             self.scores.clear();
-            self.scores.extend(
-                self.raymax.freespace_logits[range.clone()]
-                    .iter()
-                    .zip(&self.raymax.mask[range.clone()])
-                    .zip(&occ_logits[range.clone()])
-                    .map(|((&f, &m), &o)| 1.0 - sigmoid(if m { f } else { o })),
-            );
+            match head {
+                Head::Occupancy => self.scores.extend(
+                    self.raymax.freespace_logits[range.clone()]
+                        .iter()
+                        .zip(&self.raymax.mask[range.clone()])
+                        .zip(&logits[range.clone()])
+                        .map(|((&f, &m), &o)| 1.0 - sigmoid(if m { f } else { o })),
+                ),
+                Head::Freespace => self
+                    .scores
+                    .extend(logits[range.clone()].iter().map(|&f| sigmoid(f))),
+            }
             let r = &self.contour[t];
             self.measured_m.clear();
             self.measured_m.extend((0..r.len()).map(|i| {
@@ -174,6 +199,15 @@ impl ForecastEvaluator {
         }
         Ok(samples)
     }
+}
+
+/// How a forecast head is read by [`ForecastEvaluator::evaluate_head`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Head {
+    /// Occupancy logits, turned into freespace by the raymax (the paper's method).
+    Occupancy,
+    /// Freespace logits read directly (the FF baseline).
+    Freespace,
 }
 
 #[cfg(test)]
