@@ -114,6 +114,18 @@ fn node(
 
 /// Conv attributes: kernel, strides, symmetric pads `[ph, pw, ph, pw]`, no dilation, one
 /// group.
+/// What [`Builder::conv_node`] writes for a convolution or a transposed convolution.
+struct ConvParts<'a> {
+    op_type: &'static str,
+    /// The weight's shape in ONNX's layout for `op_type`.
+    weight_dims: [usize; 4],
+    weight: &'a [f32],
+    bias: Option<&'a [f32]>,
+    out_channels: usize,
+    attrs: Vec<pb::AttributeProto>,
+    relu: bool,
+}
+
 fn conv_attrs(
     kernel: [usize; 2],
     stride: [usize; 2],
@@ -164,6 +176,40 @@ impl Builder {
         Ok(tensor)
     }
 
+    /// A `Conv` or `ConvTranspose` node with its weight and bias initializers and, when
+    /// asked, the ReLU after it.
+    fn conv_node(
+        &mut self,
+        index: usize,
+        name: &str,
+        mut inputs: Vec<String>,
+        parts: ConvParts<'_>,
+    ) -> Result<(), OnnxError> {
+        inputs.push(self.initializer(
+            index,
+            name,
+            format!("{name}/weight"),
+            &parts.weight_dims,
+            parts.weight,
+        )?);
+        if let Some(bias) = parts.bias {
+            inputs.push(self.initializer(
+                index,
+                name,
+                format!("{name}/bias"),
+                &[parts.out_channels],
+                bias,
+            )?);
+        }
+        let ConvParts {
+            op_type,
+            attrs,
+            relu,
+            ..
+        } = parts;
+        self.with_relu(index, name, relu, |out| node(op_type, inputs, out, attrs))
+    }
+
     /// Pushes `main` (writing `name`, or `name/conv` when a ReLU follows) and the ReLU.
     fn with_relu(
         &mut self,
@@ -203,49 +249,29 @@ pub fn to_model_proto(spec: &NetSpec) -> Result<pb::ModelProto, OnnxError> {
         match &n.op {
             Op::Conv { conv, relu, .. } => {
                 let [kh, kw] = conv.kernel;
-                let mut ins = inputs;
-                ins.push(b.initializer(
-                    index,
-                    name,
-                    format!("{name}/weight"),
-                    &[conv.out_channels, conv.in_channels, kh, kw],
-                    &conv.weight,
-                )?);
-                if let Some(bias) = &conv.bias {
-                    ins.push(b.initializer(
-                        index,
-                        name,
-                        format!("{name}/bias"),
-                        &[conv.out_channels],
-                        bias,
-                    )?);
-                }
-                let attrs = conv_attrs(conv.kernel, conv.stride, conv.padding);
-                b.with_relu(index, name, *relu, |out| node("Conv", ins, out, attrs))?;
+                let parts = ConvParts {
+                    op_type: "Conv",
+                    weight_dims: [conv.out_channels, conv.in_channels, kh, kw],
+                    weight: &conv.weight,
+                    bias: conv.bias.as_deref(),
+                    out_channels: conv.out_channels,
+                    attrs: conv_attrs(conv.kernel, conv.stride, conv.padding),
+                    relu: *relu,
+                };
+                b.conv_node(index, name, inputs, parts)?;
             }
             Op::ConvTranspose { conv, relu, .. } => {
                 let [kh, kw] = conv.kernel;
-                let mut ins = inputs;
-                ins.push(b.initializer(
-                    index,
-                    name,
-                    format!("{name}/weight"),
-                    &[conv.in_channels, conv.out_channels, kh, kw],
-                    &conv.weight,
-                )?);
-                if let Some(bias) = &conv.bias {
-                    ins.push(b.initializer(
-                        index,
-                        name,
-                        format!("{name}/bias"),
-                        &[conv.out_channels],
-                        bias,
-                    )?);
-                }
-                let attrs = conv_attrs(conv.kernel, conv.stride, conv.padding);
-                b.with_relu(index, name, *relu, |out| {
-                    node("ConvTranspose", ins, out, attrs)
-                })?;
+                let parts = ConvParts {
+                    op_type: "ConvTranspose",
+                    weight_dims: [conv.in_channels, conv.out_channels, kh, kw],
+                    weight: &conv.weight,
+                    bias: conv.bias.as_deref(),
+                    out_channels: conv.out_channels,
+                    attrs: conv_attrs(conv.kernel, conv.stride, conv.padding),
+                    relu: *relu,
+                };
+                b.conv_node(index, name, inputs, parts)?;
             }
             Op::MaxPool { size } => b.nodes.push(node(
                 "MaxPool",
