@@ -11,19 +11,15 @@ use crate::output;
 /// Every `/occ/metrics` message of a recording, decoded, in file order.
 pub fn read_metrics(path: &Path) -> anyhow::Result<Vec<ForecastMetrics>> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let stream = mcap::MessageStream::new(&bytes)
-        .with_context(|| format!("{}: not an MCAP file", path.display()))?;
     let mut out = Vec::new();
-    for (i, message) in stream.enumerate() {
-        let message =
-            message.with_context(|| format!("{}: record after message {i}", path.display()))?;
-        if message.channel.topic != TOPIC_METRICS {
-            continue;
+    crate::eval::for_each_message(&bytes, path, |i, topic, _, data| {
+        if topic == TOPIC_METRICS {
+            let decoded = ForecastMetrics::decode(data)
+                .with_context(|| format!("{}: message {i} on {TOPIC_METRICS}", path.display()))?;
+            out.push(decoded);
         }
-        let decoded = ForecastMetrics::decode(message.data.as_ref())
-            .with_context(|| format!("{}: message {i} on {TOPIC_METRICS}", path.display()))?;
-        out.push(decoded);
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 

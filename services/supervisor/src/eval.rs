@@ -108,15 +108,20 @@ struct Recorded {
     plans: BTreeMap<u64, (i64, Vec<Waypoint>)>,
 }
 
-fn mcap_messages(bytes: &[u8], path: &Path) -> anyhow::Result<Vec<(String, u64, Vec<u8>)>> {
+/// Calls `f(index, topic, log_time, data)` for every message of the MCAP file `bytes`
+/// (read from `path`, named in errors), without copying the payloads.
+pub(crate) fn for_each_message(
+    bytes: &[u8],
+    path: &Path,
+    mut f: impl FnMut(usize, &str, u64, &[u8]) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     let stream = mcap::MessageStream::new(bytes)
         .with_context(|| format!("{}: not an MCAP file", path.display()))?;
-    let mut out = Vec::new();
     for (i, m) in stream.enumerate() {
         let m = m.with_context(|| format!("{}: record after message {i}", path.display()))?;
-        out.push((m.channel.topic.clone(), m.log_time, m.data.into_owned()));
+        f(i, &m.channel.topic, m.log_time, &m.data)?;
     }
-    Ok(out)
+    Ok(())
 }
 
 /// A plan decoded from its `foxglove.SceneUpdate`: the line strip's points and the arrows'
@@ -153,18 +158,17 @@ fn decode_plan(update: &fg::SceneUpdate) -> Option<(u64, Vec<Waypoint>)> {
     Some((sweep_id, waypoints))
 }
 
-fn read_recording(path: &Path) -> anyhow::Result<Recorded> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+fn read_recording(bytes: &[u8], path: &Path) -> anyhow::Result<Recorded> {
     let mut out = Recorded::default();
-    for (i, (topic, log_time, data)) in mcap_messages(&bytes, path)?.into_iter().enumerate() {
+    for_each_message(bytes, path, |i, topic, log_time, data| {
         if topic == TOPIC_METRICS {
-            let m = ForecastMetrics::decode(data.as_slice())
+            let m = ForecastMetrics::decode(data)
                 .with_context(|| format!("{}: message {i} on {TOPIC_METRICS}", path.display()))?;
             if !m.summary {
                 out.metrics.push(m);
             }
         } else if topic == TOPIC_PLAN {
-            let update = fg::SceneUpdate::decode(data.as_slice())
+            let update = fg::SceneUpdate::decode(data)
                 .with_context(|| format!("{}: message {i} on {TOPIC_PLAN}", path.display()))?;
             // the recorder writes every message at its sweep's sensor time
             let time_ns = i64::try_from(log_time).unwrap_or(i64::MAX);
@@ -179,7 +183,8 @@ fn read_recording(path: &Path) -> anyhow::Result<Recorded> {
                 ),
             }
         }
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 
@@ -210,15 +215,18 @@ fn grid_planes(grid: &fg::Grid) -> Vec<Vec<u8>> {
 }
 
 /// The grids of the frames at `times_ns` (sensor times).
-fn read_frames(path: &Path, times_ns: &BTreeSet<i64>) -> anyhow::Result<BTreeMap<i64, FrameGrids>> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+fn read_frames(
+    bytes: &[u8],
+    path: &Path,
+    times_ns: &BTreeSet<i64>,
+) -> anyhow::Result<BTreeMap<i64, FrameGrids>> {
     let mut out: BTreeMap<i64, FrameGrids> = BTreeMap::new();
-    for (topic, log_time, data) in mcap_messages(&bytes, path)? {
+    for_each_message(bytes, path, |_, topic, log_time, data| {
         let t = i64::try_from(log_time).unwrap_or(i64::MAX);
         if !times_ns.contains(&t) || (topic != TOPIC_OCCUPANCY && topic != TOPIC_FREESPACE) {
-            continue;
+            return Ok(());
         }
-        let grid = fg::Grid::decode(data.as_slice())
+        let grid = fg::Grid::decode(data)
             .with_context(|| format!("{}: a grid on {topic}", path.display()))?;
         let planes = grid_planes(&grid);
         let entry = out.entry(t).or_default();
@@ -230,7 +238,8 @@ fn read_frames(path: &Path, times_ns: &BTreeSet<i64>) -> anyhow::Result<BTreeMap
                 .map(|p| p.into_iter().map(|b| i8::from_le_bytes([b])).collect())
                 .collect();
         }
-    }
+        Ok(())
+    })?;
     Ok(out)
 }
 
@@ -530,7 +539,10 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         .with_context(|| format!("evaluating on {}", log.display()))?;
         anyhow::ensure!(!stopped, "stopped before the end of {}", log.display());
         done_before += sweeps;
-        let rec = read_recording(&rec_path)?;
+        // one read of the recording serves the tables and the figures
+        let recorded =
+            std::fs::read(&rec_path).with_context(|| format!("reading {}", rec_path.display()))?;
+        let rec = read_recording(&recorded, &rec_path)?;
         evaluated += rec.metrics.len() as u64;
         for m in &rec.metrics {
             table.add(m);
@@ -543,7 +555,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
                 log,
                 reader,
                 &rec,
-                &rec_path,
+                (&recorded, &rec_path),
                 &chosen_frames(args, &rec),
                 model.variant,
             )?);
@@ -620,7 +632,7 @@ fn draw_figures(
     log: &Path,
     reader: &LogReader,
     rec: &Recorded,
-    rec_path: &Path,
+    (recorded, rec_path): (&[u8], &Path),
     frames: &[u64],
     variant: Variant,
 ) -> anyhow::Result<Vec<String>> {
@@ -641,7 +653,7 @@ fn draw_figures(
         }
     }
     let wanted: BTreeSet<i64> = times.values().copied().collect();
-    let grids = read_frames(rec_path, &wanted)?;
+    let grids = read_frames(recorded, rec_path, &wanted)?;
     let horizons_ns: Vec<i64> = grid
         .config()
         .horizons_ms
