@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
 """Prints RESULTS.md's tables from a scripts/train_shipped.sh output folder.
 
-Usage: scripts/results_table.py OUT_DIR
-Reads OUT_DIR/eval_<model>.json (occ eval --json) and OUT_DIR/<variant>/train.jsonl.
+Usage: scripts/results_table.py OUT_DIR [SPLIT]
+Reads OUT_DIR/eval_<SPLIT>_<model>.json (occ eval --json; SPLIT val or test, default test)
+and OUT_DIR/<variant>/train.jsonl.
 """
 import json
 import sys
@@ -17,9 +18,10 @@ def fmt(v, digits=3):
 
 def main() -> None:
     out = Path(sys.argv[1])
+    split = sys.argv[2] if len(sys.argv) > 2 else "test"
     reports = {}
     for m in MODELS:
-        p = out / f"eval_{m}.json"
+        p = out / f"eval_{split}_{m}.json"
         if p.exists():
             reports[m] = json.loads(p.read_text())
     print("| model | abs-rel | BCE | F1 | AP | forecasts |")

@@ -1,38 +1,54 @@
 #!/usr/bin/env bash
 # Trains and evaluates the shipped `cpu` model and its baselines (RESULTS.md):
-#   1. synthetic logs: training and validation from disjoint seeds, all three scenarios;
-#   2. `occ train` of the three variants (ours, ff, il) through the train graph;
-#   3. `occ eval` of each trained model and of the persistence baseline on the validation logs.
-# Usage: scripts/train_shipped.sh OUT_DIR [EPOCHS] [LOG_SECONDS]
+#   1. synthetic logs from three disjoint seed ranges, all three scenarios in each:
+#      training 1xx, validation 2xx (the only logs anything was chosen on), test 3xx
+#      (held out: reported, never looked at before the recipe was fixed);
+#   2. `occ train` of the three variants (ours, ff, il) through the train graph, the
+#      same recipe for each (deploy/train.toml: lr, batch, loss weights);
+#   3. `occ eval` of each trained model and of the persistence baseline on the
+#      validation and on the test logs (tables, figures, the per-horizon chart).
+# Usage: scripts/train_shipped.sh OUT_DIR [EPOCHS] [LOG_SECONDS] [TRAIN_LOGS_PER_SCENARIO] [VARIANTS]
 # Needs the release binaries (`cargo build --release`; OCC_BIN overrides target/release).
-# The model committed as models/cpu.onnx is OUT_DIR/ours/model.onnx.
+# The models committed as deploy/models/{cpu,prior,ff,il}.onnx are
+# OUT_DIR/{ours,prior,ff,il}/model.onnx.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-out=${1:?usage: scripts/train_shipped.sh OUT_DIR [EPOCHS] [LOG_SECONDS]}
-epochs=${2:-1}
+out=${1:?usage: scripts/train_shipped.sh OUT_DIR [EPOCHS] [LOG_SECONDS] [TRAIN_LOGS_PER_SCENARIO] [VARIANTS]}
+epochs=${2:-3}
 seconds=${3:-20}
+per_scenario=${4:-3}
+variants=${5:-ours prior ff il}
 bin=${OCC_BIN:-target/release}
 occ="$bin/occ"
 mkdir -p "$out/logs"
 
-train_logs=()
-val_logs=()
-for spec in urban:101 highway:102 parking:103 urban:104; do
-    log="$out/logs/train_${spec/:/_}.mcap"
-    [ -f "$log" ] || "$occ" sim --scenario "${spec%%:*}" --seed "${spec##*:}" --duration "$seconds" --out "$log"
-    train_logs+=(--log "$log")
-done
-for spec in urban:201 highway:202 parking:203; do
-    log="$out/logs/val_${spec/:/_}.mcap"
-    [ -f "$log" ] || "$occ" sim --scenario "${spec%%:*}" --seed "${spec##*:}" --duration "$seconds" --out "$log"
-    val_logs+=("$log")
-done
+sim() { # scenario seed prefix -> path
+    local log="$out/logs/$3_$1_$2.mcap"
+    [ -f "$log" ] || "$occ" sim --scenario "$1" --seed "$2" --duration "$seconds" --out "$log" >&2
+    echo "$log"
+}
 
-# The variant is the train graph's [node.forecaster] variant.
-for variant in ours ff il; do
+# Training: seeds 101, 102, ... interleaved over the scenarios, so every epoch sees all three.
+train_logs=()
+for k in $(seq 0 $((per_scenario - 1))); do
+    for s in 0 1 2; do
+        scenario=$(echo urban highway parking | cut -d' ' -f$((s + 1)))
+        train_logs+=(--log "$(sim "$scenario" $((101 + 3 * k + s)) train)")
+    done
+done
+val_logs=("$(sim urban 201 val)" "$(sim highway 202 val)" "$(sim parking 203 val)")
+test_logs=("$(sim urban 301 test)" "$(sim highway 302 test)" "$(sim parking 303 test)")
+
+# The variant is the train graph's [node.forecaster] variant; `prior` is `ours` with occ's
+# present-occupancy prior (the forecaster's --present-prior).
+for variant in $variants; do
     graph="$out/train_$variant.toml"
-    sed -e "s/^backend = \"trainable\"/backend = \"trainable\"\nvariant = \"$variant\"/" \
+    method=$variant
+    extra=""
+    if [ "$variant" = prior ]; then method=ours; extra=', "--present-prior"'; fi
+    sed -e "s/^backend = \"trainable\"/backend = \"trainable\"\nvariant = \"$method\"/" \
         -e "s/prefix = \"occ_train_\"/prefix = \"occ_train_${variant}_\"/" \
+        -e "s/\"--lr\", \"\([0-9.e-]*\)\"\]/\"--lr\", \"\1\"$extra]/" \
         -e "s#recordings/train.mcap#$out/$variant/train.mcap#" deploy/train.toml > "$graph"
     if [ ! -f "$out/$variant/model.onnx" ]; then
         "$occ" train "$graph" "${train_logs[@]}" --out "$out/$variant" --epochs "$epochs" \
@@ -40,9 +56,13 @@ for variant in ours ff il; do
     fi
 done
 
-for model in ours ff il persistence; do
-    path="$out/$model/model.onnx"
-    [ "$model" = persistence ] && path=persistence
-    "$occ" eval deploy/replay.toml --model "$path" "${val_logs[@]}" \
-        --json "$out/eval_$model.json" --figures "$out/figures_$model"
+for split in val test; do
+    if [ "$split" = val ]; then logs=("${val_logs[@]}"); else logs=("${test_logs[@]}"); fi
+    for model in $variants persistence; do
+        path="$out/$model/model.onnx"
+        [ "$model" = persistence ] && path=persistence
+        [ -f "$out/eval_${split}_$model.json" ] && continue
+        "$occ" eval deploy/replay.toml --model "$path" "${logs[@]}" \
+            --json "$out/eval_${split}_$model.json" --figures "$out/figures_${split}_$model"
+    done
 done

@@ -163,6 +163,18 @@ impl FreespaceEvaluator {
         &self.inner.raymax().mask
     }
 
+    /// The ground-truth freespace of `rays` alone, for the loss (no metrics):
+    /// `ForecastEvaluator::prepare_loss` with [`Head::Freespace`].
+    pub fn prepare_loss(
+        &mut self,
+        dims: &GridDims,
+        freespace_logits: &[f32],
+        rays: &[Rays],
+    ) -> Result<(), EvaluateError> {
+        self.inner
+            .prepare_loss(dims, Head::Freespace, freespace_logits, rays)
+    }
+
     /// Evaluates freespace logits `[T, L, W]` against `rays[t]`, the rays of the sweep at
     /// each forecast time, and adds one sample per horizon to `acc`. Returns the
     /// per-horizon metrics of this sample.

@@ -52,7 +52,7 @@ use occ_geom::{Grid, Pose, ref_from_sweep};
 use occ_ground::{GroundConfig, GroundError, GroundSegmenter};
 use occ_metrics::{HorizonReport, MetricsAccumulator, MetricsError, MetricsReport, SampleMetrics};
 use occ_msg::{DType, FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader, TensorHeader};
-use occ_raycast::evaluate::{EvaluateError, ForecastEvaluator};
+use occ_raycast::evaluate::{EvaluateError, ForecastEvaluator, Head};
 use occ_raycast::{GridDims, RaycastError, Rays, build_rays};
 
 use crate::loss::{FreespaceEvaluator, Gradient, LossVariant, freespace_bce};
@@ -81,6 +81,11 @@ pub struct CriticConfig {
     /// ([`Evaluation::gradient`]), and every forecast that leaves without one is reported
     /// ([`OnlineCritic::resolve_ready_at_most`]).
     pub gradients: bool,
+    /// Train mode: take the metrics (renderer, BCE, F1, AP) of every `metrics_every`-th
+    /// evaluation only (1: all). The others compute the ground truth, the loss and its
+    /// gradient and nothing else: the gradient does not need the metrics, and they cost
+    /// about half of an evaluation. Ignored outside train mode.
+    pub metrics_every: u64,
 }
 
 impl CriticConfig {
@@ -92,6 +97,7 @@ impl CriticConfig {
             margin_sweeps: DEFAULT_MARGIN_SWEEPS,
             variant: LossVariant::Ours,
             gradients: false,
+            metrics_every: 1,
         }
     }
 }
@@ -333,7 +339,8 @@ pub struct Evaluation {
     pub grid_from_sensor: [f32; 12],
     /// The sweep matched to each horizon (index 0 the present one).
     pub horizon_sweep_ids: Vec<u64>,
-    /// Metrics per horizon.
+    /// Metrics per horizon; empty for a train-mode evaluation that took only the loss
+    /// ([`CriticConfig::metrics_every`]).
     pub metrics: Vec<SampleMetrics>,
     /// Ground-truth freespace `[T, L, W]`: -1 free, 0 unknown, 1 occupied.
     pub freespace: Vec<i8>,
@@ -506,6 +513,7 @@ pub struct OnlineCritic {
     log_ended: bool,
     variant: LossVariant,
     gradients: bool,
+    metrics_every: u64,
     /// Train mode: forecasts resolved (evaluated or not), in sweep id order, held until
     /// every older forecast is resolved too.
     outbox: VecDeque<Outcome>,
@@ -548,6 +556,7 @@ impl OnlineCritic {
             log_ended: false,
             variant: config.variant,
             gradients: config.gradients,
+            metrics_every: config.metrics_every,
             outbox: VecDeque::new(),
             loss_sum: 0.0,
             evaluator: ForecastEvaluator::new(),
@@ -1068,15 +1077,28 @@ impl OnlineCritic {
         }
         // One sample's own accumulator, so that a failure adds nothing to the run.
         let mut sample_acc = MetricsAccumulator::new(horizons)?;
-        let evaluated = match self.variant {
-            LossVariant::Ours => {
+        let with_metrics = !self.gradients
+            || self
+                .counters
+                .evaluated
+                .is_multiple_of(self.metrics_every.max(1));
+        let evaluated = match (self.variant, with_metrics) {
+            (LossVariant::Ours, true) => {
                 self.evaluator
                     .evaluate(&self.dims, &f.logits, &self.rays, &mut sample_acc)
             }
-            LossVariant::Ff => {
+            (LossVariant::Ff, true) => {
                 self.ff_evaluator
                     .evaluate(&self.dims, &f.logits, &self.rays, &mut sample_acc)
             }
+            (LossVariant::Ours, false) => self
+                .evaluator
+                .prepare_loss(&self.dims, Head::Occupancy, &f.logits, &self.rays)
+                .map(|()| Vec::new()),
+            (LossVariant::Ff, false) => self
+                .ff_evaluator
+                .prepare_loss(&self.dims, &f.logits, &self.rays)
+                .map(|()| Vec::new()),
         };
         let metrics = evaluated.map_err(|source| CriticError::Evaluate { sweep_id, source })?;
         let gt = match self.variant {

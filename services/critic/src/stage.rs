@@ -117,6 +117,10 @@ pub struct CriticArgs {
     /// Sweeps kept beyond the longest horizon (room for late forecasts).
     #[arg(long, default_value_t = DEFAULT_MARGIN_SWEEPS)]
     pub margin_sweeps: usize,
+    /// Train mode: metrics (and freespace) of every N-th evaluation only; the others
+    /// take the loss and its gradient alone.
+    #[arg(long, default_value_t = 1)]
+    pub metrics_every: u64,
 }
 
 impl CriticArgs {
@@ -135,6 +139,7 @@ impl CriticArgs {
             variant: LossVariant::Ours.name().to_string(),
             threads: 1,
             margin_sweeps: DEFAULT_MARGIN_SWEEPS,
+            metrics_every: 1,
         }
     }
 }
@@ -205,6 +210,7 @@ impl Stage for CriticStage {
         config.margin_sweeps = args.margin_sweeps;
         config.variant = variant;
         config.gradients = args.grad_occ.is_some();
+        config.metrics_every = args.metrics_every;
         let critic = OnlineCritic::new(config).map_err(|e| StageError::config("--profile", e))?;
 
         let hash = ctx.args().graph_hash.clone();
@@ -422,13 +428,16 @@ impl CriticStage {
                     let mut frame = evaluation.forecast;
                     // only the final summary carries END_OF_LOG
                     frame.flags &= !FrameFlags::END_OF_LOG;
-                    self.publish_freespace(ctx, &frame, &evaluation)?;
-                    self.publish_metrics(
-                        ctx,
-                        &frame,
-                        evaluation.grid_from_sensor,
-                        &evaluation.metrics_rows(),
-                    )?;
+                    // a train-mode evaluation that took the loss alone has no metrics
+                    if !evaluation.metrics.is_empty() {
+                        self.publish_freespace(ctx, &frame, &evaluation)?;
+                        self.publish_metrics(
+                            ctx,
+                            &frame,
+                            evaluation.grid_from_sensor,
+                            &evaluation.metrics_rows(),
+                        )?;
+                    }
                     tracing::debug!(
                         sweep_id = frame.sweep_id,
                         elapsed_ns = evaluation.elapsed_ns,

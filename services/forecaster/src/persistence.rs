@@ -48,6 +48,16 @@ impl Persistence {
     }
 }
 
+/// The input channels persistence reads: the present sweep's (slot `T_in - 1`) height bins
+/// above the ground ([`GROUND_CUTOFF_Z_M`]), channel `t * H + z`. The trainable network's
+/// present-occupancy prior starts from the same channels.
+pub fn present_channels(grid: &Grid) -> Vec<usize> {
+    let p = Persistence::new(grid);
+    let h = grid.height;
+    let present = (grid.history() - 1) * h;
+    (p.min_bin..h).map(|z| present + z).collect()
+}
+
 impl Backend for Persistence {
     fn forecast(
         &mut self,

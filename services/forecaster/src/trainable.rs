@@ -20,6 +20,7 @@ use std::io::Write as _;
 use std::path::PathBuf;
 use std::time::Duration;
 
+use occ_clock::Stopwatch;
 use occ_geom::Grid;
 use occ_graph::MessageType;
 use occ_model::{ModelConfig, TrainConfig, Trainer};
@@ -68,6 +69,15 @@ pub struct TrainArgs {
     /// and the exported model; the gradients the graph wires make the difference).
     #[arg(long, default_value = "ours", value_parser = parse_variant)]
     pub variant: occ_model::Variant,
+    /// The training forward's convolutions: gemm (matrix products, fast gradients) or
+    /// burn (burn's conv modules; the slower reference, for timing one against the other).
+    #[arg(long, default_value = "gemm", value_parser = ["gemm", "burn"])]
+    pub train_conv: String,
+    /// occ's option beyond the paper: the read-outs also see the input voxels and start
+    /// as persistence (`ModelConfig::present_prior`). Give it to every run of one
+    /// training: a checkpoint resumes only into the config it was saved with.
+    #[arg(long)]
+    pub present_prior: bool,
 }
 
 fn parse_variant(name: &str) -> Result<occ_model::Variant, String> {
@@ -91,6 +101,21 @@ struct GradInput {
 #[derive(Debug, Clone, Copy)]
 struct Awaiting {
     frame: FrameHeader,
+    /// Milliseconds of the forward (input conversion, network, read-back).
+    forward_ms: f64,
+    /// Started when the forecast was handed to the stage for publishing.
+    since_forward: Stopwatch,
+}
+
+/// Where one trained sample's time went, milliseconds (in `--train-log`): the forward;
+/// the wait from handing the forecast over to the last gradient's arrival (publishing, the
+/// critic's and the scorer's work, the hand-offs); the backward (with the Adam step when
+/// the batch is full).
+#[derive(Debug, Clone, Copy)]
+struct Timing {
+    forward_ms: f64,
+    wait_ms: f64,
+    backward_ms: f64,
 }
 
 /// The trainer inside the forecaster stage.
@@ -136,7 +161,10 @@ impl TrainableBackend {
         subscribers: usize,
         depth: usize,
     ) -> Result<Self, StageError> {
-        let config = model_config(grid, reference).with_variant(args.variant);
+        let mut config = model_config(grid, reference).with_variant(args.variant);
+        if args.present_prior {
+            config = config.with_present_prior(crate::persistence::present_channels(grid));
+        }
         let train = TrainConfig {
             lr: args.lr,
             accumulate: args.accumulate,
@@ -155,6 +183,7 @@ impl TrainableBackend {
             }
         };
         trainer.set_epoch(args.epoch);
+        occ_model::gemm::set_enabled(args.train_conv == "gemm");
         let hash = ctx.args().graph_hash.clone();
         let mut grads = Vec::new();
         for (service, message, weight) in [
@@ -213,6 +242,7 @@ impl TrainableBackend {
         logits: &mut [f32],
         residual: &mut [f32],
     ) -> Result<(), StageError> {
+        let watch = Stopwatch::start();
         self.input_f32.clear();
         self.input_f32
             .extend(input_u8.iter().map(|&v| f32::from(v)));
@@ -234,7 +264,11 @@ impl TrainableBackend {
         }
         logits.copy_from_slice(&occ);
         residual.copy_from_slice(&cost);
-        self.awaiting = Some(Awaiting { frame });
+        self.awaiting = Some(Awaiting {
+            frame,
+            forward_ms: watch.elapsed_s() * 1e3,
+            since_forward: Stopwatch::start(),
+        });
         for g in &mut self.grads {
             g.got = None;
         }
@@ -287,6 +321,7 @@ impl TrainableBackend {
             }
         }
         self.awaiting = None;
+        let wait_ms = awaiting.since_forward.elapsed_s() * 1e3;
         let cells = self.grid.horizons() * self.grid.cells();
         let mut grad_occ = vec![0.0f32; cells];
         let mut grad_cost = vec![0.0f32; cells];
@@ -322,17 +357,24 @@ impl TrainableBackend {
             tracing::debug!(sweep_id = want, "no gradient for this frame: skipped");
             return Ok(Some(awaiting.frame));
         }
+        let watch = Stopwatch::start();
         let stepped = self
             .trainer
             .backward(&grad_occ, &grad_cost)
             .map_err(|e| StageError::runtime("backward", e))?;
         self.trained += 1;
         let loss: f32 = losses.iter().flatten().sum();
+        let timing = Timing {
+            forward_ms: awaiting.forward_ms,
+            wait_ms,
+            backward_ms: watch.elapsed_s() * 1e3,
+        };
         self.log_line(
             want,
             &losses,
             loss,
             matches!(stepped, occ_model::Backward::Stepped),
+            timing,
         )?;
         Ok(Some(awaiting.frame))
     }
@@ -343,13 +385,14 @@ impl TrainableBackend {
         losses: &[Option<f32>],
         loss: f32,
         stepped: bool,
+        timing: Timing,
     ) -> Result<(), StageError> {
         let Some(path) = &self.args.train_log else {
             return Ok(());
         };
         let fmt = |v: Option<f32>| v.map_or_else(|| "null".to_string(), |l| format!("{l}"));
         let line = format!(
-            "{{\"epoch\":{},\"sample\":{},\"sweep_id\":{},\"loss\":{},\"losses\":[{}],\"lr\":{},\"steps\":{},\"stepped\":{}}}\n",
+            "{{\"epoch\":{},\"sample\":{},\"sweep_id\":{},\"loss\":{},\"losses\":[{}],\"lr\":{},\"steps\":{},\"stepped\":{},\"forward_ms\":{:.2},\"wait_ms\":{:.2},\"backward_ms\":{:.2}}}\n",
             self.args.epoch,
             self.trained,
             sweep_id,
@@ -361,7 +404,10 @@ impl TrainableBackend {
             losses.iter().map(|l| fmt(*l)).collect::<Vec<_>>().join(","),
             self.trainer.lr(),
             self.trainer.steps(),
-            stepped
+            stepped,
+            timing.forward_ms,
+            timing.wait_ms,
+            timing.backward_ms
         );
         let mut file = std::fs::OpenOptions::new()
             .create(true)

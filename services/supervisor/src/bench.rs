@@ -5,7 +5,8 @@ use occ_geom::{Grid, Profile};
 use serde_json::json;
 
 use crate::cli::{
-    BenchArgs, BenchWhich, ForecastBenchArgs, PlanBenchArgs, RaycastBenchArgs, TransportBenchArgs,
+    BenchArgs, BenchWhich, ForecastBenchArgs, PlanBenchArgs, RaycastBenchArgs, TrainBenchArgs,
+    TransportBenchArgs,
     VoxelizeBenchArgs,
 };
 use crate::output;
@@ -19,6 +20,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         BenchWhich::Plan(a) => plan(a),
         BenchWhich::Transport(a) => transport(a),
         BenchWhich::Forecast(a) => forecast(a),
+        BenchWhich::Train(a) => train(a),
     }
 }
 
@@ -140,6 +142,66 @@ fn transport(args: &TransportBenchArgs) -> anyhow::Result<()> {
         "uds_copy_us_p50": result.uds_copy_us_p50,
         "uds_copy_us_p99": result.uds_copy_us_p99,
         "copy_over_handoff_p50": result.uds_copy_us_p50 / result.handoff_us_p50,
+    }));
+    Ok(())
+}
+
+fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
+    if args.iters == 0 || args.threads == 0 {
+        bail!("--iters and --threads must be at least 1");
+    }
+    let gemm = match args.conv.as_str() {
+        "gemm" => true,
+        "burn" => false,
+        other => bail!("--conv {other:?}: expected gemm or burn"),
+    };
+    let profile = Profile::from_name(&args.profile)?;
+    let grid = Grid::profile(profile);
+    let config = occ_forecaster::trainable::model_config(&grid, profile == Profile::Reference);
+    occ_model::gemm::set_enabled(gemm);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(args.threads)
+        .build()
+        .context("building the thread pool")?;
+    let input: Vec<f32> = occ_forecaster::bench_input(&grid)
+        .iter()
+        .map(|&v| f32::from(v))
+        .collect();
+    let mut trainer = occ_model::Trainer::new(&config, occ_model::TrainConfig::default())?;
+    let n = grid.horizons() * grid.cells();
+    let grad: Vec<f32> = (0..n).map(|i| ((i % 97) as f32 - 48.0) * 1e-6).collect();
+    let (mut forward_ms, mut backward_ms) = (Vec::new(), Vec::new());
+    pool.install(|| -> anyhow::Result<()> {
+        for i in 0..=args.iters {
+            let watch = occ_clock::Stopwatch::start();
+            trainer.forward(&input, grid.length, grid.width)?;
+            let f = watch.elapsed_s() * 1e3;
+            let watch = occ_clock::Stopwatch::start();
+            trainer.backward(&grad, &grad)?;
+            let b = watch.elapsed_s() * 1e3;
+            if i > 0 {
+                forward_ms.push(f);
+                backward_ms.push(b);
+            }
+        }
+        Ok(())
+    })?;
+    let p50 = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (f, b) = (p50(&mut forward_ms), p50(&mut backward_ms));
+    let macs = config.macs(grid.length, grid.width) as f64;
+    output::json_line(&json!({
+        "bench": "train.sample",
+        "profile": profile.name(),
+        "conv": args.conv,
+        "threads": args.threads,
+        "iters": args.iters,
+        "forward_ms_p50": f,
+        "backward_ms_p50": b,
+        "samples_per_s": 1e3 / (f + b),
+        "gmac_per_s": 3.0 * macs / 1e9 / ((f + b) / 1e3),
     }));
     Ok(())
 }

@@ -276,6 +276,26 @@ pub enum BenchWhich {
     Transport(TransportBenchArgs),
     /// Forecaster backends: milliseconds per forecast.
     Forecast(ForecastBenchArgs),
+    /// The trainable network: milliseconds per training forward and backward.
+    Train(TrainBenchArgs),
+}
+
+/// `occ bench train`.
+#[derive(Debug, Args)]
+pub struct TrainBenchArgs {
+    /// Grid profile: reference or cpu.
+    #[arg(long, default_value = "cpu")]
+    pub profile: String,
+    /// Timed samples (after one untimed warm-up).
+    #[arg(long, default_value_t = 10)]
+    pub iters: usize,
+    /// Convolutions of the training forward: gemm (occ-model's matrix products) or burn
+    /// (burn's own conv modules), to time one against the other.
+    #[arg(long, default_value = "gemm")]
+    pub conv: String,
+    /// Threads of the CPU backend's pool.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
 }
 
 /// `occ bench forecast`.

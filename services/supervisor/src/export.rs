@@ -18,8 +18,7 @@ pub fn run(args: &ExportArgs) -> anyhow::Result<()> {
         Some(path) => ForecastNet::load(path, &config, &device)
             .with_context(|| format!("--checkpoint {}", path.display()))?,
         None => {
-            device.seed(args.seed);
-            ForecastNet::new(&config, &device)
+            ForecastNet::new_seeded(&config, &device, args.seed)
                 .context("building the network")?
                 .valid()
         }

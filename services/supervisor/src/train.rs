@@ -110,6 +110,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     let mut done_before = 0u64;
     // a resumed run counts only the samples it appends
     let mut log_offset = std::fs::metadata(&files.log).map_or(0, |m| m.len());
+    let run_offset = log_offset;
     let mut trained = 0u64;
     let mut last_loss = None;
     let runs = args.logs.len() * args.epochs as usize;
@@ -186,6 +187,18 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
         trained as f64 / wall_s.max(1e-9),
         last_loss.map_or_else(|| "-".to_string(), |l| format!("{l:.4}"))
     ));
+    if let Some(t) = timing_breakdown(&files.log, run_offset) {
+        let per_sample_ms = 1e3 * wall_s / (trained.max(1) as f64);
+        output::line(&format!(
+            "per trained sample (p50 ms): forward {:.1}, waiting for the critic and scorer {:.1}, backward and step {:.1}; mean wall per sample {per_sample_ms:.1} ms (the rest: input, publishing, frames without a gradient, start-up)",
+            t[0], t[1], t[2]
+        ));
+    }
+    let curve = out.join("train_curve.png");
+    match write_curve(&files.log, &curve) {
+        Ok(()) => output::line(&format!("training curve {}", curve.display())),
+        Err(e) => tracing::warn!(error = %e, "no training curve"),
+    }
     output::line(&format!(
         "checkpoint {}, model {}, log {}",
         files.checkpoint.display(),
@@ -193,4 +206,99 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
         files.log.display()
     ));
     Ok(())
+}
+
+/// Medians of the forecaster's `forward_ms`, `wait_ms` and `backward_ms` over the lines of
+/// `log` from byte `offset` (this run's samples); `None` without any.
+fn timing_breakdown(log: &Path, offset: u64) -> Option<[f64; 3]> {
+    let text = std::fs::read(log).ok()?;
+    let text = String::from_utf8_lossy(text.get(usize::try_from(offset).ok()?..)?);
+    let mut columns: [Vec<f64>; 3] = Default::default();
+    for line in text.lines() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        for (column, key) in columns.iter_mut().zip(["forward_ms", "wait_ms", "backward_ms"]) {
+            if let Some(x) = v.get(key).and_then(serde_json::Value::as_f64) {
+                column.push(x);
+            }
+        }
+    }
+    let mut out = [0.0; 3];
+    for (o, c) in out.iter_mut().zip(columns.iter_mut()) {
+        if c.is_empty() {
+            return None;
+        }
+        c.sort_by(f64::total_cmp);
+        *o = c[c.len() / 2];
+    }
+    Some(out)
+}
+
+/// Samples in the running mean of the training curve.
+const CURVE_WINDOW: usize = 50;
+
+/// The training curve of a `train.jsonl`: each loss term (the critic's, then the
+/// planner's, as the forecaster logged them, weighted) against the trained sample, as a
+/// running mean over [`CURVE_WINDOW`] samples, one panel per term; resumed runs continue
+/// the same file, so the curve covers the whole training.
+pub fn write_curve(log: &Path, png: &Path) -> anyhow::Result<()> {
+    let text =
+        std::fs::read_to_string(log).with_context(|| format!("reading {}", log.display()))?;
+    let mut terms: Vec<Vec<(f64, f64)>> = Vec::new();
+    for (sample, line) in text.lines().enumerate() {
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
+            continue;
+        };
+        let Some(losses) = v.get("losses").and_then(serde_json::Value::as_array) else {
+            continue;
+        };
+        terms.resize_with(terms.len().max(losses.len()), Vec::new);
+        for (term, l) in terms.iter_mut().zip(losses) {
+            if let Some(l) = l.as_f64() {
+                term.push((sample as f64, l));
+            }
+        }
+    }
+    anyhow::ensure!(
+        terms.iter().any(|t| !t.is_empty()),
+        "{}: no losses",
+        log.display()
+    );
+    let names = if terms.len() == 2 {
+        ["critic loss (raymax / freespace BCE)", "planner loss (max-margin, weighted)"]
+    } else {
+        ["loss", "loss"]
+    };
+    let panels: Vec<occ_telemetry::chart::Panel> = terms
+        .iter()
+        .zip(names)
+        .filter(|(t, _)| !t.is_empty())
+        .map(|(t, name)| {
+            let mut sum = 0.0;
+            let smooth = t
+                .iter()
+                .enumerate()
+                .map(|(i, &(x, y))| {
+                    sum += y;
+                    if i >= CURVE_WINDOW {
+                        sum -= t[i - CURVE_WINDOW].1;
+                    }
+                    (x, sum / (i + 1).min(CURVE_WINDOW) as f64)
+                })
+                .collect();
+            occ_telemetry::chart::Panel {
+                title: name.to_string(),
+                x_label: "trained sample".to_string(),
+                y_label: "loss".to_string(),
+                y_range: None,
+                series: vec![occ_telemetry::chart::Series {
+                    name: format!("mean of {CURVE_WINDOW}"),
+                    points: smooth,
+                }],
+            }
+        })
+        .collect();
+    occ_telemetry::chart::write_chart(&panels, png, 520 * panels.len() as u32, 360)
+        .with_context(|| format!("writing {}", png.display()))
 }

@@ -29,16 +29,51 @@ pub struct ModelConfig {
     /// What the heads are trained as (a label; does not change the network).
     #[serde(default)]
     pub variant: Variant,
+    /// The present-occupancy prior, occ's option beyond the paper (empty: the paper's
+    /// network). When not empty, both read-outs also see the input voxels at full
+    /// resolution: each head's 1x1 conv runs over the decoder's features concatenated with
+    /// the `in_channels` input channels, and starts with weight [`PRESENT_PRIOR_LOGIT`]
+    /// (negated for the FF head, which holds freespace) on the input channels listed here
+    /// (the present sweep's bins above the ground), 0 on the others. At step 0 the network
+    /// is then persistence (a cell the present sweep saw occupied starts near
+    /// `bias + PRESENT_PRIOR_LOGIT`) and learns what changes: motion, occlusion, the
+    /// unseen. The decoder alone ends at 1/4 resolution plus two learned upsamplings.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub present_prior: Vec<usize>,
 }
+
+/// The starting weight of each present-sweep input channel in the read-outs with
+/// [`ModelConfig::present_prior`]: a cell with one occupied bin above the ground starts at
+/// the occupancy prior's logit (about -5.1) plus this, about +3.9, where persistence puts
+/// +4.
+pub const PRESENT_PRIOR_LOGIT: f32 = 9.0;
 
 /// Kernel of each head's final convolution (1x1: the head is a per-cell linear read-out).
 pub const HEAD_KERNEL: usize = 1;
 
+/// The fraction of traversed cells that hold an obstacle in the synthetic training logs
+/// (0.5-0.7 %, measured by the critic on the urban, highway and parking logs): the
+/// occupancy head starts at its logit, about -5.1, so that at step 0 the raymax of every
+/// ray is "free" until an obstacle is learned, instead of one random bias deciding a
+/// horizon ([`crate::ForecastNet::new_seeded`]).
+pub const OCCUPANCY_PRIOR: f32 = 0.006;
+
+/// The fraction of labelled cells (free or occupied) that are free in the same logs: the
+/// start of the FF head, which holds freespace logits.
+pub const FREESPACE_PRIOR: f32 = 0.95;
+
+/// The read-out weights of both heads start at this fraction of the usual
+/// `1/sqrt(fan_in)` bound, so the heads start at their bias everywhere.
+pub const HEAD_WEIGHT_SCALE: f32 = 0.1;
+
 /// Batch-norm epsilon of every layer (burn's default).
 pub const BN_EPSILON: f64 = 1e-5;
 
-/// Batch-norm momentum of the running statistics (burn's default, PyTorch's too).
-pub const BN_MOMENTUM: f64 = 0.1;
+/// Batch-norm momentum of the running statistics. Training runs one frame at a time, so
+/// burn's (and PyTorch's) default 0.1 made the exported statistics a mean over the last
+/// ten or so frames: frames of the last log only. At 0.002 they average the last ~500
+/// frames, about three logs, one of each scenario in the shipped recipe's order.
+pub const BN_MOMENTUM: f64 = 0.002;
 
 impl ModelConfig {
     /// The paper's network: blocks of [2, 2, 3, 6, 5] layers, [32, 64, 128, 256, 256]
@@ -52,6 +87,7 @@ impl ModelConfig {
             block_channels: [32, 64, 128, 256, 256],
             decoder_channels: [128, 64],
             variant: Variant::Ours,
+            present_prior: Vec::new(),
         }
     }
 
@@ -68,7 +104,27 @@ impl ModelConfig {
             block_channels: [8, 16, 32, 48, 32],
             decoder_channels: [16, 8],
             variant: Variant::Ours,
+            present_prior: Vec::new(),
         }
+    }
+
+    /// The same config with the present-occupancy prior on `channels`
+    /// ([`ModelConfig::present_prior`]).
+    #[must_use]
+    pub fn with_present_prior(mut self, channels: Vec<usize>) -> Self {
+        self.present_prior = channels;
+        self
+    }
+
+    /// Input channels of each read-out: the decoder's, plus the input's with the prior.
+    #[must_use]
+    pub fn head_in_channels(&self) -> usize {
+        self.decoder_channels[1]
+            + if self.present_prior.is_empty() {
+                0
+            } else {
+                self.in_channels
+            }
     }
 
     /// The same config with another variant label.
@@ -98,6 +154,12 @@ impl ModelConfig {
         }
         if let Some(i) = self.decoder_channels.iter().position(|&n| n == 0) {
             return zero(&format!("decoder_channels[{i}]"));
+        }
+        if let Some(&c) = self.present_prior.iter().find(|&&c| c >= self.in_channels) {
+            return Err(ModelError::Config(format!(
+                "present_prior channel {c} is not below in_channels {}",
+                self.in_channels
+            )));
         }
         Ok(())
     }
@@ -132,7 +194,13 @@ impl ModelConfig {
             layers.push(Layer::conv(d0, d0, 3, 2, true));
             layers.push(Layer::up(d0, d1, 1));
             layers.push(Layer::conv(d1, d1, 3, 1, true));
-            layers.push(Layer::conv(d1, self.horizons, HEAD_KERNEL, 1, false));
+            layers.push(Layer::conv(
+                self.head_in_channels(),
+                self.horizons,
+                HEAD_KERNEL,
+                1,
+                false,
+            ));
         }
         layers
     }

@@ -3,8 +3,9 @@
 //! Node names: encoder layers `enc{b}_{l}` (block `b` in 1..=5), pools `pool{b}` (after
 //! blocks 1-3), the resizes to 1/4 `enc1_q` (max-pool 4), `enc2_q` (max-pool 2), `enc4_q`
 //! (nearest x2), `concat`; decoders `occ_up1 occ_conv1 occ_up2 occ_conv2` and
-//! `cost_up1 cost_conv1 cost_up2 cost_conv2`; heads `occupancy_logits` and `residual_cost`
-//! (the graph outputs).
+//! `cost_up1 cost_conv1 cost_up2 cost_conv2`; with the present-occupancy prior, `occ_skip`
+//! and `cost_skip` (the decoder's output concatenated with the input); heads
+//! `occupancy_logits` and `residual_cost` (the graph outputs).
 
 use burn::module::Param;
 use burn::nn::BatchNorm;
@@ -80,8 +81,9 @@ impl ForecastNet {
             nodes.push(node(&name, conv_bn_relu(layer)?, &[&prev]));
             prev = name;
         }
-        decoder(&mut nodes, &self.occupancy, "occ", &prev, OCCUPANCY_OUTPUT)?;
-        decoder(&mut nodes, &self.cost, "cost", &prev, COST_OUTPUT)?;
+        let skip = !self.config().present_prior.is_empty();
+        decoder(&mut nodes, &self.occupancy, "occ", &prev, OCCUPANCY_OUTPUT, skip)?;
+        decoder(&mut nodes, &self.cost, "cost", &prev, COST_OUTPUT, skip)?;
         Ok(NetSpec {
             input: INPUT_NAME.to_string(),
             input_shape,
@@ -113,12 +115,20 @@ fn decoder(
     prefix: &str,
     input: &str,
     output: &str,
+    skip: bool,
 ) -> Result<(), ModelError> {
-    let names = ["up1", "conv1", "up2", "conv2"].map(|s| format!("{prefix}_{s}"));
+    let names = ["up1", "conv1", "up2", "conv2", "skip"].map(|s| format!("{prefix}_{s}"));
     nodes.push(node(&names[0], up_bn_relu(&d.up1)?, &[input]));
     nodes.push(node(&names[1], conv_bn_relu(&d.conv1)?, &[&names[0]]));
     nodes.push(node(&names[2], up_bn_relu(&d.up2)?, &[&names[1]]));
     nodes.push(node(&names[3], conv_bn_relu(&d.conv2)?, &[&names[2]]));
+    let head_input = if skip {
+        // the present-occupancy prior: the read-out also sees the input voxels
+        nodes.push(node(&names[4], Op::Concat, &[&names[3], INPUT_NAME]));
+        &names[4]
+    } else {
+        &names[3]
+    };
     nodes.push(node(
         output,
         Op::Conv {
@@ -126,7 +136,7 @@ fn decoder(
             bn: None,
             relu: false,
         },
-        &[&names[3]],
+        &[head_input],
     ));
     Ok(())
 }

@@ -16,6 +16,7 @@
 
 mod checkpoint;
 pub mod config;
+pub mod gemm;
 mod export;
 mod net;
 mod train;
@@ -26,7 +27,8 @@ pub use burn;
 pub use burn::tensor::Device;
 pub use config::{ModelConfig, Variant};
 pub use export::{COST_OUTPUT, INPUT_NAME, METADATA_CONFIG, METADATA_VARIANT, OCCUPANCY_OUTPUT};
-pub use net::{Block, ConvBnRelu, Decoder, ForecastNet, UpBnRelu};
+pub use config::{FREESPACE_PRIOR, OCCUPANCY_PRIOR};
+pub use net::{Block, ConvBnRelu, Decoder, ForecastNet, UpBnRelu, occupancy_head_bias};
 pub use train::{Backward, TrainConfig, Trainer};
 
 /// The inference device: burn's Flex backend (pure-Rust CPU).

@@ -8,8 +8,11 @@ use burn::tensor::module::{interpolate, max_pool2d};
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions, MaxPoolOptions};
 use burn::tensor::{Device, Tensor, TensorData};
 
-use crate::config::{BN_EPSILON, BN_MOMENTUM, HEAD_KERNEL};
-use crate::{ModelConfig, ModelError};
+use crate::config::{
+    BN_EPSILON, BN_MOMENTUM, FREESPACE_PRIOR, HEAD_KERNEL, HEAD_WEIGHT_SCALE, OCCUPANCY_PRIOR,
+    PRESENT_PRIOR_LOGIT,
+};
+use crate::{ModelConfig, ModelError, gemm};
 
 /// First [`ParamId`] given to a network's parameters (see [`ForecastNet::new`]).
 const PARAM_ID_BASE: u64 = 0x6f63_635f_0000_0000; // "occ_" then a counter.
@@ -38,7 +41,13 @@ impl ConvBnRelu {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        relu(self.bn.forward(self.conv.forward(x)))
+        let weight = self.conv.weight.val();
+        let y = if gemm::applies(&weight) {
+            gemm::conv3x3(x, weight)
+        } else {
+            self.conv.forward(x)
+        };
+        relu(self.bn.forward(y))
     }
 }
 
@@ -58,8 +67,16 @@ impl UpBnRelu {
             .with_bias(false)
             .with_initializer(Initializer::Zeros)
             .init(device);
-        // burn's and PyTorch's fan-in of a transposed conv: out channels x kernel.
-        conv.weight = init.uniform([cin, cout, 2, 2], cout * 4, device);
+        // burn's and PyTorch's fan-in of a transposed conv: out channels x kernel. The four
+        // kernel taps start equal (nearest upsampling followed by a 1x1 conv; "ICNR",
+        // Aitken et al. 2017): with independent taps every 2 x 2 block of the output
+        // starts with the same pattern, the checkerboard of the untrained decoder.
+        let taps = init.values(cin * cout, cout * 4, 1.0);
+        let weight: Vec<f32> = taps.iter().flat_map(|&v| [v; 4]).collect();
+        conv.weight = Param::from_tensor(Tensor::from_data(
+            TensorData::new(weight, [cin, cout, 2, 2]),
+            device,
+        ));
         Self {
             conv,
             bn: batch_norm(cout, device),
@@ -67,7 +84,13 @@ impl UpBnRelu {
     }
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        relu(self.bn.forward(self.conv.forward(x)))
+        let weight = self.conv.weight.val();
+        let y = if gemm::applies(&weight) {
+            gemm::up2x2(x, weight)
+        } else {
+            self.conv.forward(x)
+        };
+        relu(self.bn.forward(y))
     }
 }
 
@@ -114,20 +137,53 @@ pub struct Decoder {
 }
 
 impl Decoder {
-    fn new(config: &ModelConfig, init: &mut Init, device: &Device) -> Self {
+    /// `head_bias`: the starting bias of every horizon's read-out (its weights start at a
+    /// tenth of the usual bound, so the head starts near the bias everywhere);
+    /// `prior_weight`: the starting weight of the present-sweep input channels
+    /// ([`ModelConfig::present_prior`]).
+    fn new(
+        config: &ModelConfig,
+        head_bias: f32,
+        prior_weight: f32,
+        init: &mut Init,
+        device: &Device,
+    ) -> Self {
         let [d0, d1] = config.decoder_channels;
         let (k, pad, t) = (HEAD_KERNEL, HEAD_KERNEL / 2, config.horizons);
         let up1 = UpBnRelu::new(config.block_channels[4], d0, init, device);
         let conv1 = ConvBnRelu::new(d0, d0, init, device);
         let up2 = UpBnRelu::new(d0, d1, init, device);
         let conv2 = ConvBnRelu::new(d1, d1, init, device);
-        let mut head = Conv2dConfig::new([d1, t], [k, k])
+        let hin = config.head_in_channels();
+        let mut head = Conv2dConfig::new([hin, t], [k, k])
             .with_padding(PaddingConfig2d::Explicit(pad, pad, pad, pad))
             .with_bias(true)
             .with_initializer(Initializer::Zeros)
             .init(device);
-        head.weight = init.uniform([t, d1, k, k], d1 * k * k, device);
-        head.bias = Some(init.uniform([t], d1 * k * k, device));
+        // Decoder features first, then (with the prior) the input channels: 0 but the
+        // present sweep's, which start at `prior_weight`.
+        let mut weight = init.values(t * d1 * k * k, d1 * k * k, HEAD_WEIGHT_SCALE);
+        if hin > d1 {
+            let prior = prior_weight;
+            let per_out = d1 * k * k;
+            let mut full = Vec::with_capacity(t * hin * k * k);
+            for o in 0..t {
+                full.extend_from_slice(&weight[o * per_out..(o + 1) * per_out]);
+                for c in 0..config.in_channels {
+                    let v = if config.present_prior.contains(&c) { prior } else { 0.0 };
+                    full.extend(std::iter::repeat_n(v, k * k));
+                }
+            }
+            weight = full;
+        }
+        head.weight = Param::from_tensor(Tensor::from_data(
+            TensorData::new(weight, [t, hin, k, k]),
+            device,
+        ));
+        head.bias = Some(Param::from_tensor(Tensor::from_data(
+            TensorData::new(vec![head_bias; t], [t]),
+            device,
+        )));
         Self {
             up1,
             conv1,
@@ -137,12 +193,22 @@ impl Decoder {
         }
     }
 
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    /// `input`: the network's input, concatenated to the read-out's with the prior.
+    fn forward(&self, x: Tensor<4>, input: Option<&Tensor<4>>) -> Tensor<4> {
         let x = self.up1.forward(x);
         let x = self.conv1.forward(x);
         let x = self.up2.forward(x);
         let x = self.conv2.forward(x);
-        self.head.forward(x)
+        let x = match input {
+            Some(input) => Tensor::cat(vec![x, input.clone()], 1),
+            None => x,
+        };
+        let weight = self.head.weight.val();
+        if gemm::applies(&weight) && HEAD_KERNEL == 1 {
+            gemm::conv1x1(x, weight, self.head.bias.as_ref().map(Param::val))
+        } else {
+            self.head.forward(x)
+        }
     }
 }
 
@@ -194,12 +260,16 @@ impl ForecastNet {
         Self::new_seeded(config, device, 0)
     }
 
-    /// Builds a freshly initialised network on `device`: every conv weight and head bias
-    /// uniform in `±1/sqrt(fan_in)` (PyTorch's default, burn's too) drawn from occ's own
-    /// generator seeded by `seed`, so the weights depend on `seed` alone (burn's generator
-    /// is global and shared between threads); batch norm scale 1, shift 0, running mean 0,
-    /// variance 1. Parameter ids are assigned in a fixed order, so optimizer state saved by
-    /// one process resumes in another.
+    /// Builds a freshly initialised network on `device`: every conv weight uniform in
+    /// `±1/sqrt(fan_in)` (PyTorch's default, burn's too) drawn from occ's own generator
+    /// seeded by `seed`, so the weights depend on `seed` alone (burn's generator is global
+    /// and shared between threads); batch norm scale 1, shift 0, running mean 0, variance
+    /// 1. The heads start from the data's prior, not from a random bias: the occupancy
+    /// head's bias is the logit of [`OCCUPANCY_PRIOR`] (of [`FREESPACE_PRIOR`] for
+    /// [`crate::Variant::Ff`], whose head holds freespace logits), the cost head's is 0,
+    /// and both read-outs' weights start at [`HEAD_WEIGHT_SCALE`] of the usual bound.
+    /// Parameter ids are assigned in a fixed order, so optimizer state saved by one
+    /// process resumes in another.
     ///
     /// # Errors
     /// [`ModelError::Config`] if `config` has a zero width or depth.
@@ -219,8 +289,19 @@ impl ForecastNet {
             Block::new(c[2], c[3], l[3], init, device),
             Block::new(config.concat_channels(), c[4], l[4], init, device),
         ];
-        let occupancy = Decoder::new(config, init, device);
-        let cost = Decoder::new(config, init, device);
+        let sign = if config.variant.head_is_freespace() {
+            -1.0
+        } else {
+            1.0
+        };
+        let occupancy = Decoder::new(
+            config,
+            occupancy_head_bias(config.variant),
+            sign * PRESENT_PRIOR_LOGIT,
+            init,
+            device,
+        );
+        let cost = Decoder::new(config, 0.0, 0.0, init, device);
         let net = Self {
             blocks,
             occupancy,
@@ -264,13 +345,17 @@ impl ForecastNet {
     /// a mismatch, so [`ForecastNet::infer`] is the checked entry point.
     pub fn forward(&self, input: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
         let [b1, b2, b3, b4, b5] = [0, 1, 2, 3, 4].map(|i| &self.blocks[i]);
+        let skip = (!self.config.present_prior.is_empty()).then(|| input.clone());
         let x1 = b1.forward(input);
         let x2 = b2.forward(pool(x1.clone(), 2));
         let x3 = b3.forward(pool(x2.clone(), 2));
         let x4 = b4.forward(pool(x3.clone(), 2));
         let quarter = Tensor::cat(vec![pool(x1, 4), pool(x2, 2), x3, upsample2(x4)], 1);
         let x5 = b5.forward(quarter);
-        (self.occupancy.forward(x5.clone()), self.cost.forward(x5))
+        (
+            self.occupancy.forward(x5.clone(), skip.as_ref()),
+            self.cost.forward(x5, skip.as_ref()),
+        )
     }
 
     /// Checked forward of one sample `[C, H, W]` (row-major f32): the two outputs
@@ -348,16 +433,42 @@ impl Init {
         fan_in: usize,
         device: &Device,
     ) -> Param<Tensor<D>> {
-        let bound = 1.0 / (fan_in.max(1) as f32).sqrt();
-        let n = shape.iter().product();
-        let values: Vec<f32> = (0..n)
+        self.uniform_scaled(shape, fan_in, 1.0, device)
+    }
+
+    /// [`Init::uniform`] with the bound multiplied by `scale`.
+    fn uniform_scaled<const D: usize>(
+        &mut self,
+        shape: [usize; D],
+        fan_in: usize,
+        scale: f32,
+        device: &Device,
+    ) -> Param<Tensor<D>> {
+        let values = self.values(shape.iter().product(), fan_in, scale);
+        Param::from_tensor(Tensor::from_data(TensorData::new(values, shape), device))
+    }
+
+    /// `n` values uniform in `scale * [-1/sqrt(fan_in), 1/sqrt(fan_in))`.
+    fn values(&mut self, n: usize, fan_in: usize, scale: f32) -> Vec<f32> {
+        let bound = scale / (fan_in.max(1) as f32).sqrt();
+        (0..n)
             .map(|_| {
                 let unit = (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
                 (2.0 * unit - 1.0) * bound
             })
-            .collect();
-        Param::from_tensor(Tensor::from_data(TensorData::new(values, shape), device))
+            .collect()
     }
+}
+
+/// The starting bias of the occupancy head: the logit of the prior its outputs mean.
+#[must_use]
+pub fn occupancy_head_bias(variant: crate::Variant) -> f32 {
+    let p = if variant.head_is_freespace() {
+        FREESPACE_PRIOR
+    } else {
+        OCCUPANCY_PRIOR
+    };
+    (p / (1.0 - p)).ln()
 }
 
 /// `size` x `size` max-pool, stride `size`.

@@ -24,6 +24,7 @@ fn tiny() -> ModelConfig {
         block_channels: [4, 4, 8, 8, 8],
         decoder_channels: [8, 4],
         variant: occ_model::Variant::Ours,
+        present_prior: Vec::new(),
     }
 }
 
@@ -164,6 +165,42 @@ fn seeded_initialisation_is_deterministic() {
     assert!(
         a[0].2.iter().all(|v| v.abs() <= bound) && a[0].2.iter().any(|v| v.abs() > 0.5 * bound)
     );
+}
+
+/// The heads start from the data's prior: every horizon's mean occupancy logit at step 0
+/// is near logit(OCCUPANCY_PRIOR) (freespace prior for FF), on the cpu network with a
+/// sparse binary input like a voxelized sweep, whatever the seed; the cost head near 0.
+#[test]
+fn heads_start_at_the_data_prior() {
+    let (h, w) = (64, 40);
+    for (variant, prior) in [
+        (occ_model::Variant::Ours, occ_model::OCCUPANCY_PRIOR),
+        (occ_model::Variant::Ff, occ_model::FREESPACE_PRIOR),
+    ] {
+        let c = ModelConfig::cpu(45, 7).with_variant(variant);
+        let target = (prior / (1.0 - prior)).ln();
+        assert_eq!(occ_model::occupancy_head_bias(variant), target);
+        let input: Vec<f32> = noise(45 * h * w, 11)
+            .into_iter()
+            .map(|v| if v > 0.9 { 1.0 } else { 0.0 })
+            .collect();
+        for seed in [0, 1, 2] {
+            let net = ForecastNet::new_seeded(&c, &cpu_device(), seed).unwrap();
+            let (occ, cost) = net.infer(&input, h, w).unwrap();
+            for t in 0..7 {
+                let plane = &occ[t * h * w..(t + 1) * h * w];
+                let mean = plane.iter().sum::<f32>() / plane.len() as f32;
+                assert!(
+                    (mean - target).abs() < 0.3,
+                    "{variant} seed {seed} horizon {t}: mean logit {mean}, prior {target}"
+                );
+                let max = plane.iter().fold(f32::MIN, |m, &v| m.max(v));
+                assert!(max < target + 1.5, "{variant} seed {seed} horizon {t}: max {max}");
+            }
+            let cost_mean = cost.iter().sum::<f32>() / cost.len() as f32;
+            assert!(cost_mean.abs() < 0.3, "cost head starts at {cost_mean}");
+        }
+    }
 }
 
 #[test]

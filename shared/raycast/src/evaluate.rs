@@ -92,6 +92,29 @@ impl ForecastEvaluator {
         self.evaluate_head(dims, Head::Occupancy, occ_logits, rays, acc)
     }
 
+    /// What a training loss needs and no more: the ground-truth freespace of `rays` and,
+    /// for [`Head::Occupancy`], the raymax forward of `logits` (so that
+    /// [`Raymax::backward`] can follow); no rendering and no metrics. Afterwards
+    /// [`ForecastEvaluator::gt_freespace`] and [`ForecastEvaluator::raymax`] hold exactly
+    /// what [`ForecastEvaluator::evaluate_head`] would have left there.
+    pub fn prepare_loss(
+        &mut self,
+        dims: &GridDims,
+        head: Head,
+        logits: &[f32],
+        rays: &[Rays],
+    ) -> Result<(), EvaluateError> {
+        let horizons = rays.len();
+        self.gt.resize(dims.cells() * horizons, 0);
+        gt_freespace_with(dims, rays, &mut self.gt_ws, &mut self.gt)?;
+        if head == Head::Occupancy {
+            self.raymax.forward(dims, logits, rays)?;
+        } else {
+            crate::check_tensor("freespace logits", logits.len(), dims, horizons)?;
+        }
+        Ok(())
+    }
+
     /// [`ForecastEvaluator::evaluate`] of a head read as `head` says: occupancy logits
     /// (raymaxed along the rays) or freespace logits (the FF baseline: scored as
     /// `sigmoid(f)` and rendered from `softplus(-3 f)`, no raymax). The traversed cells
@@ -254,6 +277,91 @@ mod tests {
         assert!(bad_rel > abs_rel, "{bad_rel} vs {abs_rel}");
         let report = acc_good.report();
         assert_eq!(report.per_horizon[0].samples, 1);
+    }
+
+    /// The ego footprint rule (`build_rays`): a forecast that differs from another only in
+    /// cells wholly inside the ego's footprint gets the same ground truth, metrics, loss and
+    /// gradient, and no gradient lands in the footprint. Two horizons: the present sensor
+    /// on a cell corner (the cpu grid's centre) and a future one driven ahead and turned.
+    #[test]
+    fn a_forecast_differing_only_inside_the_ego_footprint_scores_the_same() {
+        use crate::build_rays;
+        use nalgebra::Point3;
+        use occ_geom::{Grid, Profile, pose_from_xyz_yaw};
+
+        let grid = Grid::profile(Profile::Cpu);
+        let dims = GridDims::of(&grid).unwrap();
+        let (w, l) = (dims.width, dims.length);
+        let poses = [
+            pose_from_xyz_yaw(0.0, 0.0, 0.0, 0.0),
+            pose_from_xyz_yaw(1.2, 8.0, 0.0, 0.3),
+        ];
+        // A ring of walls 12 m out (obstacles) and ground returns closer in.
+        let mut points = Vec::new();
+        let mut ground = Vec::new();
+        for k in 0..720 {
+            let a = k as f32 * std::f32::consts::TAU / 720.0;
+            points.push([12.0 * a.cos(), 12.0 * a.sin(), 0.0]);
+            ground.push(false);
+            points.push([6.0 * a.cos(), 6.0 * a.sin(), -1.8]);
+            ground.push(true);
+        }
+        let mut rays = vec![Rays::new(), Rays::new()];
+        for (r, pose) in rays.iter_mut().zip(&poses) {
+            build_rays(&grid, &points, &ground, pose, r).unwrap();
+            assert_eq!(r.len(), points.len());
+        }
+        // Cells whose four corners lie in the footprint of their horizon's pose.
+        let ego = grid.config().ego_box;
+        let mut inside = vec![false; 2 * dims.cells()];
+        for (t, pose) in poses.iter().enumerate() {
+            let sensor_from_ref = pose.inverse();
+            for row in 0..l {
+                for col in 0..w {
+                    let (cx, cy) = grid.cell_center_m(col, row);
+                    let h = 0.5 * dims.cell_m;
+                    inside[t * dims.cells() + row * w + col] =
+                        [(-h, -h), (-h, h), (h, -h), (h, h)].iter().all(|&(dx, dy)| {
+                            let q = sensor_from_ref * Point3::new(cx + dx, cy + dy, 0.0);
+                            ego.contains(q.x as f32, q.y as f32)
+                        });
+                }
+            }
+        }
+        assert!(inside.iter().filter(|&&i| i).count() > 40, "footprints are found");
+        // A plausible forecast, and the same with certain occupancy inside the footprints.
+        let a: Vec<f32> = (0..2 * dims.cells())
+            .map(|i| ((i * 37 % 101) as f32 / 101.0 - 0.8) * 4.0)
+            .collect();
+        let b: Vec<f32> = a
+            .iter()
+            .zip(&inside)
+            .map(|(&x, &i)| if i { 9.0 } else { x })
+            .collect();
+        let mut ev = ForecastEvaluator::new();
+        let run = |ev: &mut ForecastEvaluator, logits: &[f32]| {
+            let mut acc = MetricsAccumulator::new(2).unwrap();
+            let m = ev.evaluate(&dims, logits, &rays, &mut acc).unwrap();
+            let mut grad = vec![0.0f32; logits.len()];
+            let loss = ev.raymax().backward(ev.gt_freespace(), &mut grad).unwrap();
+            (m, loss, grad, ev.gt_freespace().to_vec(), ev.raymax().mask.clone())
+        };
+        let (ma, la, ga, gta, mask_a) = run(&mut ev, &a);
+        let (mb, lb, gb, gtb, mask_b) = run(&mut ev, &b);
+        assert_eq!(ma, mb);
+        assert_eq!(la, lb);
+        assert_eq!(gta, gtb);
+        assert_eq!(mask_a, mask_b);
+        assert_eq!(ga, gb);
+        for (t, m) in mb.iter().enumerate() {
+            assert!(m.traversed.f1 > 0.0, "horizon {t}: {m:?}");
+        }
+        for (i, &is_in) in inside.iter().enumerate() {
+            if is_in {
+                assert!(!mask_b[i], "cell {i} inside the footprint is traversed");
+                assert_eq!(gb[i], 0.0, "gradient inside the footprint at {i}");
+            }
+        }
     }
 
     #[test]

@@ -106,14 +106,25 @@ pub struct RayStats {
     pub skipped_non_finite: usize,
     /// Points skipped because the ray would have zero length in the grid plane.
     pub skipped_zero_length: usize,
+    /// Points skipped because they lie inside the ego footprint (no ray leaves it).
+    pub skipped_in_footprint: usize,
 }
 
-/// Turns a sweep into rays: origin = translation of `ref_from_sweep`, endpoint =
+/// Turns a sweep into rays: sensor = translation of `ref_from_sweep`, endpoint =
 /// `ref_from_sweep * p_sweep`, both projected on the grid plane in cells
 /// ([`Grid::to_grid_xy`]); `ground[i]` true means point `i` is a ground return, so its
 /// ray is not an obstacle ray. `rays` is cleared first. Points with a NaN or infinite
 /// coordinate, and rays of zero length, are skipped and counted. Points outside the
 /// grid are kept: their rays still cross it.
+///
+/// **The ego footprint.** The sensor sits inside its own vehicle and sees nothing of it,
+/// so a ray's origin is not the sensor but the point where the segment from the sensor
+/// to its return leaves the grid's ego box ([`occ_geom::EgoBox`], in the sweep's own
+/// sensor frame, so posed at the sweep's time). Every kernel walks from that origin: the
+/// ground-truth freespace, the raymax running maximum (and so the loss and its
+/// gradient) and the rendered distance never see a cell wholly inside the footprint,
+/// whatever the forecast holds there. Returns inside the box are skipped and counted
+/// (the voxelizer removes them from the input too).
 pub fn build_rays(
     grid: &Grid,
     points_sweep: &[[f32; 3]],
@@ -134,12 +145,12 @@ pub fn build_rays(
         ..RayStats::default()
     };
     let t = ref_from_sweep.translation.vector;
-    let (ox, oy) = grid.to_grid_xy(t.x, t.y);
-    let (ox, oy) = (ox as f32, oy as f32);
-    if !(ox.is_finite() && oy.is_finite()) {
+    let (sx, sy) = grid.to_grid_xy(t.x, t.y);
+    if !(sx.is_finite() && sy.is_finite()) {
         stats.skipped_non_finite = points_sweep.len();
         return Ok(stats);
     }
+    let ego = grid.config().ego_box;
     for (p, &is_ground) in points_sweep.iter().zip(ground) {
         if !p.iter().all(|v| v.is_finite()) {
             stats.skipped_non_finite += 1;
@@ -147,20 +158,54 @@ pub fn build_rays(
         }
         let q = ref_from_sweep * Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
         let (ex, ey) = grid.to_grid_xy(q.x, q.y);
-        let (ex, ey) = (ex as f32, ey as f32);
         if !(ex.is_finite() && ey.is_finite()) {
             stats.skipped_non_finite += 1;
             continue;
         }
-        if ex == ox && ey == oy {
+        if ex == sx && ey == sy {
             stats.skipped_zero_length += 1;
             continue;
         }
-        rays.push((ox, oy), (ex, ey), !is_ground);
+        // The sensor-to-point segment is linear in its parameter in every frame, so the
+        // exit found in the sensor frame is the same fraction of the projected segment.
+        let Some(s) = footprint_exit(&ego, f64::from(p[0]), f64::from(p[1])) else {
+            stats.skipped_in_footprint += 1;
+            continue;
+        };
+        let (ox, oy) = (sx + s * (ex - sx), sy + s * (ey - sy));
+        rays.push(
+            (ox as f32, oy as f32),
+            (ex as f32, ey as f32),
+            !is_ground,
+        );
         stats.obstacle_rays += usize::from(!is_ground);
     }
     stats.rays = rays.len();
     Ok(stats)
+}
+
+/// Where the segment from the sensor (the sensor-frame origin) to the point `(x_m, y_m)`
+/// leaves `ego`, as a fraction of the segment in `[0, 1)`; `None` when the point lies in
+/// the closed box (the segment never leaves it). A sensor outside its own box (an odd
+/// configuration) starts its rays at the sensor: 0.
+fn footprint_exit(ego: &occ_geom::EgoBox, x_m: f64, y_m: f64) -> Option<f64> {
+    let inside = |x: f64, y: f64| {
+        x >= ego.x_min_m && x <= ego.x_max_m && y >= ego.y_min_m && y <= ego.y_max_m
+    };
+    if !inside(0.0, 0.0) {
+        return Some(0.0);
+    }
+    if inside(x_m, y_m) {
+        return None;
+    }
+    // From inside a box a ray leaves through the first bound it meets on either axis.
+    let axis = |d: f64, lo: f64, hi: f64| match d {
+        d if d > 0.0 => hi / d,
+        d if d < 0.0 => lo / d,
+        _ => f64::INFINITY,
+    };
+    let s = axis(x_m, ego.x_min_m, ego.x_max_m).min(axis(y_m, ego.y_min_m, ego.y_max_m));
+    Some(s.clamp(0.0, 1.0))
 }
 
 #[cfg(test)]
@@ -188,20 +233,44 @@ mod tests {
         assert_eq!(s.skipped_non_finite, 2);
         // A point straight above the sensor has zero length in the plane.
         assert_eq!(s.skipped_zero_length, 1);
-        let (ox, oy) = g.to_grid_xy(2.0, 4.0);
-        assert!(
-            (f64::from(rays.ox[0]) - ox).abs() < 1e-5 && (f64::from(rays.oy[0]) - oy).abs() < 1e-5
-        );
-        // Yaw +90: sensor +x maps to reference +y.
+        // Yaw +90: sensor +x maps to reference +y. The ray starts where it leaves the ego
+        // box (x_max 0.8 m of the 1 m to the point), not at the sensor.
+        let (sx, sy) = g.to_grid_xy(2.0, 4.0);
         let (ex, ey) = g.to_grid_xy(2.0, 5.0);
+        let (ox, oy) = (sx + 0.8 * (ex - sx), sy + 0.8 * (ey - sy));
+        assert!(
+            (f64::from(rays.ox[0]) - ox).abs() < 1e-4 && (f64::from(rays.oy[0]) - oy).abs() < 1e-4
+        );
         assert!(
             (f64::from(rays.ex[0]) - ex).abs() < 1e-4 && (f64::from(rays.ey[0]) - ey).abs() < 1e-4
+        );
+        // Sensor +y 3 m: leaves the box at y_max 2.5 m.
+        let (ex1, ey1) = g.to_grid_xy(-1.0, 4.0);
+        let oy1 = sy + (2.5 / 3.0) * (ey1 - sy);
+        let ox1 = sx + (2.5 / 3.0) * (ex1 - sx);
+        assert!(
+            (f64::from(rays.ox[1]) - ox1).abs() < 1e-4
+                && (f64::from(rays.oy[1]) - oy1).abs() < 1e-4
         );
         assert_eq!(rays.obstacle, vec![true, false]);
         rays.check(0).unwrap();
         // Reuse clears.
         build_rays(&g, &pts[..1], &ground[..1], &pose, &mut rays).unwrap();
         assert_eq!(rays.len(), 1);
+    }
+
+    #[test]
+    fn returns_inside_the_ego_box_are_skipped_and_counted() {
+        let g = Grid::profile(Profile::Cpu);
+        let pts = [[0.5, 2.0, 0.0], [0.0, -1.5, 0.0], [0.0, -1.6, 0.0]];
+        let mut rays = Rays::new();
+        let s = build_rays(&g, &pts, &[false; 3], &Pose::identity(), &mut rays).unwrap();
+        assert_eq!(s.skipped_in_footprint, 2);
+        assert_eq!(s.rays, 1);
+        // The last ray starts on the box's rear edge, 1.5 m behind the sensor.
+        let (_, sy) = g.to_grid_xy(0.0, 0.0);
+        let back = f64::from(rays.oy[0]) - sy;
+        assert!((back + 1.5 / g.config().cell_m).abs() < 1e-4, "{back}");
     }
 
     #[test]

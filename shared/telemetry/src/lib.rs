@@ -18,6 +18,7 @@
 //! This crate is a plain library: it has no transport and reads no clock; every time is
 //! passed in by the caller.
 
+pub mod chart;
 mod error;
 pub mod plot;
 mod quantile;

@@ -36,7 +36,7 @@ const BLACK: Rgb = [0, 0, 0];
 const GREY: Rgb = [120, 120, 120];
 const LIGHT_GREY: Rgb = [225, 225, 225];
 const WHITE: Rgb = [255, 255, 255];
-const PALETTE: [Rgb; 6] = [
+pub(crate) const PALETTE: [Rgb; 6] = [
     [31, 119, 180],
     [255, 127, 14],
     [44, 160, 44],
@@ -117,8 +117,31 @@ fn nice_ticks(max: f64, target: usize) -> (Vec<f64>, f64) {
     (ticks, axis_max)
 }
 
+/// Ticks over `[lo, hi]` at a 1-2-5 step, about `target` of them; returns (ticks, axis
+/// low, axis high), the axis widened to whole steps. An empty or degenerate range becomes
+/// `[lo - 1, lo + 1]` (or `[0, 1]` without a finite value).
+pub(crate) fn nice_range(lo: f64, hi: f64, target: usize) -> (Vec<f64>, f64, f64) {
+    let (lo, hi) = match (lo.is_finite(), hi.is_finite()) {
+        (true, true) if hi > lo => (lo, hi),
+        (true, _) => (lo - 1.0, lo + 1.0),
+        _ => (0.0, 1.0),
+    };
+    let raw = (hi - lo) / target.max(1) as f64;
+    let magnitude = 10f64.powf(raw.log10().floor());
+    let step = [1.0, 2.0, 5.0, 10.0]
+        .iter()
+        .map(|m| m * magnitude)
+        .find(|s| *s >= raw)
+        .unwrap_or(10.0 * magnitude);
+    let (first, last) = ((lo / step).floor(), (hi / step).ceil());
+    let ticks = (0..=((last - first) as usize))
+        .map(|i| (first + i as f64) * step)
+        .collect();
+    (ticks, first * step, last * step)
+}
+
 /// A tick label without trailing zeros.
-fn tick_label(v: f64) -> String {
+pub(crate) fn tick_label(v: f64) -> String {
     let s = format!("{v:.3}");
     let s = s.trim_end_matches('0').trim_end_matches('.');
     if s.is_empty() || s == "-0" {
@@ -545,7 +568,7 @@ fn css(color: Rgb) -> String {
     format!("rgb({},{},{})", color[0], color[1], color[2])
 }
 
-fn svg_text(figure: &Figure) -> String {
+pub(crate) fn svg_text(figure: &Figure) -> String {
     let mut s = String::new();
     let (w, h) = (figure.width_px, figure.height_px);
     // `write!` into a String cannot fail; the results are ignored on purpose.
