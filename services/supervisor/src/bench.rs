@@ -6,8 +6,7 @@ use serde_json::json;
 
 use crate::cli::{
     BenchArgs, BenchWhich, ForecastBenchArgs, PlanBenchArgs, RaycastBenchArgs, TrainBenchArgs,
-    TransportBenchArgs,
-    VoxelizeBenchArgs,
+    TransportBenchArgs, VoxelizeBenchArgs,
 };
 use crate::output;
 

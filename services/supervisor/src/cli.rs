@@ -44,6 +44,8 @@ pub enum Command {
     Export(ExportArgs),
     /// Build the data-driven candidate bank from the expert trajectories of logs.
     Bank(BankArgs),
+    /// Draw F1 and AP per horizon of `occ eval` reports side by side (PNG or SVG).
+    Chart(ChartArgs),
     /// Benchmarks; each prints one JSON object per line.
     Bench(BenchArgs),
 }
@@ -278,6 +280,18 @@ pub enum BenchWhich {
     Forecast(ForecastBenchArgs),
     /// The trainable network: milliseconds per training forward and backward.
     Train(TrainBenchArgs),
+}
+
+/// `occ chart`.
+#[derive(Debug, Args)]
+pub struct ChartArgs {
+    /// Reports of `occ eval --json`, each as LABEL=FILE.json (or FILE.json, labelled by
+    /// its model).
+    #[arg(required = true, num_args = 1..)]
+    pub reports: Vec<String>,
+    /// The figure: PNG when it ends in .png, SVG otherwise.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 /// `occ bench train`.

@@ -17,11 +17,9 @@ pub fn run(args: &ExportArgs) -> anyhow::Result<()> {
     let net = match &args.checkpoint {
         Some(path) => ForecastNet::load(path, &config, &device)
             .with_context(|| format!("--checkpoint {}", path.display()))?,
-        None => {
-            ForecastNet::new_seeded(&config, &device, args.seed)
-                .context("building the network")?
-                .valid()
-        }
+        None => ForecastNet::new_seeded(&config, &device, args.seed)
+            .context("building the network")?
+            .valid(),
     };
     let [c, l, w] = grid.input_shape();
     let spec = net

@@ -4,6 +4,7 @@
 
 mod bank;
 mod bench;
+mod chart;
 mod cli;
 mod critic_table;
 mod eval;
@@ -91,6 +92,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(args) => eval::run_eval(&args),
         Command::Export(args) => export::run(&args),
         Command::Bank(args) => bank::run(&args),
+        Command::Chart(args) => chart::run(&args),
         Command::Bench(args) => bench::run(&args),
     }
 }

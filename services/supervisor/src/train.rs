@@ -218,7 +218,10 @@ fn timing_breakdown(log: &Path, offset: u64) -> Option<[f64; 3]> {
         let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
             continue;
         };
-        for (column, key) in columns.iter_mut().zip(["forward_ms", "wait_ms", "backward_ms"]) {
+        for (column, key) in columns
+            .iter_mut()
+            .zip(["forward_ms", "wait_ms", "backward_ms"])
+        {
             if let Some(x) = v.get(key).and_then(serde_json::Value::as_f64) {
                 column.push(x);
             }
@@ -266,7 +269,10 @@ pub fn write_curve(log: &Path, png: &Path) -> anyhow::Result<()> {
         log.display()
     );
     let names = if terms.len() == 2 {
-        ["critic loss (raymax / freespace BCE)", "planner loss (max-margin, weighted)"]
+        [
+            "critic loss (raymax / freespace BCE)",
+            "planner loss (max-margin, weighted)",
+        ]
     } else {
         ["loss", "loss"]
     };

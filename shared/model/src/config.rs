@@ -51,16 +51,18 @@ pub const PRESENT_PRIOR_LOGIT: f32 = 9.0;
 /// Kernel of each head's final convolution (1x1: the head is a per-cell linear read-out).
 pub const HEAD_KERNEL: usize = 1;
 
-/// The fraction of traversed cells that hold an obstacle in the synthetic training logs
-/// (0.5-0.7 %, measured by the critic on the urban, highway and parking logs): the
-/// occupancy head starts at its logit, about -5.1, so that at step 0 the raymax of every
-/// ray is "free" until an obstacle is learned, instead of one random bias deciding a
-/// horizon ([`crate::ForecastNet::new_seeded`]).
+/// The fraction of traversed cells that hold an obstacle in the synthetic logs (0.5-0.7 %
+/// on the urban, highway and parking logs, from the independent recomputation of the
+/// ground truth in issue 10): the occupancy head starts at its logit, about -5.1, so that
+/// at step 0 the raymax of every ray is "free" until an obstacle is learned, instead of
+/// one random bias deciding a horizon ([`crate::ForecastNet::new_seeded`]).
 pub const OCCUPANCY_PRIOR: f32 = 0.006;
 
-/// The fraction of labelled cells (free or occupied) that are free in the same logs: the
-/// start of the FF head, which holds freespace logits.
-pub const FREESPACE_PRIOR: f32 = 0.95;
+/// The fraction of labelled cells (free or occupied) that are free: 0.969, 0.965 and 0.976
+/// on the training logs urban 101, highway 102 and parking 103 (the critic's ground truth
+/// of every forecast, recorded by `occ eval --record`). The start of the FF head, which
+/// holds freespace logits.
+pub const FREESPACE_PRIOR: f32 = 0.97;
 
 /// The read-out weights of both heads start at this fraction of the usual
 /// `1/sqrt(fan_in)` bound, so the heads start at their bias everywhere.

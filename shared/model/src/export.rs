@@ -82,7 +82,14 @@ impl ForecastNet {
             prev = name;
         }
         let skip = !self.config().present_prior.is_empty();
-        decoder(&mut nodes, &self.occupancy, "occ", &prev, OCCUPANCY_OUTPUT, skip)?;
+        decoder(
+            &mut nodes,
+            &self.occupancy,
+            "occ",
+            &prev,
+            OCCUPANCY_OUTPUT,
+            skip,
+        )?;
         decoder(&mut nodes, &self.cost, "cost", &prev, COST_OUTPUT, skip)?;
         Ok(NetSpec {
             input: INPUT_NAME.to_string(),

@@ -62,10 +62,12 @@ fn conv3x3_shift_outputs(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
         for kx in 0..kw {
             let k = ky * kw + kx;
             let tap = taps.clone().slice([k..k + 1, 0..o, 0..c]);
-            let part = tap
-                .matmul(padded.clone())
-                .reshape([b, o, hp, wp])
-                .slice([0..b, 0..o, ky..ky + h, kx..kx + w]);
+            let part = tap.matmul(padded.clone()).reshape([b, o, hp, wp]).slice([
+                0..b,
+                0..o,
+                ky..ky + h,
+                kx..kx + w,
+            ]);
             y = Some(match y {
                 Some(acc) => acc + part,
                 None => part,
@@ -82,11 +84,7 @@ fn conv3x3_im2col(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
     let mut shifted = Vec::with_capacity(kh * kw);
     for ky in 0..kh {
         for kx in 0..kw {
-            shifted.push(
-                padded
-                    .clone()
-                    .slice([0..b, 0..c, ky..ky + h, kx..kx + w]),
-            );
+            shifted.push(padded.clone().slice([0..b, 0..c, ky..ky + h, kx..kx + w]));
         }
     }
     // Channel (ky * kw + kx) * C + c of the columns.
@@ -99,9 +97,7 @@ fn conv3x3_im2col(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
 pub fn conv1x1(x: Tensor<4>, weight: Tensor<4>, bias: Option<Tensor<1>>) -> Tensor<4> {
     let [b, c, h, w] = x.dims();
     let [o, ..] = weight.dims();
-    let y = weight
-        .reshape([1, o, c])
-        .matmul(x.reshape([b, c, h * w]));
+    let y = weight.reshape([1, o, c]).matmul(x.reshape([b, c, h * w]));
     let y = match bias {
         Some(bias) => y + bias.reshape([1, o, 1]),
         None => y,
@@ -115,7 +111,10 @@ pub fn up2x2(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
     let [b, c, h, w] = x.dims();
     let [_, o, kh, kw] = weight.dims();
     // Row (o * kh + dy) * kw + dx of the product.
-    let w2 = weight.reshape([c, o * kh * kw]).swap_dims(0, 1).reshape([1, o * kh * kw, c]);
+    let w2 = weight
+        .reshape([c, o * kh * kw])
+        .swap_dims(0, 1)
+        .reshape([1, o * kh * kw, c]);
     let y = w2.matmul(x.reshape([b, c, h * w]));
     y.reshape([b, o, kh, kw, h, w])
         .permute([0, 1, 4, 2, 5, 3])
@@ -149,7 +148,10 @@ mod tests {
     }
 
     fn tensor<const D: usize>(shape: [usize; D], seed: u64) -> Tensor<D> {
-        Tensor::from_data(TensorData::new(random(&shape, seed), shape), &train_device())
+        Tensor::from_data(
+            TensorData::new(random(&shape, seed), shape),
+            &train_device(),
+        )
     }
 
     fn close(a: &[f32], b: &[f32], what: &str) {
@@ -178,8 +180,8 @@ mod tests {
             let gw = weight.val().grad(&grads).unwrap();
             results.push((
                 tensor_to_vec(y).unwrap(),
-                gx.into_data().to_vec::<f32>().unwrap(),
-                gw.into_data().to_vec::<f32>().unwrap(),
+                gx.into_data().try_to_vec::<f32>().unwrap(),
+                gw.into_data().try_to_vec::<f32>().unwrap(),
             ));
         }
         close(&results[1].0, &results[0].0, "output");

@@ -16,8 +16,8 @@
 
 mod checkpoint;
 pub mod config;
-pub mod gemm;
 mod export;
+pub mod gemm;
 mod net;
 mod train;
 
@@ -25,9 +25,9 @@ use std::path::PathBuf;
 
 pub use burn;
 pub use burn::tensor::Device;
+pub use config::{FREESPACE_PRIOR, OCCUPANCY_PRIOR};
 pub use config::{ModelConfig, Variant};
 pub use export::{COST_OUTPUT, INPUT_NAME, METADATA_CONFIG, METADATA_VARIANT, OCCUPANCY_OUTPUT};
-pub use config::{FREESPACE_PRIOR, OCCUPANCY_PRIOR};
 pub use net::{Block, ConvBnRelu, Decoder, ForecastNet, UpBnRelu, occupancy_head_bias};
 pub use train::{Backward, TrainConfig, Trainer};
 

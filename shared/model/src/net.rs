@@ -170,7 +170,11 @@ impl Decoder {
             for o in 0..t {
                 full.extend_from_slice(&weight[o * per_out..(o + 1) * per_out]);
                 for c in 0..config.in_channels {
-                    let v = if config.present_prior.contains(&c) { prior } else { 0.0 };
+                    let v = if config.present_prior.contains(&c) {
+                        prior
+                    } else {
+                        0.0
+                    };
                     full.extend(std::iter::repeat_n(v, k * k));
                 }
             }
@@ -263,8 +267,8 @@ impl ForecastNet {
     /// Builds a freshly initialised network on `device`: every conv weight uniform in
     /// `±1/sqrt(fan_in)` (PyTorch's default, burn's too) drawn from occ's own generator
     /// seeded by `seed`, so the weights depend on `seed` alone (burn's generator is global
-    /// and shared between threads); batch norm scale 1, shift 0, running mean 0, variance
-    /// 1. The heads start from the data's prior, not from a random bias: the occupancy
+    /// and shared between threads); batch norm scale 1, shift 0, running mean 0,
+    /// variance 1. The heads start from the data's prior, not from a random bias: the occupancy
     /// head's bias is the logit of [`OCCUPANCY_PRIOR`] (of [`FREESPACE_PRIOR`] for
     /// [`crate::Variant::Ff`], whose head holds freespace logits), the cost head's is 0,
     /// and both read-outs' weights start at [`HEAD_WEIGHT_SCALE`] of the usual bound.

@@ -195,7 +195,10 @@ fn heads_start_at_the_data_prior() {
                     "{variant} seed {seed} horizon {t}: mean logit {mean}, prior {target}"
                 );
                 let max = plane.iter().fold(f32::MIN, |m, &v| m.max(v));
-                assert!(max < target + 1.5, "{variant} seed {seed} horizon {t}: max {max}");
+                assert!(
+                    max < target + 1.5,
+                    "{variant} seed {seed} horizon {t}: max {max}"
+                );
             }
             let cost_mean = cost.iter().sum::<f32>() / cost.len() as f32;
             assert!(cost_mean.abs() < 0.3, "cost head starts at {cost_mean}");
@@ -291,7 +294,9 @@ fn mse(out: &[f32], t: &[f32]) -> (f32, Vec<f32>) {
 #[test]
 fn adam_steps_overfit_one_sample() {
     let c = tiny();
-    let mut trainer = Trainer::new(&c, train_config(1e-2, 1)).unwrap();
+    // lr 5e-2: the occupancy head starts at the data's prior (logit -5.1), far from these
+    // targets in [-1, 1], and Adam moves a bias by about lr per step.
+    let mut trainer = Trainer::new(&c, train_config(5e-2, 1)).unwrap();
     let input = sample(&c);
     let t_occ = noise(2 * H * W, 21);
     let t_cost = noise(2 * H * W, 22);
@@ -739,4 +744,49 @@ fn tract_matches_burn_on_the_cpu_profile_network() {
 #[test]
 fn tract_matches_burn_on_the_reference_profile_network() {
     assert_tract_parity(&ModelConfig::reference(540, 7), 32, 24);
+}
+
+#[test]
+fn tract_matches_burn_with_the_present_prior() {
+    let c = ModelConfig::cpu(45, 7).with_present_prior((39..45).collect());
+    assert_eq!(
+        c.param_count(),
+        ModelConfig::cpu(45, 7).param_count() + 2 * 7 * 45,
+        "two read-outs see the 45 input channels"
+    );
+    assert_tract_parity(&c, 64, 40);
+}
+
+/// With the present-occupancy prior the untrained network is persistence: cells whose
+/// present bins above the ground hold a point start near `bias + PRESENT_PRIOR_LOGIT`,
+/// the others near the bias; the cost head does not see the prior.
+#[test]
+fn the_present_prior_starts_as_persistence() {
+    let (h, w) = (64, 40);
+    let prior: Vec<usize> = (39..45).collect();
+    let c = ModelConfig::cpu(45, 7).with_present_prior(prior.clone());
+    let net = ForecastNet::new_seeded(&c, &cpu_device(), 3).unwrap();
+    let mut input = vec![0.0f32; 45 * h * w];
+    // a wall in one present bin, and points of older sweeps and low bins elsewhere
+    for row in 0..h {
+        input[41 * h * w + row * w + 20] = 1.0;
+        input[5 * h * w + row * w + 10] = 1.0;
+        input[36 * h * w + row * w + 30] = 1.0;
+    }
+    let (occ, cost) = net.infer(&input, h, w).unwrap();
+    let bias = occ_model::occupancy_head_bias(occ_model::Variant::Ours);
+    for t in 0..7 {
+        for row in 2..h - 2 {
+            let at = |col: usize| occ[t * h * w + row * w + col];
+            let wall = at(20);
+            assert!(
+                (wall - (bias + occ_model::config::PRESENT_PRIOR_LOGIT)).abs() < 1.0,
+                "wall {wall}"
+            );
+            for col in [10, 30] {
+                assert!((at(col) - bias).abs() < 1.0, "col {col}: {}", at(col));
+            }
+        }
+    }
+    assert!(cost.iter().all(|v| v.abs() < 1.0));
 }

@@ -320,15 +320,19 @@ mod tests {
                 for col in 0..w {
                     let (cx, cy) = grid.cell_center_m(col, row);
                     let h = 0.5 * dims.cell_m;
-                    inside[t * dims.cells() + row * w + col] =
-                        [(-h, -h), (-h, h), (h, -h), (h, h)].iter().all(|&(dx, dy)| {
+                    inside[t * dims.cells() + row * w + col] = [(-h, -h), (-h, h), (h, -h), (h, h)]
+                        .iter()
+                        .all(|&(dx, dy)| {
                             let q = sensor_from_ref * Point3::new(cx + dx, cy + dy, 0.0);
                             ego.contains(q.x as f32, q.y as f32)
                         });
                 }
             }
         }
-        assert!(inside.iter().filter(|&&i| i).count() > 40, "footprints are found");
+        assert!(
+            inside.iter().filter(|&&i| i).count() > 40,
+            "footprints are found"
+        );
         // A plausible forecast, and the same with certain occupancy inside the footprints.
         let a: Vec<f32> = (0..2 * dims.cells())
             .map(|i| ((i * 37 % 101) as f32 / 101.0 - 0.8) * 4.0)
@@ -344,11 +348,23 @@ mod tests {
             let m = ev.evaluate(&dims, logits, &rays, &mut acc).unwrap();
             let mut grad = vec![0.0f32; logits.len()];
             let loss = ev.raymax().backward(ev.gt_freespace(), &mut grad).unwrap();
-            (m, loss, grad, ev.gt_freespace().to_vec(), ev.raymax().mask.clone())
+            (
+                m,
+                loss,
+                grad,
+                ev.gt_freespace().to_vec(),
+                ev.raymax().mask.clone(),
+            )
         };
         let (ma, la, ga, gta, mask_a) = run(&mut ev, &a);
         let (mb, lb, gb, gtb, mask_b) = run(&mut ev, &b);
-        assert_eq!(ma, mb);
+        // The paper's metrics (traversed cells) and abs-rel are the same; the all-cells
+        // variant (the published code's, for comparison) scores every cell of the grid,
+        // the footprint's too, by its definition.
+        for (x, y) in ma.iter().zip(&mb) {
+            assert_eq!(x.traversed, y.traversed);
+            assert_eq!(x.abs_rel, y.abs_rel);
+        }
         assert_eq!(la, lb);
         assert_eq!(gta, gtb);
         assert_eq!(mask_a, mask_b);

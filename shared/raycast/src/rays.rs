@@ -173,11 +173,7 @@ pub fn build_rays(
             continue;
         };
         let (ox, oy) = (sx + s * (ex - sx), sy + s * (ey - sy));
-        rays.push(
-            (ox as f32, oy as f32),
-            (ex as f32, ey as f32),
-            !is_ground,
-        );
+        rays.push((ox as f32, oy as f32), (ex as f32, ey as f32), !is_ground);
         stats.obstacle_rays += usize::from(!is_ground);
     }
     stats.rays = rays.len();

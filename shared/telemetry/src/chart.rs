@@ -61,11 +61,17 @@ fn build(panels: &[Panel], width_px: u32, height_px: u32) -> Result<Figure, Tele
         let (left, right) = (k as f64 * slot + 72.0, (k + 1) as f64 * slot - 16.0);
         let (top, bottom) = (40.0, h - 56.0);
         let finite = |p: &&(f64, f64)| p.0.is_finite() && p.1.is_finite();
-        let xs = panel.series.iter().flat_map(|s| s.points.iter().filter(finite).map(|p| p.0));
+        let xs = panel
+            .series
+            .iter()
+            .flat_map(|s| s.points.iter().filter(finite).map(|p| p.0));
         let (x_lo, x_hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
             (a.min(x), b.max(x))
         });
-        let ys = panel.series.iter().flat_map(|s| s.points.iter().filter(finite).map(|p| p.1));
+        let ys = panel
+            .series
+            .iter()
+            .flat_map(|s| s.points.iter().filter(finite).map(|p| p.1));
         let (y_lo, y_hi) = panel.y_range.unwrap_or_else(|| {
             ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| {
                 (a.min(y), b.max(y))
@@ -98,7 +104,13 @@ fn build(panels: &[Panel], width_px: u32, height_px: u32) -> Result<Figure, Tele
         }
         for &v in &x_ticks {
             shapes.push(line(sx(v), top, sx(v), bottom, LIGHT_GREY, 1.0));
-            shapes.push(text(sx(v), bottom + 14.0, tick_label(v), Anchor::Middle, false));
+            shapes.push(text(
+                sx(v),
+                bottom + 14.0,
+                tick_label(v),
+                Anchor::Middle,
+                false,
+            ));
         }
         shapes.push(line(left, bottom, right, bottom, BLACK, 1.0));
         shapes.push(line(left, top, left, bottom, BLACK, 1.0));
@@ -142,7 +154,13 @@ fn build(panels: &[Panel], width_px: u32, height_px: u32) -> Result<Figure, Tele
             });
             let ly = top + 10.0 + 16.0 * i as f64;
             shapes.push(line(right - 150.0, ly, right - 130.0, ly, color, 3.0));
-            shapes.push(text(right - 124.0, ly, s.name.clone(), Anchor::Start, false));
+            shapes.push(text(
+                right - 124.0,
+                ly,
+                s.name.clone(),
+                Anchor::Start,
+                false,
+            ));
         }
     }
     Ok(Figure {
@@ -193,7 +211,9 @@ mod tests {
             series: vec![
                 Series {
                     name: "train".into(),
-                    points: (0..50).map(|i| (f64::from(i), 1.0 / f64::from(i + 1))).collect(),
+                    points: (0..50)
+                        .map(|i| (f64::from(i), 1.0 / f64::from(i + 1)))
+                        .collect(),
                 },
                 Series {
                     name: "one".into(),
@@ -214,7 +234,10 @@ mod tests {
         let svg = dir.join("c.svg");
         write_chart(&[panel()], &svg, 600, 400).unwrap();
         let text = std::fs::read_to_string(&svg).unwrap();
-        assert!(text.contains("polyline") && text.contains("train"), "{text}");
+        assert!(
+            text.contains("polyline") && text.contains("train"),
+            "{text}"
+        );
         assert!(write_chart(&[panel(), panel()], &svg, 300, 400).is_err());
         assert!(write_chart(&[], &svg, 600, 400).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
