@@ -9,7 +9,7 @@ import json
 import sys
 from pathlib import Path
 
-MODELS = ["ours", "ff", "il", "persistence"]
+MODELS = ["prior", "ours", "ff", "il", "persistence"]
 
 
 def fmt(v, digits=3):
@@ -49,7 +49,7 @@ def main() -> None:
     print()
     print("| variant | samples | Adam steps | first 100: occ loss / plan loss | last 100: occ loss / plan loss |")
     print("|---|---|---|---|---|")
-    for v in ["ours", "ff", "il"]:
+    for v in ["prior", "ours", "ff", "il"]:
         p = out / v / "train.jsonl"
         if not p.exists():
             continue
