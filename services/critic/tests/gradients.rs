@@ -406,3 +406,35 @@ fn at_the_end_of_the_log_every_forecast_still_waiting_is_reported() {
     c.finish();
     assert!(c.take_outcomes().is_empty());
 }
+
+/// Train mode with `metrics_every = 3`: the 1st and 4th evaluations carry metrics, the
+/// others none, and every one carries the same ground truth, loss and gradient as a critic
+/// that takes every metric, for both variants.
+#[test]
+fn metrics_every_n_skips_the_metrics_and_keeps_the_gradient() {
+    for variant in LossVariant::ALL {
+        let mut sparse = {
+            let mut config = CriticConfig::new(grid());
+            config.variant = variant;
+            config.gradients = true;
+            config.metrics_every = 3;
+            OnlineCritic::new(config).unwrap()
+        };
+        let mut full = critic(variant, true);
+        for k in 0..3 {
+            push_sweep(&mut sparse, k, 0);
+            push_sweep(&mut full, k, 0);
+        }
+        let head = spread_logits();
+        for i in 0..4 {
+            let a = evaluate(&mut sparse, &head);
+            let b = evaluate(&mut full, &head);
+            assert_eq!(a.metrics.is_empty(), i % 3 != 0, "{variant} evaluation {i}");
+            assert_eq!(b.metrics.len(), 2);
+            assert_eq!(a.freespace, b.freespace);
+            assert_eq!(a.gradient, b.gradient, "{variant} evaluation {i}");
+            sparse.recycle(a);
+            full.recycle(b);
+        }
+    }
+}
