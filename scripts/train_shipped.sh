@@ -14,7 +14,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:?usage: scripts/train_shipped.sh OUT_DIR [EPOCHS] [LOG_SECONDS] [TRAIN_LOGS_PER_SCENARIO] [VARIANTS]}
-epochs=${2:-3}
+epochs=${2:-2}
 seconds=${3:-20}
 per_scenario=${4:-3}
 variants=${5:-ours prior ff il}
