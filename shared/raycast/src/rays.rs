@@ -168,7 +168,7 @@ pub fn build_rays(
         }
         // The sensor-to-point segment is linear in its parameter in every frame, so the
         // exit found in the sensor frame is the same fraction of the projected segment.
-        let Some(s) = footprint_exit(&ego, f64::from(p[0]), f64::from(p[1])) else {
+        let Some(s) = footprint_exit(&ego, p[0], p[1]) else {
             stats.skipped_in_footprint += 1;
             continue;
         };
@@ -184,16 +184,14 @@ pub fn build_rays(
 /// leaves `ego`, as a fraction of the segment in `[0, 1)`; `None` when the point lies in
 /// the closed box (the segment never leaves it). A sensor outside its own box (an odd
 /// configuration) starts its rays at the sensor: 0.
-fn footprint_exit(ego: &occ_geom::EgoBox, x_m: f64, y_m: f64) -> Option<f64> {
-    let inside = |x: f64, y: f64| {
-        x >= ego.x_min_m && x <= ego.x_max_m && y >= ego.y_min_m && y <= ego.y_max_m
-    };
-    if !inside(0.0, 0.0) {
+fn footprint_exit(ego: &occ_geom::EgoBox, x_m: f32, y_m: f32) -> Option<f64> {
+    if !ego.contains(0.0, 0.0) {
         return Some(0.0);
     }
-    if inside(x_m, y_m) {
+    if ego.contains(x_m, y_m) {
         return None;
     }
+    let (x_m, y_m) = (f64::from(x_m), f64::from(y_m));
     // From inside a box a ray leaves through the first bound it meets on either axis.
     let axis = |d: f64, lo: f64, hi: f64| match d {
         d if d > 0.0 => hi / d,

@@ -97,6 +97,16 @@ pub(crate) struct Figure {
     pub shapes: Vec<Shape>,
 }
 
+/// The smallest 1-2-5 step (1, 2 or 5 times a power of ten) at least `raw` (positive).
+fn nice_step(raw: f64) -> f64 {
+    let magnitude = 10f64.powf(raw.log10().floor());
+    [1.0, 2.0, 5.0, 10.0]
+        .iter()
+        .map(|m| m * magnitude)
+        .find(|s| *s >= raw)
+        .unwrap_or(10.0 * magnitude)
+}
+
 /// Ticks for `[0, max]` at a 1-2-5 step, about `target` of them; returns (ticks, axis max).
 fn nice_ticks(max: f64, target: usize) -> (Vec<f64>, f64) {
     let max = if max.is_finite() && max > 0.0 {
@@ -104,13 +114,7 @@ fn nice_ticks(max: f64, target: usize) -> (Vec<f64>, f64) {
     } else {
         1.0
     };
-    let raw = max / target.max(1) as f64;
-    let magnitude = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 5.0, 10.0]
-        .iter()
-        .map(|m| m * magnitude)
-        .find(|s| *s >= raw)
-        .unwrap_or(10.0 * magnitude);
+    let step = nice_step(max / target.max(1) as f64);
     let count = (max / step).ceil() as usize;
     let ticks: Vec<f64> = (0..=count).map(|i| i as f64 * step).collect();
     let axis_max = count as f64 * step;
@@ -126,13 +130,7 @@ pub(crate) fn nice_range(lo: f64, hi: f64, target: usize) -> (Vec<f64>, f64, f64
         (true, _) => (lo - 1.0, lo + 1.0),
         _ => (0.0, 1.0),
     };
-    let raw = (hi - lo) / target.max(1) as f64;
-    let magnitude = 10f64.powf(raw.log10().floor());
-    let step = [1.0, 2.0, 5.0, 10.0]
-        .iter()
-        .map(|m| m * magnitude)
-        .find(|s| *s >= raw)
-        .unwrap_or(10.0 * magnitude);
+    let step = nice_step((hi - lo) / target.max(1) as f64);
     let (first, last) = ((lo / step).floor(), (hi / step).ceil());
     let ticks = (0..=((last - first) as usize))
         .map(|i| (first + i as f64) * step)
