@@ -38,14 +38,25 @@ def main() -> None:
         for k in ["f1", "ap"]:
             print(f"| {m} | {k} | " + " | ".join(fmt(v) for v in r[k]) + " |")
     print()
-    print("| model | L2 1 s | L2 2 s | L2 3 s | box coll. 1/2/3 s (%) | point coll. 1/2/3 s (%) | plans |")
-    print("|---|---|---|---|---|---|---|")
-    for m, r in reports.items():
-        l2 = r["l2_m"]
-        box = "/".join(fmt(v, 2) for v in r["box_collision_pct"])
-        pt = "/".join(fmt(v, 2) for v in r["point_collision_pct"])
-        print(f"| {m} | {fmt(l2[0], 2)} | {fmt(l2[1], 2)} | {fmt(l2[2], 2)} | {box} | {pt} "
-              f"| {r['planning']['samples']} |")
+    print("| model / row | L2 1 / 2 / 3 s (m) | box coll. 1 / 2 / 3 s (%) | point coll. 1 / 2 / 3 s (%) | plans |")
+    print("|---|---|---|---|---|")
+
+    def plan_row(label, rep):
+        three = lambda v, d: " / ".join(fmt(x, d) for x in v)
+        print(f"| {label} | {three(rep['l2_m'], 2)} | {three(rep['box_collision_pct'], 1)} "
+              f"| {three(rep['point_collision_pct'], 1)} | {rep['samples']} |")
+
+    for part, title in [("on_grid", "expert on the grid"), ("off_grid", "expert leaves the grid")]:
+        print(f"| *{title}* | | | | |")
+        refs = None
+        for m, r in reports.items():
+            rows = {row["name"]: row for row in r.get("planning_rows", {}).get("rows", [])}
+            if "model" in rows:
+                plan_row(m, rows["model"][part])
+                refs = rows
+        for name in ["constant", "oracle", "oracle_turns"]:
+            if refs and name in refs and refs[name][part]["samples"] > 0:
+                plan_row(name, refs[name][part])
     print()
     print("| variant | samples | Adam steps | first 100: occ loss / plan loss | last 100: occ loss / plan loss |")
     print("|---|---|---|---|---|")
@@ -56,8 +67,9 @@ def main() -> None:
         rows = [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
 
         def mean_losses(part):
-            cols = list(zip(*[r["losses"] for r in part]))
-            return " / ".join(fmt(sum(c) / len(c)) for c in cols)
+            key = "raw_losses" if "raw_losses" in part[0] else "losses"
+            cols = list(zip(*[r[key] for r in part]))
+            return " / ".join(fmt(sum(x for x in c if x is not None) / max(1, sum(x is not None for x in c))) for c in cols)
 
         print(f"| {v} | {len(rows)} | {rows[-1]['steps']} | {mean_losses(rows[:100])} "
               f"| {mean_losses(rows[-100:])} |")

@@ -179,9 +179,24 @@ fn eval_reports_the_papers_metrics_with_figures_and_a_recording() {
     for key in ["l2_m", "point_collision_pct", "box_collision_pct"] {
         assert_eq!(floats(&r, key).len(), 3, "{key}");
     }
-    // plans of sweeps 0..=9 have an expert 3 s ahead; the others do not
-    assert_eq!(r["planning"]["samples"], 10, "{r}");
+    // plans of sweeps 0..=9 have an expert 3 s ahead; the others do not. Sweep 0 has no ego
+    // state yet (one pose): it is left out of every planning row and counted.
+    assert_eq!(r["planning"]["samples"], 9, "{r}");
+    assert_eq!(r["planning_rows"]["without_reference"], 1, "{r}");
     assert_eq!(r["plans_without_expert"], 30, "{r}");
+    let rows = r["planning_rows"]["rows"].as_array().unwrap();
+    let names: Vec<&str> = rows
+        .iter()
+        .map(|row| row["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(names, ["model", "constant", "oracle", "oracle_turns"]);
+    // the candidates cover the expert (the oracle), and persistence's cost is flat on the
+    // free road, so its plans are the prior (the constant row)
+    let l2 = |row: &serde_json::Value, h: usize| row["on_grid"]["l2_m"][h].as_f64().unwrap();
+    assert!(l2(&rows[2], 2) < 0.5, "{r}");
+    for h in 0..3 {
+        assert!((l2(&rows[0], h) - l2(&rows[1], h)).abs() < 0.05, "{r}");
+    }
     assert!(
         floats(&r, "l2_m")
             .iter()

@@ -10,8 +10,9 @@
 //! lineage stamp is what lets lock-step ingest publish further. A gradient flagged
 //! `NO_GRADIENT` (the frame's future never came) skips the frame.
 //!
-//! Each trained frame appends a JSON line to `--train-log` (epoch, sweep, losses, lr,
-//! Adam steps). At the end of the log, and on a stop request, the trainer is saved to
+//! Each trained frame appends a JSON line to `--train-log` (epoch, sweep, the weighted
+//! `losses` and the unweighted `raw_losses` per gradient source (the critic's, the
+//! scorer's max-margin loss), lr, Adam steps). At the end of the log, and on a stop request, the trainer is saved to
 //! `--checkpoint-out` (safetensors); after the last frame the network is also exported to
 //! `--export-onnx` (occ-onnx, batch norm folded). `--model CKPT` resumes a checkpoint;
 //! without it the weights start from the seeded initialisation, and the log says so.
@@ -326,12 +327,14 @@ impl TrainableBackend {
         let mut grad_occ = vec![0.0f32; cells];
         let mut grad_cost = vec![0.0f32; cells];
         let mut losses: Vec<Option<f32>> = Vec::new();
+        let mut raw_losses: Vec<Option<f32>> = Vec::new();
         let mut any = false;
         for g in &mut self.grads {
             match g.got.take().flatten() {
                 Some((values, loss)) => {
                     any = true;
                     losses.push(loss.map(|l| l * g.weight));
+                    raw_losses.push(loss);
                     let target = if g.occupancy {
                         &mut grad_occ
                     } else {
@@ -349,7 +352,10 @@ impl TrainableBackend {
                     }
                     target.copy_from_slice(&values);
                 }
-                None => losses.push(None),
+                None => {
+                    losses.push(None);
+                    raw_losses.push(None);
+                }
             }
         }
         if !any {
@@ -371,7 +377,7 @@ impl TrainableBackend {
         };
         self.log_line(
             want,
-            &losses,
+            [&losses, &raw_losses],
             loss,
             matches!(stepped, occ_model::Backward::Stepped),
             timing,
@@ -382,7 +388,7 @@ impl TrainableBackend {
     fn log_line(
         &self,
         sweep_id: u64,
-        losses: &[Option<f32>],
+        [losses, raw_losses]: [&[Option<f32>]; 2],
         loss: f32,
         stepped: bool,
         timing: Timing,
@@ -392,7 +398,7 @@ impl TrainableBackend {
         };
         let fmt = |v: Option<f32>| v.map_or_else(|| "null".to_string(), |l| format!("{l}"));
         let line = format!(
-            "{{\"epoch\":{},\"sample\":{},\"sweep_id\":{},\"loss\":{},\"losses\":[{}],\"lr\":{},\"steps\":{},\"stepped\":{},\"forward_ms\":{:.2},\"wait_ms\":{:.2},\"backward_ms\":{:.2}}}\n",
+            "{{\"epoch\":{},\"sample\":{},\"sweep_id\":{},\"loss\":{},\"losses\":[{}],\"raw_losses\":[{}],\"lr\":{},\"steps\":{},\"stepped\":{},\"forward_ms\":{:.2},\"wait_ms\":{:.2},\"backward_ms\":{:.2}}}\n",
             self.args.epoch,
             self.trained,
             sweep_id,
@@ -402,6 +408,11 @@ impl TrainableBackend {
                 "null".to_string()
             },
             losses.iter().map(|l| fmt(*l)).collect::<Vec<_>>().join(","),
+            raw_losses
+                .iter()
+                .map(|l| fmt(*l))
+                .collect::<Vec<_>>()
+                .join(","),
             self.trainer.lr(),
             self.trainer.steps(),
             stepped,

@@ -7,15 +7,19 @@
 //!   poses (fallback at the first sweep: a stationary ego); [`Scorer::plan`] draws candidates
 //!   (the seeded sampler, [`DEFAULT_CANDIDATES`] per frame, or a data-driven [`occ_plan::Bank`])
 //!   with the per-frame seed [`frame_seed`]`(seed, sweep_id)`, scores them on the forecast's
-//!   heads (`clamp(residual + 200 σ(logit), ±1000)` summed over the waypoints' cells) and returns
-//!   the argmin.
+//!   heads (`clamp(residual + 200 σ(logit), ±1000)` summed over the waypoints' cells; IL: the
+//!   clamped residual alone, [`PlanCost`]) plus the tie-breaking prior toward keeping the
+//!   current speed and curvature ([`occ_plan::Prior`], `--prior-weight`) and returns the
+//!   argmin.
 //! - Training (ALGORITHMS.md §6, the planning half of the multi-task loss): [`Scorer::expert`]
 //!   gives the expert trajectory of a forecast (the logged future poses at the horizons, up to
 //!   3 s ahead, in the present sensor frame) or says it must wait or never comes;
 //!   [`Scorer::grad_cost`] computes the max-margin loss with the L2 margin over the plan's own
-//!   candidates and writes d(loss)/d(residual cost) `[T_out, L, W]` densely.
+//!   candidates, with the planner's prior, and writes d(loss)/d(residual cost) `[T_out, L, W]`
+//!   densely; a frame whose expert leaves the grid has no loss.
 //! - [`ScorerStage`]: the stage process (`--forecast`, `--sweep`, `--plan`, `--bank`,
-//!   `--candidates`, `--seed`, `--profile`, `--max-points`, `--subscribers`, `--queue-depth`;
+//!   `--candidates`, `--seed`, `--prior-weight`, `--variant`, `--profile`, `--max-points`,
+//!   `--subscribers`, `--queue-depth`;
 //!   train mode: `--grad-cost`, `--lead-sweeps`).
 //!
 //! Frame of the plan: occ-plan's reference frame, the sensor frame of the forecast's present
@@ -28,8 +32,8 @@ pub mod stage;
 
 pub use scorer::{
     CandidateSource, DEFAULT_CANDIDATES, EGO_POSES, EgoEstimate, EgoSource, Expert,
-    MAX_POSE_SPAN_NS, NoExpert, PLAN_VALUES, POSE_HISTORY, PlanLoss, PlanOut, Scorer, ScorerConfig,
-    ScorerError, frame_seed, train_pose_history,
+    MAX_POSE_SPAN_NS, NoExpert, PLAN_VALUES, POSE_HISTORY, PlanCost, PlanLoss, PlanOut, Scorer,
+    ScorerConfig, ScorerError, frame_seed, train_pose_history,
 };
 pub use stage::{ScorerArgs, ScorerStage};
 

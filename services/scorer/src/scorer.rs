@@ -5,10 +5,13 @@ use std::collections::BTreeMap;
 
 use occ_geom::{Grid, Pose};
 use occ_plan::{
-    Bank, Candidates, CostSource, EgoState, Margin, PlanError, Sampler, SamplerConfig, SplitMix64,
-    Trajectory, Waypoint, cell_cost_grad, ego_state_from_poses, expert_trajectory,
-    horizon_stamps_s, max_margin_loss,
+    Bank, COST_CLAMP, Candidates, CostDims, CostSource, EgoState, Margin, PRIOR_WEIGHT_PER_M,
+    PlanError, Prior, Sampler, SamplerConfig, Trajectory, Waypoint, cell_cost_grad,
+    constant_state_trajectory, ego_state_from_poses, expert_trajectory, horizon_stamps_s,
+    max_margin_loss,
 };
+
+pub use occ_plan::frame_seed;
 
 /// Candidates drawn per frame by default: the paper's test-time count (ALGORITHMS.md §6), the
 /// same as `occ bench plan`'s default (0.69 ms per frame on the cpu profile, BENCHMARKS.md).
@@ -101,6 +104,13 @@ pub enum ScorerError {
         /// The loss value computed.
         loss: f64,
     },
+    /// The expert trajectory leaves the grid at this horizon: its cost would be read from
+    /// clamped border cells, so the frame has no loss.
+    #[error("the expert trajectory leaves the grid at horizon {horizon}: no loss")]
+    ExpertOffGrid {
+        /// The first horizon off the grid.
+        horizon: usize,
+    },
     /// The planner refused (for example: every candidate's cost is NaN).
     #[error(transparent)]
     Plan(#[from] PlanError),
@@ -118,6 +128,18 @@ pub enum CandidateSource {
     Bank(Box<Bank>),
 }
 
+/// What a candidate's cost is read from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum PlanCost {
+    /// `clamp(residual + 200 σ(occupancy logit))`: ours, and FF on its negated freespace
+    /// logits.
+    #[default]
+    Heads,
+    /// The residual-cost head alone, clamped: the imitation-learning baseline (IL), whose
+    /// occupancy head has no training signal and is not read.
+    Residual,
+}
+
 /// The scorer's configuration.
 #[derive(Debug, Clone)]
 pub struct ScorerConfig {
@@ -128,6 +150,12 @@ pub struct ScorerConfig {
     /// Poses kept (at least [`EGO_POSES`]): [`POSE_HISTORY`], or in train mode
     /// [`train_pose_history`].
     pub pose_history: usize,
+    /// The cost the candidates are scored on.
+    pub cost: PlanCost,
+    /// Weight of the tie-breaking prior toward the constant-speed-and-curvature trajectory,
+    /// cost per metre per waypoint ([`occ_plan::Prior`]); 0 turns it off (ties then go to the
+    /// lowest index, candidate 0, which the sampler makes the prior itself).
+    pub prior_weight_per_m: f64,
 }
 
 impl Default for ScorerConfig {
@@ -138,16 +166,10 @@ impl Default for ScorerConfig {
             },
             seed: 0,
             pose_history: POSE_HISTORY,
+            cost: PlanCost::Heads,
+            prior_weight_per_m: PRIOR_WEIGHT_PER_M,
         }
     }
-}
-
-/// The seed of the candidates of sweep `sweep_id`: the first SplitMix64 output of
-/// `seed ^ (sweep_id * 0x9E3779B97F4A7C15)`. Keyed by the sweep id, so a replay draws the same
-/// candidates for the same frame whatever the timing, and consecutive frames draw different
-/// sets.
-pub fn frame_seed(seed: u64, sweep_id: u64) -> u64 {
-    SplitMix64::new(seed ^ sweep_id.wrapping_mul(0x9E37_79B9_7F4A_7C15)).next_u64()
 }
 
 /// How the ego state of a frame was obtained.
@@ -186,8 +208,11 @@ pub struct PlanOut {
     pub waypoints: Trajectory,
     /// Index of the chosen candidate.
     pub index: usize,
-    /// Its cost (sum over the waypoints of `clamp(residual + 200 σ(logit), ±1000)`).
+    /// Its cost (sum over the waypoints of `clamp(residual + 200 σ(logit), ±1000)`, or of the
+    /// clamped residual for IL, plus the prior's).
     pub cost: f64,
+    /// The prior's trajectory (constant speed and curvature), one waypoint per horizon.
+    pub prior: Trajectory,
     /// Candidates scored.
     pub candidates: usize,
     /// Candidates whose cost was NaN (they touched a NaN cell of the forecast; never chosen).
@@ -305,6 +330,9 @@ pub struct Scorer {
     end_of_log: Option<u64>,
     candidates: Candidates,
     scores: Vec<f64>,
+    cost: PlanCost,
+    prior_weight_per_m: f64,
+    prior: Trajectory,
 }
 
 impl Scorer {
@@ -356,6 +384,12 @@ impl Scorer {
                     })?;
             }
         }
+        if !(config.prior_weight_per_m.is_finite() && config.prior_weight_per_m >= 0.0) {
+            return Err(ScorerError::Config {
+                field: "--prior-weight",
+                reason: format!("{} must be finite and >= 0", config.prior_weight_per_m),
+            });
+        }
         let capacity = match &config.candidates {
             CandidateSource::Sampler { count } => *count,
             CandidateSource::Bank(bank) => bank.config.per_query,
@@ -371,6 +405,9 @@ impl Scorer {
             pose_history: config.pose_history,
             end_of_log: None,
             scores: Vec::with_capacity(capacity),
+            cost: config.cost,
+            prior_weight_per_m: config.prior_weight_per_m,
+            prior: Vec::new(),
         })
     }
 
@@ -417,6 +454,11 @@ impl Scorer {
     /// loss of that forecast is taken over the same set).
     pub fn candidates(&self) -> &Candidates {
         &self.candidates
+    }
+
+    /// The prior trajectory of the last [`Scorer::plan`] (empty before the first).
+    pub fn prior(&self) -> &[Waypoint] {
+        &self.prior
     }
 
     /// Notes that sweep `sweep_id` is the last of the log (it carried `END_OF_LOG`): no later
@@ -476,7 +518,7 @@ impl Scorer {
     /// their sensor times decrease strictly and lie within [`MAX_POSE_SPAN_NS`] of the present.
     /// With two or three poses, [`ego_state_from_poses`]; with fewer (the first sweep), the
     /// fallback [`EgoSource::Stationary`]: speed 0 and curvature 0, so the sampler still draws
-    /// its full spread of speeds (80 % are uniform in [0, 15) m/s) and only the
+    /// its spread of speeds (80 % are uniform in [0, 15) m/s) and only the prior and the
     /// keep-the-current-speed candidates start at rest.
     pub fn ego_state(&self, sweep_id: u64) -> EgoEstimate {
         let present_pose_missing = !self.poses.contains_key(&sweep_id);
@@ -558,10 +600,20 @@ impl Scorer {
             )?,
             CandidateSource::Bank(bank) => self.candidates = bank.candidates(&ego.state, seed)?,
         }
+        self.prior = constant_state_trajectory(&ego.state, &self.stamps_s);
+        let prior = Prior {
+            reference: &self.prior,
+            weight_per_m: self.prior_weight_per_m,
+        };
+        let costs = match self.cost {
+            PlanCost::Heads => CostSource::Heads { residual, logits },
+            PlanCost::Residual => CostSource::Residual(residual),
+        };
         let best = occ_plan::plan(
             &self.grid,
-            CostSource::Heads { residual, logits },
+            costs,
             &self.candidates,
+            Some(prior),
             &mut self.scores,
         )?;
         let waypoints = self
@@ -574,10 +626,27 @@ impl Scorer {
             waypoints,
             index: best.index,
             cost: best.cost,
+            prior: self.prior.clone(),
             candidates: self.candidates.len(),
             nan_candidates: self.scores.iter().filter(|c| c.is_nan()).count(),
             ego,
         })
+    }
+
+    fn cost_source<'a>(&self, residual: &'a [f32], logits: &'a [f32]) -> CostSource<'a> {
+        match self.cost {
+            PlanCost::Heads => CostSource::Heads { residual, logits },
+            PlanCost::Residual => CostSource::Residual(residual),
+        }
+    }
+
+    /// The first horizon at which `expert` lies off the grid, if any: such a frame has no
+    /// loss (its cost would be read from clamped border cells).
+    pub fn expert_off_grid(&self, expert: &[Waypoint]) -> Option<usize> {
+        let dims = CostDims::of(&self.grid);
+        expert
+            .iter()
+            .position(|w| dims.cell_in_grid(w.x_m, w.y_m).is_none())
     }
 
     /// The expert trajectory of the forecast at present sweep `sweep_id`: the ego's logged
@@ -652,13 +721,15 @@ impl Scorer {
     ///
     /// `forecast` is `[2, T_out, L, W]` (channel 0 occupancy logits, channel 1 residual),
     /// `candidates` the set the frame's plan was chosen from ([`Scorer::candidates`] right after
-    /// [`Scorer::plan`]), `expert` the frame's [`Scorer::expert`] trajectory. The loss is
+    /// [`Scorer::plan`]), `prior` that plan's [`PlanOut::prior`] (the loss adds the same
+    /// prior as the planner), `expert` the frame's [`Scorer::expert`] trajectory. The loss is
     /// `max_k Σ_t relu(C_e[t] - C_k[t] + m_k[t])` on the cost map `c = clamp(residual + 200
     /// σ(logit), ±1000)` with the **L2 margin** `m_k[t] = |w_k[t] - w_e[t]|₂`
     /// ([`Margin::L2`]): the scorer has no observed future freespace, so the freespace-guided
     /// margin of the paper is not available here. The cost map reads the forecast's occupancy
     /// logits (the paper's training reads the raymaxed freespace logits, which the critic
-    /// holds, not the scorer). One sample, no batch mean: scale 1.
+    /// holds, not the scorer). For IL ([`PlanCost::Residual`]) the cost is the clamped
+    /// residual alone. One sample, no batch mean: scale 1.
     ///
     /// The gradient: per horizon whose term of the maximiser is positive, `+dc/dr` at the
     /// expert's cell and `-dc/dr` at the maximiser's (`dc/dr` = 1 inside the clamp, 0 outside;
@@ -667,11 +738,13 @@ impl Scorer {
     /// takes its gradient from the critic.
     ///
     /// A NaN or infinite cost at the expert's or the maximiser's cells is refused
-    /// ([`ScorerError::NonFiniteLoss`]).
+    /// ([`ScorerError::NonFiniteLoss`]), and so is an expert that leaves the grid
+    /// ([`ScorerError::ExpertOffGrid`]).
     pub fn grad_cost(
         &self,
         forecast: &[f32],
         candidates: &Candidates,
+        prior: &[Waypoint],
         expert: &[Waypoint],
         grad_residual: &mut [f32],
     ) -> Result<PlanLoss, ScorerError> {
@@ -691,9 +764,23 @@ impl Scorer {
                 got: grad_residual.len(),
             });
         }
+        if let Some(horizon) = self.expert_off_grid(expert) {
+            return Err(ScorerError::ExpertOffGrid { horizon });
+        }
         let (logits, residual) = forecast.split_at(cells);
-        let costs = CostSource::Heads { residual, logits };
-        let loss = max_margin_loss(&self.grid, costs, expert, candidates, Margin::L2)?;
+        let costs = self.cost_source(residual, logits);
+        let prior = Prior {
+            reference: prior,
+            weight_per_m: self.prior_weight_per_m,
+        };
+        let loss = max_margin_loss(
+            &self.grid,
+            costs,
+            expert,
+            candidates,
+            Margin::L2,
+            Some(prior),
+        )?;
         let cells_used = loss
             .expert_cells
             .iter()
@@ -713,7 +800,12 @@ impl Scorer {
             if let (Some(out), Some(&r), Some(&x)) =
                 (grad_residual.get_mut(i), residual.get(i), logits.get(i))
             {
-                *out += g * cell_cost_grad(r, x).0;
+                let dr = match self.cost {
+                    PlanCost::Heads => cell_cost_grad(r, x).0,
+                    PlanCost::Residual if r.abs() > COST_CLAMP => 0.0,
+                    PlanCost::Residual => 1.0,
+                };
+                *out += g * dr;
             }
         }
         Ok(PlanLoss {

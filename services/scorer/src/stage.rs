@@ -42,7 +42,7 @@ use std::time::Duration;
 use occ_geom::{Grid, Profile};
 use occ_graph::{DEFAULT_MAX_POINTS, MessageType};
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
-use occ_plan::{Bank, Candidates};
+use occ_plan::{Bank, Candidates, PRIOR_WEIGHT_PER_M, Trajectory};
 use occ_stage::edges::{
     DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, grid_edge_spec, sweep_spec_depth,
 };
@@ -50,8 +50,8 @@ use occ_stage::{InputId, Stage, StageContext, StageError, Step};
 use occ_transport::{Publisher, ServiceSpec, Subscriber};
 
 use crate::{
-    CandidateSource, DEFAULT_CANDIDATES, Expert, POSE_HISTORY, Scorer, ScorerConfig, ScorerError,
-    train_pose_history,
+    CandidateSource, DEFAULT_CANDIDATES, Expert, POSE_HISTORY, PlanCost, Scorer, ScorerConfig,
+    ScorerError, train_pose_history,
 };
 
 /// Longest wait for a forecast in one step: short, so that the sweep queue (two deep) is
@@ -109,8 +109,13 @@ pub struct ScorerArgs {
     /// What the forecast's first head is: `ours`/`il` occupancy logits, `ff` freespace
     /// logits (the FF baseline), which the scorer negates into occupancy logits for its
     /// cost map.
+    /// IL plans on its learned (residual) cost alone, as the paper's IL baseline does.
     #[arg(long, default_value = "ours", value_parser = ["ours", "ff", "il"])]
     pub variant: String,
+    /// Weight of the tie-breaking prior toward keeping the current speed and curvature, cost
+    /// per metre per waypoint (0: off).
+    #[arg(long, default_value_t = PRIOR_WEIGHT_PER_M)]
+    pub prior_weight: f64,
 }
 
 impl Default for ScorerArgs {
@@ -129,6 +134,7 @@ impl Default for ScorerArgs {
             queue_depth: DEFAULT_QUEUE_DEPTH,
             lead_sweeps: None,
             variant: "ours".into(),
+            prior_weight: PRIOR_WEIGHT_PER_M,
         }
     }
 }
@@ -169,6 +175,12 @@ impl ScorerArgs {
             candidates,
             seed: self.seed,
             pose_history,
+            cost: if self.variant == "il" {
+                PlanCost::Residual
+            } else {
+                PlanCost::Heads
+            },
+            prior_weight_per_m: self.prior_weight,
         })
     }
 }
@@ -199,17 +211,19 @@ pub use occ_stage::edges::sweep_pose as pose_of;
 #[derive(Debug)]
 struct Pending {
     header: TensorHeader,
-    /// A copy of the forecast `[2, T_out, L, W]` and the candidates of its plan; `None` when
-    /// the forecast could not be planned (its message will be `NO_GRADIENT`).
-    input: Option<(Vec<f32>, Candidates)>,
+    /// A copy of the forecast `[2, T_out, L, W]`, the candidates of its plan and the plan's
+    /// prior trajectory; `None` when the forecast could not be planned (its message will be
+    /// `NO_GRADIENT`).
+    input: Option<(Vec<f32>, Candidates, Trajectory)>,
 }
 
 /// What a gradient message is computed from.
 enum GradSource<'a> {
-    /// The forecast, the candidates of its plan and its expert trajectory.
+    /// The forecast, the candidates of its plan, the plan's prior and its expert trajectory.
     Loss {
         forecast: &'a [f32],
         candidates: &'a Candidates,
+        prior: &'a [occ_plan::Waypoint],
         expert: &'a [occ_plan::Waypoint],
     },
     /// No gradient for this frame; why (logged).
@@ -259,8 +273,9 @@ impl Train {
             GradSource::Loss {
                 forecast,
                 candidates,
+                prior,
                 expert,
-            } => match scorer.grad_cost(forecast, candidates, expert, out) {
+            } => match scorer.grad_cost(forecast, candidates, prior, expert, out) {
                 Ok(loss) => {
                     tracing::trace!(
                         sweep_id,
@@ -319,11 +334,14 @@ impl Train {
             };
             let source = match (&p.input, &expert) {
                 (None, _) => GradSource::None("the forecast could not be planned".into()),
-                (Some((forecast, candidates)), Expert::Ready(trajectory)) => GradSource::Loss {
-                    forecast,
-                    candidates,
-                    expert: trajectory,
-                },
+                (Some((forecast, candidates, prior)), Expert::Ready(trajectory)) => {
+                    GradSource::Loss {
+                        forecast,
+                        candidates,
+                        prior,
+                        expert: trajectory,
+                    }
+                }
                 (Some(_), Expert::Impossible(reason)) => {
                     GradSource::None(format!("no expert trajectory: {reason:?}"))
                 }
@@ -425,6 +443,7 @@ impl ScorerStage {
                 (Some(forecast), Expert::Ready(trajectory)) => Some(GradSource::Loss {
                     forecast,
                     candidates: self.scorer.candidates(),
+                    prior: self.scorer.prior(),
                     expert: trajectory,
                 }),
                 (Some(_), Expert::Impossible(reason)) => Some(GradSource::None(format!(
@@ -438,7 +457,13 @@ impl ScorerStage {
         }
         train.pending.push_back(Pending {
             header: *header,
-            input: forecast.map(|f| (f.to_vec(), self.scorer.candidates().clone())),
+            input: forecast.map(|f| {
+                (
+                    f.to_vec(),
+                    self.scorer.candidates().clone(),
+                    self.scorer.prior().to_vec(),
+                )
+            }),
         });
         train.resolve(ctx, &self.scorer, false)?;
         Ok(())

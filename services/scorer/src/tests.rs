@@ -6,8 +6,8 @@ use occ_plan::{
 };
 
 use crate::{
-    CandidateSource, EgoSource, MAX_POSE_SPAN_NS, POSE_HISTORY, Scorer, ScorerConfig, ScorerError,
-    frame_seed,
+    CandidateSource, EgoSource, MAX_POSE_SPAN_NS, POSE_HISTORY, PlanCost, Scorer, ScorerConfig,
+    ScorerError, frame_seed,
 };
 
 const PERIOD_NS: i64 = 100_000_000;
@@ -95,7 +95,13 @@ fn a_wall_ahead_makes_the_plan_stop_short() {
     for w in &stopped.waypoints {
         assert!(cell_centre(&g, w).1 < 6.0, "{:?}", stopped.waypoints);
     }
-    assert!(stopped.cost < 0.0, "no occupied cell: {}", stopped.cost);
+    // the cost is the map's plus the prior's: the map's part touches no occupied cell
+    let prior = occ_plan::Prior {
+        reference: &stopped.prior,
+        weight_per_m: occ_plan::PRIOR_WEIGHT_PER_M,
+    };
+    let map_cost = stopped.cost - prior.trajectory(&stopped.waypoints);
+    assert!(map_cost < 0.0, "an occupied cell: {map_cost}");
     assert!(stopped.waypoints.last().unwrap().y_m < last.y_m);
     // the first waypoint is the present: the origin of the reference frame
     assert_eq!(stopped.waypoints[0], Waypoint::new(0.0, 0.0, 0.0));
@@ -104,7 +110,8 @@ fn a_wall_ahead_makes_the_plan_stop_short() {
 #[test]
 fn an_obstacle_in_the_lane_is_avoided() {
     let g = grid();
-    let blocked = |x: f64, y: f64| (-2.0..=2.0).contains(&x) && y >= 10.0;
+    // a car's width straight ahead, from 10 m on
+    let blocked = |x: f64, y: f64| (-1.0..=1.0).contains(&x) && y >= 10.0;
     let f = forecast(&g, |t, x, y| {
         let (l, r) = open_road(t, x, y);
         (if blocked(x, y) { 10.0 } else { l }, r)
@@ -119,7 +126,12 @@ fn an_obstacle_in_the_lane_is_avoided() {
             plan.waypoints
         );
     }
-    assert!(plan.cost < 0.0);
+    // the map's part of the cost (without the prior's) touches no occupied cell
+    let prior = occ_plan::Prior {
+        reference: &plan.prior,
+        weight_per_m: occ_plan::PRIOR_WEIGHT_PER_M,
+    };
+    assert!(plan.cost - prior.trajectory(&plan.waypoints) < 0.0);
 }
 
 #[test]
@@ -275,6 +287,7 @@ fn bank_candidates_are_used_and_checked() {
     let ego = EgoState {
         speed_mps: SPEED_MPS,
         curvature_per_m: 0.0,
+        ..EgoState::default()
     };
     let members: Vec<Trajectory> = (0..6).map(|k| straight(2.0 + k as f64)).collect();
     let bank = build_bank_with(config.clone(), members.iter().map(|t| (ego, t.clone())));
@@ -494,20 +507,20 @@ mod grad {
         let cheap = forecast_marking(&g, &expert, -900.0);
         s.plan(&cheap, 2).unwrap();
         let loss = s
-            .grad_cost(&cheap, s.candidates(), &expert, &mut grad)
+            .grad_cost(&cheap, s.candidates(), s.prior(), &expert, &mut grad)
             .unwrap();
+        // per horizon the margin adds at most a cell's diagonal, and the prior at most its
+        // weight times as much (|e - r| - |w - r| <= |e - w|, the triangle inequality)
         let diagonal_m = g.config().cell_m * std::f64::consts::SQRT_2;
-        assert!(
-            loss.loss >= 0.0 && loss.loss <= g.horizons() as f64 * diagonal_m,
-            "{loss:?}"
-        );
+        let bound = (1.0 + occ_plan::PRIOR_WEIGHT_PER_M) * g.horizons() as f64 * diagonal_m;
+        assert!(loss.loss >= 0.0 && loss.loss <= bound, "{loss:?}");
         assert!(grad.iter().all(|&v| v == 0.0));
 
         // the expert's cells are expensive: every candidate off them beats it
         let dear = forecast_marking(&g, &expert, 500.0);
         s.plan(&dear, 2).unwrap();
         let loss = s
-            .grad_cost(&dear, s.candidates(), &expert, &mut grad)
+            .grad_cost(&dear, s.candidates(), s.prior(), &expert, &mut grad)
             .unwrap();
         assert!(loss.loss > 500.0, "{loss:?}");
         // at horizon 0 every trajectory is at the origin: a relu kink, no gradient there
@@ -532,17 +545,17 @@ mod grad {
 
         // bad shapes and NaN costs are errors, not panics
         let err = s
-            .grad_cost(&dear[1..], s.candidates(), &expert, &mut grad)
+            .grad_cost(&dear[1..], s.candidates(), s.prior(), &expert, &mut grad)
             .unwrap_err();
         assert!(matches!(err, ScorerError::ForecastLength { .. }), "{err}");
         let err = s
-            .grad_cost(&dear, s.candidates(), &expert, &mut grad[1..])
+            .grad_cost(&dear, s.candidates(), s.prior(), &expert, &mut grad[1..])
             .unwrap_err();
         assert!(matches!(err, ScorerError::GradLength { .. }), "{err}");
         let mut nan = dear.clone();
         nan[cells + 3 * per_horizon + cell_index(&g, &expert[3])] = f32::NAN;
         let err = s
-            .grad_cost(&nan, s.candidates(), &expert, &mut grad)
+            .grad_cost(&nan, s.candidates(), s.prior(), &expert, &mut grad)
             .unwrap_err();
         assert!(
             matches!(err, ScorerError::NonFiniteLoss { what: "expert", .. }),
@@ -561,7 +574,9 @@ mod grad {
             let expert = ready(&s, 2);
             s.plan(&f, 2).unwrap();
             let mut grad = vec![0.0f32; g.horizons() * g.length * g.width];
-            let loss = s.grad_cost(&f, s.candidates(), &expert, &mut grad).unwrap();
+            let loss = s
+                .grad_cost(&f, s.candidates(), s.prior(), &expert, &mut grad)
+                .unwrap();
             (loss, grad.iter().map(|v| v.to_bits()).collect::<Vec<_>>())
         };
         let (a, b) = (run(), run());
@@ -620,8 +635,11 @@ mod grad {
         let clamped = cells + 4 * g.length * g.width + cell_index(&g, &expert[4]);
         f[clamped] = 5000.0;
 
+        let prior = line(0.0, 2.0);
         let mut grad = vec![0.0f32; cells];
-        let base = s.grad_cost(&f, &candidates, &expert, &mut grad).unwrap();
+        let base = s
+            .grad_cost(&f, &candidates, &prior, &expert, &mut grad)
+            .unwrap();
         assert!(base.loss > 0.0 && base.violated > 0, "{base:?}");
         assert_eq!(grad[clamped - cells], 0.0);
         let mut scratch = vec![0.0f32; cells];
@@ -631,7 +649,8 @@ mod grad {
             let mut loss_at = |r: f32| {
                 let mut p = f.clone();
                 p[cells + i] = r;
-                s.grad_cost(&p, &candidates, &expert, &mut scratch).unwrap()
+                s.grad_cost(&p, &candidates, &prior, &expert, &mut scratch)
+                    .unwrap()
             };
             let r = f[cells + i];
             let (hi, lo) = (loss_at(r + eps), loss_at(r - eps));
@@ -651,4 +670,118 @@ mod grad {
         }
         assert!(nonzero >= 2, "{nonzero}");
     }
+
+    #[test]
+    fn il_learns_and_plans_on_the_residual_alone() {
+        let g = tiny_grid();
+        let config = |cost| ScorerConfig {
+            cost,
+            ..ScorerConfig::default()
+        };
+        let il = Scorer::new(g.clone(), config(PlanCost::Residual)).unwrap();
+        let ours = Scorer::new(g.clone(), config(PlanCost::Heads)).unwrap();
+        let stamps = horizon_stamps_s(&g);
+        let line = |vy: f64| -> Trajectory {
+            stamps
+                .iter()
+                .map(|&t| Waypoint::new(0.3, vy * t + 0.2, 0.0))
+                .collect()
+        };
+        let expert = line(2.5);
+        let mut candidates = Candidates::new(stamps.clone());
+        for vy in [0.0, 1.0, 2.5] {
+            candidates.push(&line(vy)).unwrap();
+        }
+        let cells = g.horizons() * g.length * g.width;
+        // residual 0, occupancy certain everywhere except under the stopped candidate
+        let mut f = vec![0.0f32; 2 * cells];
+        f[..cells].fill(20.0);
+        for (t, w) in line(0.0).iter().enumerate() {
+            f[t * g.length * g.width + cell_index(&g, w)] = -20.0;
+        }
+        let mut grad = vec![0.0f32; cells];
+        // ours reads the occupancy: the stopped candidate is far cheaper than the expert
+        let loss_ours = ours
+            .grad_cost(&f, &candidates, &expert, &expert, &mut grad)
+            .unwrap();
+        assert!(loss_ours.loss > 100.0, "{loss_ours:?}");
+        // IL does not: flat residual, only the margin is left
+        let loss_il = il
+            .grad_cost(&f, &candidates, &expert, &expert, &mut grad)
+            .unwrap();
+        assert!(loss_il.loss < 1e-9, "{loss_il:?}");
+        assert!(grad.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn an_expert_off_the_grid_has_no_loss() {
+        let g = tiny_grid();
+        let s = Scorer::new(g.clone(), ScorerConfig::default()).unwrap();
+        let stamps = horizon_stamps_s(&g);
+        // 5 m/s ahead leaves y < 10 m after 2 s
+        let expert: Trajectory = stamps
+            .iter()
+            .map(|&t| Waypoint::new(0.0, 5.0 * t, 0.0))
+            .collect();
+        // y = 10 m at 2 s, horizon 4: the grid ends at y < 10 m
+        assert_eq!(s.expert_off_grid(&expert), Some(4));
+        let mut candidates = Candidates::new(stamps.clone());
+        candidates.push(&expert).unwrap();
+        let cells = g.horizons() * g.length * g.width;
+        let mut grad = vec![0.0f32; cells];
+        let err = s
+            .grad_cost(
+                &vec![0.0; 2 * cells],
+                &candidates,
+                &expert,
+                &expert,
+                &mut grad,
+            )
+            .unwrap_err();
+        assert!(
+            matches!(err, ScorerError::ExpertOffGrid { horizon: 4 }),
+            "{err}"
+        );
+    }
+}
+
+#[test]
+fn a_flat_cost_plans_the_prior_and_ties_never_go_to_a_random_draw() {
+    let g = grid();
+    let flat = forecast(&g, |_, _, _| (-4.0, 0.0));
+    let mut s = scorer_with_poses(ScorerConfig::default(), 0..3);
+    let plan = s.plan(&flat, 2).unwrap();
+    assert_eq!(plan.index, 0);
+    assert_eq!(plan.waypoints, plan.prior);
+    // the prior keeps the ego's speed: the last waypoint is speed x 3 s ahead
+    let v = plan.ego.state.speed_mps;
+    assert!(v > 1.0, "{v}");
+    let ahead = plan
+        .waypoints
+        .last()
+        .unwrap()
+        .distance_m(&Waypoint::default());
+    assert!(
+        (ahead - 3.0 * v).abs() < 0.05 * 3.0 * v,
+        "{ahead} vs {}",
+        3.0 * v
+    );
+    // with the prior off, ties go to the lowest index: still the prior candidate
+    let off = ScorerConfig {
+        prior_weight_per_m: 0.0,
+        ..ScorerConfig::default()
+    };
+    let mut s = scorer_with_poses(off, 0..3);
+    assert_eq!(s.plan(&flat, 2).unwrap().index, 0);
+    let bad = ScorerConfig {
+        prior_weight_per_m: f64::NAN,
+        ..ScorerConfig::default()
+    };
+    assert!(matches!(
+        Scorer::new(grid(), bad),
+        Err(ScorerError::Config {
+            field: "--prior-weight",
+            ..
+        })
+    ));
 }

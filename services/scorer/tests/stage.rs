@@ -366,6 +366,10 @@ fn train_mode_sends_one_gradient_per_forecast_in_order() {
             candidates: Some(300),
             grad_cost: Some("grad_cost".into()),
             queue_depth: DEPTH,
+            // no prior: on the flat cost every candidate then ties with the expert, and the
+            // margin makes each one off the expert's cells a violation (with the prior the
+            // expert, which keeps its speed here, would be the plan and the loss 0)
+            prior_weight: 0.0,
             ..ScorerArgs::default()
         };
         let stop = Arc::new(AtomicBool::new(false));

@@ -10,7 +10,9 @@
 //!   logs (per horizon, over the forecasts with a finite value), then over the horizons;
 //! - Tables 2 and 3: L2 distance of the plan from the expert (the logged future poses) and
 //!   point and box collision rates with the logged object boxes at 1, 2 and 3 s
-//!   (ALGORITHMS.md §7, [`occ_plan::PlanningMetrics`]);
+//!   (ALGORITHMS.md §7, [`occ_plan::PlanningMetrics`]), with the reference rows `constant`
+//!   (keep speed and curvature) and `oracle` (the drawn candidate nearest the expert), and
+//!   the frames whose expert leaves the grid apart ([`crate::plan_rows`]);
 //! - figures for chosen frames (PNG, [`crate::render::eval_figure_png`]);
 //! - the recordings themselves (`--record`): forecasts and ground-truth freespace as
 //!   `foxglove.Grid`, plans, per-forecast metrics, so others can check the figures.
@@ -25,16 +27,17 @@ use std::sync::Arc;
 use anyhow::Context as _;
 use foxglove::messages as fg;
 use occ_clock::{Clock, SystemMonotonicClock};
-use occ_geom::{Grid, ObjectBox, yaw_of};
+use occ_geom::{Grid, yaw_of};
 use occ_graph::{Backend, Mode, NodeKind, Pace, Variant};
 use occ_log::{LogReader, LogTopics};
-use occ_plan::{PlanningMetrics, PlanningReport, Waypoint, boxes_in_reference, expert_trajectory};
+use occ_plan::{PlanningReport, Waypoint, boxes_in_reference, expert_trajectory};
 use occ_recorder::{ForecastMetrics, TOPIC_FREESPACE, TOPIC_METRICS, TOPIC_OCCUPANCY, TOPIC_PLAN};
 use prost::Message as _;
 use serde::Serialize;
 
 use crate::cli::EvalArgs;
 use crate::output;
+use crate::plan_rows::{PlanningRows, PlanningTables, ScorerDraw};
 
 /// Figures drawn per log when `--frames` is not given.
 const DEFAULT_FIGURES_PER_LOG: usize = 3;
@@ -326,8 +329,11 @@ pub struct EvalReport {
     pub point_collision_pct: Vec<Option<f64>>,
     /// Box collision rate at 1, 2, 3 s, percent.
     pub box_collision_pct: Vec<Option<f64>>,
-    /// The planning report in full (samples, skips, expert collisions).
+    /// The model's planning report in full (samples, skips, expert collisions), over the
+    /// frames whose expert stays on the grid.
     pub planning: PlanningReport,
+    /// Every planning row (model, constant, oracle), on and off the grid.
+    pub planning_rows: PlanningRows,
     /// Plans without an expert trajectory (the log ends within 3 s), not counted.
     pub plans_without_expert: u64,
     /// The recordings written (kept with `--record`).
@@ -364,71 +370,17 @@ impl EvalReport {
         }
         let m = |k: &str| f(self.mean.get(k).copied().flatten());
         s.push_str(&format!(
-            "{:>10}  {:>7}  {:>7}  {:>7}  {:>7}\n\nplanning (ALGORITHMS.md §7), {} plans\n{:>10}  {:>7}  {:>9}  {:>9}\n",
+            "{:>10}  {:>7}  {:>7}  {:>7}  {:>7}\n\nplanning (ALGORITHMS.md §7), {} plans\n{}",
             "mean",
             m("bce"),
             m("f1"),
             m("ap"),
             m("abs_rel"),
-            self.planning.samples,
-            "horizon_s",
-            "l2_m",
-            "point_%",
-            "box_%"
-        ));
-        for (h, t) in self.planning_horizons_s.iter().enumerate() {
-            let at = |v: &[Option<f64>]| f(v.get(h).copied().flatten());
-            s.push_str(&format!(
-                "{t:>10.1}  {:>7}  {:>9}  {:>9}\n",
-                at(&self.l2_m),
-                at(&self.point_collision_pct),
-                at(&self.box_collision_pct)
-            ));
-        }
-        s.push_str(&format!(
-            "{:>10}  {:>7}  {:>9}  {:>9}",
-            "mean",
-            m("l2_m"),
-            m("point_collision_pct"),
-            m("box_collision_pct")
+            self.planning.samples + self.planning_rows.expert_off_grid,
+            self.planning_rows.table()
         ));
         s
     }
-}
-
-/// Adds a log's plans to the planning metrics; returns the plans without an expert.
-fn add_plans(
-    metrics: &mut PlanningMetrics,
-    grid: &Grid,
-    reader: &LogReader,
-    plans: &BTreeMap<u64, (i64, Vec<Waypoint>)>,
-) -> anyhow::Result<u64> {
-    let horizons_ns: Vec<i64> = grid
-        .config()
-        .horizons_ms
-        .iter()
-        .map(|&ms| i64::try_from(ms).unwrap_or(i64::MAX / 2_000_000) * 1_000_000)
-        .collect();
-    let mut without = 0u64;
-    for (t0_ns, plan) in plans.values() {
-        let at = |t: i64| reader.world_from_sensor(t);
-        let Ok(expert) = expert_trajectory(at, *t0_ns, &horizons_ns) else {
-            without += 1;
-            continue;
-        };
-        let Some(world_from_ref) = reader.world_from_sensor(*t0_ns) else {
-            without += 1;
-            continue;
-        };
-        let boxes: Vec<Vec<ObjectBox>> = horizons_ns
-            .iter()
-            .map(|h| boxes_in_reference(&world_from_ref, reader.boxes_at(t0_ns + h)))
-            .collect();
-        metrics
-            .add(grid, plan, &expert, &boxes)
-            .context("planning metrics")?;
-    }
-    Ok(without)
 }
 
 /// The sweeps to draw for one log: `--frames`, or evenly spaced evaluated forecasts.
@@ -497,8 +449,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let total: u64 = readers.iter().map(|r| r.cloud_count() as u64).sum();
     let bar = output::progress_bar(total, "sweeps");
     let mut table = ForecastTable::new(horizons_ms);
-    let mut planning =
-        PlanningMetrics::new(&grid).context("planning metrics for the graph's grid")?;
+    let mut planning = PlanningTables::new(&grid, ScorerDraw::of_graph(&base)?)?;
     let mut plans_without_expert = 0u64;
     let mut recordings = Vec::new();
     let mut figures = Vec::new();
@@ -547,7 +498,9 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         for m in &rec.metrics {
             table.add(m);
         }
-        plans_without_expert += add_plans(&mut planning, &grid, reader, &rec.plans)?;
+        plans_without_expert += planning
+            .add_log(&grid, reader, &rec.plans)
+            .with_context(|| format!("planning metrics of {}", log.display()))?;
         if let Some(dir) = &args.figures {
             figures.extend(draw_figures(
                 dir,
@@ -558,6 +511,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
                 (&recorded, &rec_path),
                 &chosen_frames(args, &rec),
                 model.variant,
+                &mut planning,
             )?);
         }
         if args.record.is_some() {
@@ -571,7 +525,12 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         .map(|&h| f64::from(h) / 1000.0)
         .collect();
     let per: Vec<Vec<Option<f64>>> = (0..METRICS.len()).map(|k| table.means(k)).collect();
-    let plan = planning.report();
+    let planning_rows = planning.report();
+    let plan = planning_rows
+        .rows
+        .first()
+        .map(|r| r.on_grid.clone())
+        .context("the planning table has no model row")?;
     let mut mean = BTreeMap::new();
     for (k, name) in METRICS.iter().enumerate() {
         mean.insert((*name).to_string(), mean_of(&per[k]));
@@ -599,6 +558,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         point_collision_pct: plan.point_collision_pct.clone(),
         box_collision_pct: plan.box_collision_pct.clone(),
         planning: plan,
+        planning_rows,
         plans_without_expert,
         recordings,
         figures,
@@ -635,6 +595,7 @@ fn draw_figures(
     (recorded, rec_path): (&[u8], &Path),
     frames: &[u64],
     variant: Variant,
+    planning: &mut PlanningTables,
 ) -> anyhow::Result<Vec<String>> {
     let stem = log
         .file_stem()
@@ -674,6 +635,11 @@ fn draw_figures(
             .map(|(_, w)| w.clone())
             .unwrap_or_default();
         let expert = expert_trajectory(|t| reader.world_from_sensor(t), t0_ns, &horizons_ns).ok();
+        let references = match &expert {
+            Some(e) => planning.references_of(reader, &rec.plans, id, t0_ns, e)?,
+            None => None,
+        };
+        let (constant, oracle) = references.unzip();
         let boxes = boxes_in_reference(&sweep.world_from_sensor, reader.boxes_at(t0_ns));
         let path = dir.join(format!("{stem}_sweep{id:05}.png"));
         crate::render::eval_figure_png(
@@ -684,6 +650,8 @@ fn draw_figures(
                 grids: frame,
                 plan: &plan,
                 expert: expert.as_deref(),
+                constant: constant.as_deref(),
+                oracle: oracle.flatten().as_deref(),
                 head_is_freespace: variant.head_is_freespace(),
             },
             &path,

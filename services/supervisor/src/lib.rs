@@ -11,6 +11,7 @@ mod eval;
 mod export;
 mod graph_run;
 mod output;
+mod plan_rows;
 mod render;
 mod sim;
 mod train;

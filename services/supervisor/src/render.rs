@@ -153,6 +153,10 @@ pub struct EvalFrame<'a> {
     pub plan: &'a [occ_plan::Waypoint],
     /// The expert's (logged) trajectory, when the log goes on long enough.
     pub expert: Option<&'a [occ_plan::Waypoint]>,
+    /// The constant-speed-and-curvature reference (the planner's prior).
+    pub constant: Option<&'a [occ_plan::Waypoint]>,
+    /// The drawn candidate nearest the expert (the oracle).
+    pub oracle: Option<&'a [occ_plan::Waypoint]>,
     /// The head was recorded as freespace probability (FF): drawn as `1 - p`.
     pub head_is_freespace: bool,
 }
@@ -224,7 +228,8 @@ fn freespace_color(v: i8) -> [u8; 3] {
 /// The figure of one evaluated frame, as PNG: two rows of panels, one pixel per cell,
 /// forward up. Top row: the input sweep (points by height, boxes dark red), then the
 /// forecast occupancy probability at each horizon (labelled in seconds). Bottom row: the
-/// plan (green) against the expert (magenta) over the forecast at the last horizon with the
+/// plan (green) against the expert (magenta), the oracle candidate (cyan) and the
+/// constant-speed-and-curvature prior (grey) over the forecast at the last horizon with the
 /// boxes, then the ground-truth freespace at each horizon (free green, occupied red,
 /// unknown dark).
 pub fn eval_figure_png(grid: &Grid, frame: &EvalFrame<'_>, path: &Path) -> anyhow::Result<()> {
@@ -344,8 +349,14 @@ pub fn eval_figure_png(grid: &Grid, frame: &EvalFrame<'_>, path: &Path) -> anyho
         }
         canvas.clip = None;
     };
-    if let Some(expert) = frame.expert {
-        polyline(&mut canvas, expert, [230, 60, 230]);
+    for (wps, color) in [
+        (frame.constant, [150, 150, 150]),
+        (frame.oracle, [60, 200, 230]),
+        (frame.expert, [230, 60, 230]),
+    ] {
+        if let Some(wps) = wps {
+            polyline(&mut canvas, wps, color);
+        }
     }
     polyline(&mut canvas, frame.plan, [60, 230, 90]);
     canvas.write_png(path)

@@ -10,17 +10,23 @@ pub enum Profile {
     Reference,
     /// The real-time CPU profile (ARCHITECTURE.md gives the reasons for its numbers).
     Cpu,
+    /// The `cpu` profile's grid moved 25.6 m forward (y in [-25.6, 76.8)): the same cells
+    /// and cost, 76.8 m of view ahead for highway speeds (ARCHITECTURE.md, "The planner's
+    /// choice").
+    #[serde(rename = "cpu_ahead")]
+    CpuAhead,
 }
 
 impl Profile {
     /// Every profile, for listing.
-    pub const ALL: [Profile; 2] = [Profile::Reference, Profile::Cpu];
+    pub const ALL: [Profile; 3] = [Profile::Reference, Profile::Cpu, Profile::CpuAhead];
 
     /// The profile's name as written in graph files and on the command line.
     pub fn name(self) -> &'static str {
         match self {
             Profile::Reference => "reference",
             Profile::Cpu => "cpu",
+            Profile::CpuAhead => "cpu_ahead",
         }
     }
 
@@ -39,6 +45,7 @@ impl Profile {
         match self {
             Profile::Reference => GridConfig::reference(),
             Profile::Cpu => GridConfig::cpu(),
+            Profile::CpuAhead => GridConfig::cpu_ahead(),
         }
     }
 }
@@ -62,6 +69,15 @@ impl EgoBox {
     pub const REFERENCE: EgoBox = EgoBox {
         x_min_m: -0.8,
         x_max_m: 0.8,
+        y_min_m: -1.5,
+        y_max_m: 2.5,
+    };
+
+    /// The simulated car of `occ sim` (1.9 m wide, 4.0 m long, its centre 0.5 m ahead of the
+    /// lidar): x in [-0.95, 0.95], y in [-1.5, 2.5].
+    pub const SIM_CAR: EgoBox = EgoBox {
+        x_min_m: -0.95,
+        x_max_m: 0.95,
         y_min_m: -1.5,
         y_max_m: 2.5,
     };
@@ -133,7 +149,8 @@ impl GridConfig {
     /// The real-time CPU profile: 0.4 m cells over x [-32, 32), y [-51.2, 51.2), nine
     /// 0.6 m height bins, 5 sweeps taken every other sweep of a 10 Hz sensor (0.8 s),
     /// the same 7 horizons. 256 x 160 cells, 45 input channels: about 1/30 of the
-    /// reference input. ARCHITECTURE.md gives the budget behind these numbers.
+    /// reference input. ARCHITECTURE.md gives the budget behind these numbers. The ego box
+    /// is the simulated car's ([`EgoBox::SIM_CAR`]).
     pub fn cpu() -> GridConfig {
         GridConfig {
             x_min_m: -32.0,
@@ -148,7 +165,19 @@ impl GridConfig {
             history_stride: 2,
             sweep_period_ms: 100,
             horizons_ms: (0..7).map(|k| k * 500).collect(),
-            ego_box: EgoBox::REFERENCE,
+            ego_box: EgoBox::SIM_CAR,
+        }
+    }
+}
+
+impl GridConfig {
+    /// [`GridConfig::cpu`] moved 25.6 m forward: y in [-25.6, 76.8), the same 256 x 160 cells
+    /// (so the same network and forecaster time), 3 s at 25.6 m/s ahead instead of 17 m/s.
+    pub fn cpu_ahead() -> GridConfig {
+        GridConfig {
+            y_min_m: -25.6,
+            y_max_m: 76.8,
+            ..GridConfig::cpu()
         }
     }
 }
@@ -453,6 +482,17 @@ mod tests {
         assert_eq!(g.horizon_sweeps(), vec![0, 5, 10, 15, 20, 25, 30]);
         let r = Grid::profile(Profile::Reference);
         assert!(g.cells() * g.input_channels() * 25 < r.cells() * r.input_channels());
+    }
+
+    #[test]
+    fn cpu_ahead_is_the_cpu_grid_moved_forward() {
+        let (a, c) = (
+            Grid::profile(Profile::CpuAhead),
+            Grid::profile(Profile::Cpu),
+        );
+        assert_eq!(a.input_shape(), c.input_shape());
+        assert!((a.config().y_max_m - c.config().y_max_m - 25.6).abs() < 1e-9);
+        assert_eq!(Profile::from_name("cpu_ahead"), Ok(Profile::CpuAhead));
     }
 
     #[test]

@@ -675,7 +675,8 @@ fn inline_grid(grid: &occ_geom::GridConfig) -> String {
         .replace("[ego_box]", "[grid.ego_box]")
 }
 
-const PINNED_BASE_HASH: u64 = 0x8eaa_c401_3a2a_dc14;
+// Moved when the cpu profile's ego box became the simulated car's (1.9 m wide).
+const PINNED_BASE_HASH: u64 = 0xff46_ffc4_4034_226c;
 
 #[test]
 fn topological_order_puts_producers_first() {

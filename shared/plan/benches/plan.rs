@@ -1,14 +1,14 @@
 //! Criterion benchmarks of the planner on both grid profiles: sampling 2000 candidates
 //! at the 7 horizons, scoring them against the two heads, and both together (one
-//! frame), on one thread. Throughput is in candidates.
+//! frame, with the prior), on one thread. Throughput is in candidates.
 #![allow(clippy::unwrap_used)] // benchmark harness: a failed set-up should abort the run
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use occ_geom::{Grid, Profile};
 use occ_plan::bench::synthetic_heads;
 use occ_plan::{
-    Candidates, CostSource, EgoState, Sampler, SamplerConfig, argmin, horizon_stamps_s,
-    score_candidates,
+    Candidates, CostSource, EgoState, PRIOR_WEIGHT_PER_M, Prior, Sampler, SamplerConfig, argmin,
+    constant_state_trajectory, horizon_stamps_s, score_candidates,
 };
 
 const CANDIDATES: usize = 2000;
@@ -25,6 +25,12 @@ fn planner(c: &mut Criterion) {
         let ego = EgoState {
             speed_mps: 8.0,
             curvature_per_m: 0.02,
+            ..EgoState::default()
+        };
+        let reference = constant_state_trajectory(&ego, &stamps);
+        let prior = |_: &EgoState| Prior {
+            reference: &reference,
+            weight_per_m: PRIOR_WEIGHT_PER_M,
         };
         let mut sampler = Sampler::new(SamplerConfig::default()).unwrap();
         let mut cands = Candidates::default();
@@ -45,7 +51,7 @@ fn planner(c: &mut Criterion) {
             .unwrap();
         g.bench_function("score", |b| {
             b.iter(|| {
-                score_candidates(&grid, costs, &cands, &mut scores).unwrap();
+                score_candidates(&grid, costs, &cands, Some(prior(&ego)), &mut scores).unwrap();
                 argmin(&scores).unwrap()
             })
         });
@@ -55,7 +61,7 @@ fn planner(c: &mut Criterion) {
                 sampler
                     .sample_into(&ego, CANDIDATES, seed, &stamps, &mut cands)
                     .unwrap();
-                score_candidates(&grid, costs, &cands, &mut scores).unwrap();
+                score_candidates(&grid, costs, &cands, Some(prior(&ego)), &mut scores).unwrap();
                 argmin(&scores).unwrap()
             })
         });

@@ -1,5 +1,6 @@
 //! The benchmark of `occ bench plan` and the criterion bench: per frame, sample the
-//! candidates for a new ego state and seed, score them against the two network heads
+//! candidates for a new ego state and seed (with the prior's trajectory), score them
+//! against the two network heads plus the prior
 //! (cost evaluated at the touched cells only) and take the argmin, on one thread.
 
 use occ_clock::Stopwatch;
@@ -8,8 +9,8 @@ use serde::Serialize;
 
 use crate::rng::SplitMix64;
 use crate::{
-    Candidates, CostSource, EgoState, PlanError, Sampler, SamplerConfig, argmin, horizon_stamps_s,
-    score_candidates,
+    Candidates, CostSource, EgoState, PRIOR_WEIGHT_PER_M, PlanError, Prior, Sampler, SamplerConfig,
+    argmin, constant_state_trajectory, horizon_stamps_s, score_candidates,
 };
 
 /// The figures of one `occ bench plan` run (one JSON line).
@@ -95,11 +96,17 @@ pub fn run(grid: &Grid, candidates: usize, iters: usize) -> Result<BenchResult, 
         let ego = EgoState {
             speed_mps: 2.0 + (frame % 13) as f64,
             curvature_per_m: if frame % 2 == 0 { 0.02 } else { -0.005 },
+            ..EgoState::default()
         };
         let sw = Stopwatch::start();
         sampler.sample_into(&ego, candidates, frame as u64, &stamps, &mut cands)?;
+        let reference = constant_state_trajectory(&ego, &stamps);
+        let prior = Prior {
+            reference: &reference,
+            weight_per_m: PRIOR_WEIGHT_PER_M,
+        };
         let t_sample = sw.elapsed_s();
-        score_candidates(grid, costs, &cands, &mut scores)?;
+        score_candidates(grid, costs, &cands, Some(prior), &mut scores)?;
         let plan = argmin(&scores)?;
         let t_total = sw.elapsed_s();
         std::hint::black_box(plan);

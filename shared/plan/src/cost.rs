@@ -4,8 +4,16 @@
 //! `c = clamp(residual + 200 · sigmoid(x), -1000, 1000)`. A waypoint's cell is the cell
 //! containing it, `floor((p - min) / cell)`, clamped to the grid (a waypoint off the grid
 //! reads the nearest border cell). A candidate's cost is the sum over its T waypoints of
-//! `c[t, cell(waypoint_t)]`, accumulated in f64. The plan is the argmin; ties go to the
-//! lowest index, and a NaN cost is never chosen.
+//! `c[t, cell(waypoint_t)]`, accumulated in f64, plus the tie-breaking [`Prior`] when one
+//! is given. The plan is the argmin; ties go to the lowest index, and a NaN cost is never
+//! chosen.
+//!
+//! **The prior** breaks ties toward the ego keeping its speed and curvature: each waypoint
+//! adds `weight · |w[t] - w_prior[t]|₂`, where `w_prior` is the constant-state trajectory
+//! ([`crate::constant_state_spec`], the sampler's candidate 0). It does not depend on the
+//! network, so it adds nothing to the gradient; the max-margin loss adds the same term to
+//! the expert's and the candidates' costs, so the loss and the planner rank alike. With a
+//! flat cost map the plan is the prior itself.
 
 use occ_geom::Grid;
 
@@ -15,6 +23,54 @@ use crate::{Candidates, PlanError, Waypoint};
 pub const OCCUPANCY_WEIGHT: f32 = 200.0;
 /// Costs are clamped to ±this.
 pub const COST_CLAMP: f32 = 1000.0;
+
+/// The prior's default weight, cost per metre per waypoint: 5 % of the occupancy term's
+/// range (200) for a metre of deviation, so a certainly occupied cell still outweighs 20 m
+/// of it. Chosen on the validation logs among 0, 0.3, 1, 3, 6, 10, 15 and 30 (RESULTS.md,
+/// "The planner's prior weight").
+pub const PRIOR_WEIGHT_PER_M: f64 = 10.0;
+
+/// The tie-breaking prior of a frame.
+#[derive(Debug, Clone, Copy)]
+pub struct Prior<'a> {
+    /// One waypoint per horizon: the constant-speed-and-curvature trajectory.
+    pub reference: &'a [Waypoint],
+    /// Cost per metre of distance from the reference, per waypoint (>= 0).
+    pub weight_per_m: f64,
+}
+
+impl Prior<'_> {
+    /// The prior's cost of waypoint `t` at `w` (0 past the reference's end).
+    #[inline]
+    pub fn at(&self, t: usize, w: &Waypoint) -> f64 {
+        self.reference
+            .get(t)
+            .map_or(0.0, |r| self.weight_per_m * w.distance_m(r))
+    }
+
+    /// The prior's cost of a whole trajectory.
+    pub fn trajectory(&self, wps: &[Waypoint]) -> f64 {
+        wps.iter().enumerate().map(|(t, w)| self.at(t, w)).sum()
+    }
+
+    pub(crate) fn check(&self, horizons: usize) -> Result<(), PlanError> {
+        if self.reference.len() != horizons {
+            return Err(PlanError::ShapeMismatch {
+                what: "prior waypoints",
+                expected: horizons,
+                got: self.reference.len(),
+            });
+        }
+        if !(self.weight_per_m.is_finite() && self.weight_per_m >= 0.0) {
+            return Err(PlanError::InvalidConfig {
+                field: "prior weight",
+                value: self.weight_per_m,
+                reason: "must be finite and >= 0",
+            });
+        }
+        crate::check_finite("prior waypoints", self.reference)
+    }
+}
 
 /// Logistic function, in f32.
 #[inline]
@@ -146,6 +202,9 @@ impl CostDims {
 pub enum CostSource<'a> {
     /// A `[T, L, W]` cost map, already clamped.
     Map(&'a [f32]),
+    /// The residual-cost head alone, `[T, L, W]` (clamped to ±1000): the imitation-learning
+    /// baseline's learned cost.
+    Residual(&'a [f32]),
     /// The residual-cost and occupancy-logit heads, both `[T, L, W]`.
     Heads {
         /// Residual cost.
@@ -160,6 +219,7 @@ impl CostSource<'_> {
     pub fn check(&self, dims: &CostDims) -> Result<(), PlanError> {
         match self {
             CostSource::Map(m) => dims.check("cost map", m.len()),
+            CostSource::Residual(r) => dims.check("residual cost", r.len()),
             CostSource::Heads { residual, logits } => {
                 dims.check("residual cost", residual.len())?;
                 dims.check("occupancy logits", logits.len())
@@ -172,6 +232,9 @@ impl CostSource<'_> {
     pub fn at(&self, index: usize) -> f32 {
         match self {
             CostSource::Map(m) => m.get(index).copied().unwrap_or(f32::NAN),
+            CostSource::Residual(r) => r
+                .get(index)
+                .map_or(f32::NAN, |v| v.clamp(-COST_CLAMP, COST_CLAMP)),
             CostSource::Heads { residual, logits } => {
                 match (residual.get(index), logits.get(index)) {
                     (Some(&r), Some(&x)) => cell_cost(r, x),
@@ -199,32 +262,44 @@ pub fn cost_map(
     Ok(())
 }
 
-/// Scores every candidate into `out` (resized to the number of candidates).
+/// Scores every candidate into `out` (resized to the number of candidates), adding the
+/// prior's cost when one is given.
 pub fn score_candidates(
     grid: &Grid,
     costs: CostSource<'_>,
     candidates: &Candidates,
+    prior: Option<Prior<'_>>,
     out: &mut Vec<f64>,
 ) -> Result<(), PlanError> {
     let dims = CostDims::of(grid);
     costs.check(&dims)?;
     dims.check_candidates(candidates)?;
+    if let Some(p) = &prior {
+        p.check(dims.horizons)?;
+    }
     out.clear();
     out.reserve(candidates.len());
     match costs {
-        // Monomorphic loops for the two sources: the match stays out of the inner loop.
+        // Monomorphic loops for the sources: the match stays out of the inner loop.
         CostSource::Map(map) => {
             out.extend(
                 candidates
                     .iter()
-                    .map(|c| candidate_cost(&dims, c, |i| map[i])),
+                    .map(|c| candidate_cost(&dims, c, prior, |i| map[i])),
             );
+        }
+        CostSource::Residual(residual) => {
+            out.extend(candidates.iter().map(|c| {
+                candidate_cost(&dims, c, prior, |i| {
+                    residual[i].clamp(-COST_CLAMP, COST_CLAMP)
+                })
+            }));
         }
         CostSource::Heads { residual, logits } => {
             out.extend(
-                candidates
-                    .iter()
-                    .map(|c| candidate_cost(&dims, c, |i| cell_cost(residual[i], logits[i]))),
+                candidates.iter().map(|c| {
+                    candidate_cost(&dims, c, prior, |i| cell_cost(residual[i], logits[i]))
+                }),
             );
         }
     }
@@ -232,12 +307,19 @@ pub fn score_candidates(
 }
 
 #[inline]
-fn candidate_cost(dims: &CostDims, wps: &[Waypoint], cost: impl Fn(usize) -> f32) -> f64 {
+fn candidate_cost(
+    dims: &CostDims,
+    wps: &[Waypoint],
+    prior: Option<Prior<'_>>,
+    cost: impl Fn(usize) -> f32,
+) -> f64 {
     // Indices are in range: `waypoint_index` clamps to the grid and `t < T`.
-    wps.iter()
+    let map: f64 = wps
+        .iter()
         .enumerate()
         .map(|(t, w)| f64::from(cost(dims.waypoint_index(t, w))))
-        .sum()
+        .sum();
+    map + prior.map_or(0.0, |p| p.trajectory(wps))
 }
 
 /// The cost of one trajectory (for example the expert's) under `costs`.
@@ -291,13 +373,15 @@ pub fn argmin(costs: &[f64]) -> Result<Plan, PlanError> {
     })
 }
 
-/// Scores the candidates and returns the argmin; `scratch` holds the costs afterwards.
+/// Scores the candidates (with the prior, if any) and returns the argmin; `scratch` holds
+/// the costs afterwards.
 pub fn plan(
     grid: &Grid,
     costs: CostSource<'_>,
     candidates: &Candidates,
+    prior: Option<Prior<'_>>,
     scratch: &mut Vec<f64>,
 ) -> Result<Plan, PlanError> {
-    score_candidates(grid, costs, candidates, scratch)?;
+    score_candidates(grid, costs, candidates, prior, scratch)?;
     argmin(scratch)
 }

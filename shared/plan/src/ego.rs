@@ -11,6 +11,9 @@ pub const STOPPED_SPEED_MPS: f64 = 0.2;
 /// Curvatures beyond this magnitude (a 2 m radius) are clamped: a car cannot turn
 /// tighter, so larger values are pose noise.
 pub const MAX_CURVATURE_PER_M: f64 = 0.5;
+/// Slip angles beyond this magnitude (about 17°) are clamped: more is pose noise or a car
+/// sliding.
+pub const MAX_SLIP_RAD: f64 = 0.3;
 
 /// The ego's motion at the present sweep, as the sampler needs it.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -19,6 +22,14 @@ pub struct EgoState {
     pub speed_mps: f64,
     /// Signed path curvature, 1/m; positive turns left (yaw increasing).
     pub curvature_per_m: f64,
+    /// Forward acceleration, m/s² (0 when fewer than three poses gave the state).
+    #[serde(default)]
+    pub accel_mps2: f64,
+    /// Angle of the sensor's velocity from the body's forward axis, radians, positive to the
+    /// left. In a turn a sensor ahead of the rear axle moves into the turn, not along its
+    /// heading: `atan(κ d)` for a sensor `d` ahead of the axle. 0 when stopped.
+    #[serde(default)]
+    pub slip_rad: f64,
 }
 
 impl EgoState {
@@ -33,6 +44,18 @@ impl EgoState {
         if !self.curvature_per_m.is_finite() {
             return Err(PlanError::NonFinite {
                 what: "ego.curvature_per_m",
+                index: 0,
+            });
+        }
+        if !self.accel_mps2.is_finite() {
+            return Err(PlanError::NonFinite {
+                what: "ego.accel_mps2",
+                index: 0,
+            });
+        }
+        if !self.slip_rad.is_finite() {
+            return Err(PlanError::NonFinite {
+                what: "ego.slip_rad",
                 index: 0,
             });
         }
@@ -56,7 +79,9 @@ fn pose_is_finite(p: &Pose) -> bool {
 /// one the present (at least 2; 3 give a second-order estimate, more are used for the
 /// curvature only). Positions are taken in the present sensor frame; the speed is the
 /// forward (+y) component of the velocity (second-order backward difference over the
-/// last three samples, first-order with two). The curvature is the yaw change from the
+/// last three samples, first-order with two), the acceleration its second difference over
+/// the same three samples (0 with two), the slip the direction of the velocity (the same
+/// difference of x) from +y, clamped to ±[`MAX_SLIP_RAD`]. The curvature is the yaw change from the
 /// first to the last sample over the distance travelled along the samples, 0 when the
 /// speed is under [`STOPPED_SPEED_MPS`], clamped to ±[`MAX_CURVATURE_PER_M`].
 pub fn ego_state_from_poses(samples: &[(i64, Pose)]) -> Result<EgoState, PlanError> {
@@ -102,15 +127,28 @@ pub fn ego_state_from_poses(samples: &[(i64, Pose)]) -> Result<EgoState, PlanErr
         })
         .collect();
     let n = local.len();
-    let vy = match local.get(n.saturating_sub(3)..) {
-        Some([(t0, _, y0, _), (t1, _, y1, _), (t2, _, y2, _)]) => {
-            // Second-order backward difference on an uneven grid.
+    let (vx, vy, accel_mps2) = match local.get(n.saturating_sub(3)..) {
+        Some([(t0, x0, y0, _), (t1, x1, y1, _), (t2, x2, y2, _)]) => {
+            // Second-order backward difference on an uneven grid, and the second
+            // difference.
             let (h1, h2) = (t1 - t0, t2 - t1);
-            y2 * (2.0 * h2 + h1) / (h2 * (h1 + h2)) - y1 * (h1 + h2) / (h1 * h2)
-                + y0 * h2 / (h1 * (h1 + h2))
+            let d1 = |p0: f64, p1: f64, p2: f64| {
+                p2 * (2.0 * h2 + h1) / (h2 * (h1 + h2)) - p1 * (h1 + h2) / (h1 * h2)
+                    + p0 * h2 / (h1 * (h1 + h2))
+            };
+            let a = 2.0 * (y2 / (h2 * (h1 + h2)) - y1 / (h1 * h2) + y0 / (h1 * (h1 + h2)));
+            (d1(*x0, *x1, *x2), d1(*y0, *y1, *y2), a)
         }
-        Some([(t0, _, y0, _), (t1, _, y1, _)]) => (y1 - y0) / (t1 - t0),
-        _ => 0.0,
+        Some([(t0, x0, y0, _), (t1, x1, y1, _)]) => {
+            ((x1 - x0) / (t1 - t0), (y1 - y0) / (t1 - t0), 0.0)
+        }
+        _ => (0.0, 0.0, 0.0),
+    };
+    // x is to the right, a positive slip to the left
+    let slip_rad = if vy >= STOPPED_SPEED_MPS {
+        (-vx).atan2(vy).clamp(-MAX_SLIP_RAD, MAX_SLIP_RAD)
+    } else {
+        0.0
     };
     let path_m: f64 = local
         .windows(2)
@@ -129,6 +167,8 @@ pub fn ego_state_from_poses(samples: &[(i64, Pose)]) -> Result<EgoState, PlanErr
     Ok(EgoState {
         speed_mps: vy,
         curvature_per_m,
+        accel_mps2,
+        slip_rad,
     })
 }
 
@@ -203,6 +243,36 @@ mod tests {
         let (cx, cy) = (5.0 - r * h0.cos(), 3.0 - r * h0.sin());
         let h = h0 + th;
         pose_from_xyz_yaw(cx + r * h.cos(), cy + r * h.sin(), 1.8, h)
+    }
+
+    #[test]
+    fn a_sensor_ahead_of_the_axle_slips_into_the_turn_and_the_prior_follows_it() {
+        // The rear axle on a circle of 7.5 m (left), the sensor 0.7 m ahead of it.
+        let (r, v, d) = (7.5, 3.0, 0.7);
+        let sensor_at = |t: f64| on_circle(r, v, t) * occ_geom::pose_from_xyz_yaw(0.0, d, 0.0, 0.0);
+        let samples: Vec<(i64, Pose)> = [-0.2, -0.1, 0.0]
+            .iter()
+            .map(|&t| ((t * 1e9) as i64, sensor_at(t)))
+            .collect();
+        let s = ego_state_from_poses(&samples).unwrap();
+        let slip = (d / r).atan();
+        assert!((s.slip_rad - slip).abs() < 2e-3, "{s:?} vs {slip}");
+        // The prior starts along the velocity: after 1 s it is where the sensor is.
+        let prior = crate::constant_state_trajectory(&s, &[0.0, 1.0, 2.0]);
+        let t0_ns = 0;
+        let expert = expert_trajectory(
+            |t| Some(sensor_at(t as f64 * 1e-9)),
+            t0_ns,
+            &[0, 1_000_000_000, 2_000_000_000],
+        )
+        .unwrap();
+        for (p, e) in prior.iter().zip(&expert) {
+            assert!(p.distance_m(e) < 0.05, "{p:?} vs {e:?}");
+            assert!((p.heading_rad - e.heading_rad).abs() < 0.01);
+        }
+        // Without the slip the path would miss by about 0.3 m after a second.
+        let unslipped = crate::constant_state_trajectory(&EgoState { slip_rad: 0.0, ..s }, &[1.0]);
+        assert!(unslipped[0].distance_m(&expert[1]) > 0.2);
     }
 
     #[test]

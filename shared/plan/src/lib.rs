@@ -6,7 +6,8 @@
 //! - [`ego_state_from_poses`], [`ego_state_at`], [`expert_trajectory`]: ego state and
 //!   expert waypoints from logged `world_from_sensor` poses.
 //! - [`cost_map`], [`score_candidates`], [`plan`]: `c = clamp(residual + 200 σ(x), ±1000)`
-//!   summed at the waypoint cells; argmin with ties to the lowest index.
+//!   summed at the waypoint cells, plus the tie-breaking [`Prior`] toward keeping the
+//!   current speed and curvature; argmin with ties to the lowest index.
 //! - [`max_margin_loss`] with the L2 or freespace-guided [`Margin`], its sparse gradient
 //!   and the chain rule into both heads ([`cost_backward_sparse`]).
 //! - [`PlanningMetrics`]: L2, point and box collision at 1, 2, 3 s.
@@ -31,12 +32,12 @@ mod trajectory;
 
 pub use bank::{BANK_VERSION, Bank, BankConfig, Bucket, build_bank, build_bank_with};
 pub use cost::{
-    COST_CLAMP, CostDims, CostSource, OCCUPANCY_WEIGHT, Plan, argmin, cell_cost, cell_cost_grad,
-    cost_map, plan, score_candidates, sigmoid, trajectory_cost,
+    COST_CLAMP, CostDims, CostSource, OCCUPANCY_WEIGHT, PRIOR_WEIGHT_PER_M, Plan, Prior, argmin,
+    cell_cost, cell_cost_grad, cost_map, plan, score_candidates, sigmoid, trajectory_cost,
 };
 pub use ego::{
-    EgoState, MAX_CURVATURE_PER_M, STOPPED_SPEED_MPS, ego_state_at, ego_state_from_poses,
-    expert_trajectory,
+    EgoState, MAX_CURVATURE_PER_M, MAX_SLIP_RAD, STOPPED_SPEED_MPS, ego_state_at,
+    ego_state_from_poses, expert_trajectory,
 };
 pub use error::PlanError;
 pub use fresnel::fresnel;
@@ -48,9 +49,10 @@ pub use metrics::{
     Footprint, PlanningMeans, PlanningMetrics, PlanningReport, SampleOutcome, box_collides,
     boxes_in_reference, point_collides, quad_contains, quads_overlap,
 };
-pub use rng::SplitMix64;
+pub use rng::{SplitMix64, frame_seed};
 pub use sampler::{
-    CandidateSpec, Sampler, SamplerConfig, Shape, evaluate_specs, sample_candidates, sample_specs,
+    CandidateSpec, SPEED_WINDOW_MPS, Sampler, SamplerConfig, Shape, constant_state_spec,
+    constant_state_trajectory, evaluate_specs, sample_candidates, sample_specs,
 };
 pub use trajectory::{
     Candidates, FINE_STEP_S, Trajectory, Waypoint, check_finite, fine_stamps_s, horizon_stamps_s,

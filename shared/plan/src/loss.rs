@@ -4,7 +4,11 @@
 //! map at the expert's waypoint cell t, `C_k[t]` at candidate k's, and the margin
 //! `m_k[t] = |w_k[t] - w_e[t]|₂ (+ 200 if w_k[t] is not in observed future freespace,
 //! for the freespace-guided variant; a waypoint off the grid counts as not observed
-//! free)`. The max goes to the lowest index among ties.
+//! free)`. The max goes to the lowest index among ties. With the planner's tie-breaking
+//! [`Prior`], `C` at waypoint t is the cost map's value plus the prior's
+//! `weight · |w[t] - w_prior[t]|₂`, for the expert and the candidates alike, so the loss
+//! ranks candidates as the planner does; the prior is constant in the network's outputs and
+//! changes only which candidate is the maximiser.
 //!
 //! `dL/dc` is sparse: for each t whose term of the maximising candidate is positive,
 //! +1 at the expert's cell and -1 at the candidate's cell (both at horizon t). At a
@@ -14,7 +18,7 @@
 use occ_geom::Grid;
 
 use crate::cost::{CostDims, cell_cost_grad};
-use crate::{Candidates, CostSource, PlanError, Waypoint, check_finite};
+use crate::{Candidates, CostSource, PlanError, Prior, Waypoint, check_finite};
 
 /// Extra margin where a candidate waypoint is not in observed freespace.
 pub const FREESPACE_MARGIN: f64 = 200.0;
@@ -105,7 +109,7 @@ impl MaxMarginLoss {
     }
 }
 
-/// The max-margin loss of one sample.
+/// The max-margin loss of one sample, with the planner's prior when one is given.
 ///
 /// `expert` has one waypoint per horizon; the candidates' stamps must be the grid's
 /// horizons. NaN waypoints are errors; NaN costs propagate into the loss.
@@ -115,6 +119,7 @@ pub fn max_margin_loss(
     expert: &[Waypoint],
     candidates: &Candidates,
     margin: Margin<'_>,
+    prior: Option<Prior<'_>>,
 ) -> Result<MaxMarginLoss, PlanError> {
     let dims = CostDims::of(grid);
     costs.check(&dims)?;
@@ -136,6 +141,9 @@ pub fn max_margin_loss(
         return Err(PlanError::NoCandidates);
     }
     check_finite("expert waypoints", expert)?;
+    if let Some(p) = &prior {
+        p.check(dims.horizons)?;
+    }
     if let Some(i) = candidates.waypoints().iter().position(|w| !w.is_finite()) {
         return Err(PlanError::NonFinite {
             what: "candidate waypoints",
@@ -151,9 +159,12 @@ pub fn max_margin_loss(
         .enumerate()
         .map(|(t, w)| dims.waypoint_index(t, w))
         .collect();
+    let prior_at = |t: usize, w: &Waypoint| prior.map_or(0.0, |p| p.at(t, w));
     let expert_costs: Vec<f64> = expert_cells
         .iter()
-        .map(|&i| f64::from(costs.at(i)))
+        .zip(expert)
+        .enumerate()
+        .map(|(t, (&i, w))| f64::from(costs.at(i)) + prior_at(t, w))
         .collect();
 
     let term = |t: usize, w: &Waypoint, e: &Waypoint| -> (f64, usize) {
@@ -167,7 +178,10 @@ pub fn max_margin_loss(
                 m += FREESPACE_MARGIN;
             }
         }
-        let v = expert_costs.get(t).copied().unwrap_or(f64::NAN) - f64::from(costs.at(idx)) + m;
+        let v = expert_costs.get(t).copied().unwrap_or(f64::NAN)
+            - f64::from(costs.at(idx))
+            - prior_at(t, w)
+            + m;
         (v.max(0.0), idx)
     };
 

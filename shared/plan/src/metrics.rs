@@ -9,15 +9,18 @@
 //!   the grid collides with nothing) lies inside a box as a centre-sampling rasterizer
 //!   would mark it: the cell's centre is inside the box footprint (closed). This is the
 //!   raster test without building the raster.
-//! - **Box collision**: the ego footprint (1.6 m wide, 2.5 m ahead of and 1.5 m behind
-//!   the sensor origin) posed at the waypoint's (x, y, heading) overlaps a box footprint,
+//! - **Box collision**: the ego footprint (the grid's `ego_box`, [`Footprint::of_grid`]:
+//!   one value with the voxelizer's filter and the critic's footprint; the paper's 1.6 m
+//!   wide, 2.5 m ahead of and 1.5 m behind the sensor origin in the reference profile, the
+//!   simulated 1.9 m car in the cpu profile) posed at the waypoint's (x, y, heading)
+//!   overlaps a box footprint,
 //!   decided exactly with the separating-axis theorem on the two rectangles. Closed
 //!   sets: footprints that only touch count as overlapping.
 //! - **Exclusion**: at a horizon where the expert's own footprint overlaps a box, that
 //!   sample leaves both collision rates at that horizon (L2 keeps it).
 //! - A plan or expert with non-finite waypoints is skipped and counted.
 
-use occ_geom::{Grid, ObjectBox, Pose};
+use occ_geom::{EgoBox, Grid, ObjectBox, Pose};
 use serde::Serialize;
 
 use crate::cost::CostDims;
@@ -28,6 +31,9 @@ use crate::{PlanError, Waypoint};
 pub struct Footprint {
     /// Full width, metres.
     pub width_m: f64,
+    /// Lateral offset of the footprint's centre line from the sensor origin (+x right),
+    /// metres.
+    pub centre_x_m: f64,
     /// Extent ahead of the sensor origin, metres.
     pub front_m: f64,
     /// Extent behind the sensor origin, metres.
@@ -38,19 +44,36 @@ impl Footprint {
     /// ALGORITHMS.md §7: 1.6 m wide, 4.0 m long, 2.5 m ahead and 1.5 m behind.
     pub const EGO: Footprint = Footprint {
         width_m: 1.6,
+        centre_x_m: 0.0,
         front_m: 2.5,
         rear_m: 1.5,
     };
+
+    /// The footprint of an ego box (sensor frame: x right, y forward).
+    pub fn of_box(ego: &EgoBox) -> Footprint {
+        Footprint {
+            width_m: ego.x_max_m - ego.x_min_m,
+            centre_x_m: 0.5 * (ego.x_min_m + ego.x_max_m),
+            front_m: ego.y_max_m,
+            rear_m: -ego.y_min_m,
+        }
+    }
+
+    /// The footprint of the grid's ego box, the one value for the ego's extent.
+    pub fn of_grid(grid: &Grid) -> Footprint {
+        Footprint::of_box(&grid.config().ego_box)
+    }
 
     /// The four corners (x, y) in the reference frame, posed at the waypoint,
     /// counter-clockwise.
     pub fn corners(&self, at: &Waypoint) -> [[f64; 2]; 4] {
         let hw = 0.5 * self.width_m;
+        let (left, right) = (self.centre_x_m - hw, self.centre_x_m + hw);
         let local = [
-            (-hw, -self.rear_m),
-            (hw, -self.rear_m),
-            (hw, self.front_m),
-            (-hw, self.front_m),
+            (left, -self.rear_m),
+            (right, -self.rear_m),
+            (right, self.front_m),
+            (left, self.front_m),
         ];
         let (s, c) = at.heading_rad.sin_cos();
         local.map(|(x, y)| [at.x_m + c * x - s * y, at.y_m + s * x + c * y])
@@ -185,7 +208,7 @@ pub struct PlanningMetrics {
 
 impl PlanningMetrics {
     /// Metrics at 1, 2 and 3 s, found among the grid's horizons (waypoints 2, 4, 6 for
-    /// the 0.5 s horizons of both profiles).
+    /// the 0.5 s horizons of both profiles), with the grid's ego footprint.
     pub fn new(grid: &Grid) -> Result<Self, PlanError> {
         let hs = &grid.config().horizons_ms;
         let mut indices = Vec::new();
@@ -203,7 +226,7 @@ impl PlanningMetrics {
         Ok(Self::with_horizons(
             indices,
             vec![1.0, 2.0, 3.0],
-            Footprint::EGO,
+            Footprint::of_grid(grid),
         ))
     }
 

@@ -42,6 +42,14 @@ impl SplitMix64 {
     }
 }
 
+/// The seed of the candidates of sweep `sweep_id`: the first SplitMix64 output of
+/// `seed ^ (sweep_id * 0x9E3779B97F4A7C15)`. Keyed by the sweep id, so a replay draws the same
+/// candidates for the same frame whatever the timing, and consecutive frames draw different
+/// sets; the scorer and `occ eval`'s reference rows draw alike.
+pub fn frame_seed(seed: u64, sweep_id: u64) -> u64 {
+    SplitMix64::new(seed ^ sweep_id.wrapping_mul(0x9E37_79B9_7F4A_7C15)).next_u64()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -15,12 +15,39 @@
 //!   heading `π (u² - u₀²)/2`. (The published code enters at `|κ₀|/π` in units of
 //!   length, a slip; here the entry curvature matches.)
 //!
+//! - occ's defaults widen both at speed: circles draw their curvature from a window of
+//!   ±2 m/s² lateral acceleration around κ₀ (`κ₀ ± 2 / v₀²`), and the clothoid scale's upper
+//!   bound grows to the spiral of 0.25 m/s³ lateral jerk (`sqrt(π v₀³ / 0.25)`, 497 m at 27 m/s
+//!   where the paper stops at 80 m), so a highway curve is followed, entered and left;
+//! - **relaxing clothoid** (occ's addition, a turn's exit): the same spiral entered at
+//!   `u = -u₀` and mirrored to the side of κ₀, so the path starts with the ego's curvature
+//!   and unwinds toward straight at the same rate (past straight it curves the other way).
+//!
+//! Every path starts along the ego's velocity, which a sensor ahead of the rear axle does not
+//! point along in a turn ([`EgoState::slip_rad`], `atan(κ d)`: 5° for the simulated lidar
+//! 0.7 m ahead in a 7.5 m turn, 0.3 m of lateral error after a second): the path is rotated
+//! by the slip, the headings stay the body's.
+//!
 //! Arc length: `s(t) = v t + a t²/2` until the speed reaches 0, then constant (the
 //! **fix**: the published code lets braking candidates run backwards).
 //!
+//! Speeds: the ego's current speed with probability `keep_speed_prob` (occ: 0.5, with the
+//! acceleration drawn within ±1.5 m/s² of the ego's, `accel_window_mps2`), else uniform in
+//! `[0, speed_max_mps)` (the paper) or, with `speed_window_mps = w > 0` (occ's default),
+//! uniform in `[max(0, v₀ - w), max(speed_max_mps, v₀ + w))`: the paper's range for urban
+//! speeds, and a window around the ego's speed where it drives faster (the highway's 27 m/s
+//! is outside the paper's 0-15 m/s).
+//!
+//! **The prior candidate** ([`SamplerConfig::prior_first`], occ's default): candidate 0 is
+//! [`constant_state_spec`], the ego keeping its speed and curvature (no draw). It is the
+//! reference of the planner's tie-breaking [`crate::Prior`], so with a flat cost the plan is
+//! this candidate.
+//!
 //! Draws: one SplitMix64 stream seeded with the caller's seed, exactly six uniform draws
-//! per candidate in this order: acceleration, keep-speed coin, speed, shape, clothoid
-//! scale, mirror coin. So candidate `i` of a seed is the same whatever the count asked for.
+//! per drawn candidate in this order: acceleration, keep-speed coin, speed, shape, clothoid
+//! scale, mirror coin (the clothoid's tighten/relax choice is the position of the shape draw
+//! within the clothoid interval). So drawn candidate `i` of a seed is the same whatever the
+//! count asked for; with the prior first it is candidate `i + 1`.
 
 use serde::{Deserialize, Serialize};
 
@@ -28,7 +55,8 @@ use crate::fresnel::fresnel;
 use crate::rng::SplitMix64;
 use crate::{Candidates, EgoState, PlanError, Waypoint, wrap_angle_rad};
 
-/// Sampler parameters; [`Default`] is the paper's.
+/// Sampler parameters; [`SamplerConfig::paper`] is the paper's, [`Default`] occ's (the
+/// paper's plus the speed window, relaxing clothoids and the prior candidate).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SamplerConfig {
@@ -50,10 +78,48 @@ pub struct SamplerConfig {
     pub clothoid_scale_max_m: f64,
     /// Probability of mirroring a candidate left-right.
     pub mirror_prob: f64,
+    /// Half-width of the speed window around the ego's speed, m/s; 0 draws from
+    /// `[0, speed_max_mps)` as the paper does.
+    #[serde(default)]
+    pub speed_window_mps: f64,
+    /// Probability that a clothoid relaxes the ego's curvature instead of tightening it.
+    #[serde(default)]
+    pub clothoid_relax_prob: f64,
+    /// Candidate 0 is the constant-speed-and-curvature prior ([`constant_state_spec`]).
+    #[serde(default)]
+    pub prior_first: bool,
+    /// Circles: curvature uniform in `κ₀ ± a / max(v₀², 1)` (a window of lateral
+    /// acceleration `a` around the ego's curvature, drawn with the clothoid-scale draw, which
+    /// a circle does not use); 0 keeps the paper's single circle of curvature κ₀ (at least
+    /// `min_circle_curvature_per_m` in magnitude).
+    #[serde(default)]
+    pub circle_lateral_accel_mps2: f64,
+    /// Clothoids: the scale's upper bound grows to `sqrt(π v₀³ / j)`, the spiral whose
+    /// lateral jerk at the ego's speed is `j`, where that exceeds `clothoid_scale_max_m`
+    /// (the paper's 6-80 m spirals are sharp at highway speeds); 0 keeps the paper's bound.
+    #[serde(default)]
+    pub clothoid_jerk_mps3: f64,
+    /// Candidates that keep the ego's speed draw their acceleration from `a₀ ± w` around the
+    /// ego's (clamped to the acceleration bounds) instead of the whole range; 0 keeps the
+    /// paper's uniform acceleration for them too.
+    #[serde(default)]
+    pub accel_window_mps2: f64,
 }
 
-impl Default for SamplerConfig {
-    fn default() -> Self {
+/// occ's speed window, m/s: with accelerations of ±5 m/s² over 3 s the drawn speeds reach
+/// 15 m/s either side of the ego's.
+pub const SPEED_WINDOW_MPS: f64 = 10.0;
+/// occ's window of lateral acceleration for circles, m/s².
+pub const CIRCLE_LATERAL_ACCEL_MPS2: f64 = 1.0;
+/// occ's acceleration window around the ego's, m/s².
+pub const ACCEL_WINDOW_MPS2: f64 = 1.5;
+/// occ's gentlest clothoid, as lateral jerk at the ego's speed, m/s³.
+pub const CLOTHOID_JERK_MPS3: f64 = 0.25;
+
+impl SamplerConfig {
+    /// ALGORITHMS.md §6 as the paper has it: speeds U(0, 15) m/s, clothoids that only
+    /// tighten, no prior candidate.
+    pub fn paper() -> Self {
         Self {
             accel_min_mps2: -5.0,
             accel_max_mps2: 5.0,
@@ -64,6 +130,31 @@ impl Default for SamplerConfig {
             clothoid_scale_min_m: 6.0,
             clothoid_scale_max_m: 80.0,
             mirror_prob: 0.5,
+            speed_window_mps: 0.0,
+            clothoid_relax_prob: 0.0,
+            prior_first: false,
+            circle_lateral_accel_mps2: 0.0,
+            clothoid_jerk_mps3: 0.0,
+            accel_window_mps2: 0.0,
+        }
+    }
+}
+
+impl Default for SamplerConfig {
+    /// The paper's, with a speed window of [`SPEED_WINDOW_MPS`] around the ego's speed, half
+    /// the clothoids relaxing, and the prior candidate first.
+    fn default() -> Self {
+        Self {
+            mirror_prob: 0.0,
+            keep_speed_prob: 0.5,
+            shape_probs: [0.2, 0.4, 0.4],
+            speed_window_mps: SPEED_WINDOW_MPS,
+            circle_lateral_accel_mps2: CIRCLE_LATERAL_ACCEL_MPS2,
+            clothoid_jerk_mps3: CLOTHOID_JERK_MPS3,
+            accel_window_mps2: ACCEL_WINDOW_MPS2,
+            clothoid_relax_prob: 0.5,
+            prior_first: true,
+            ..Self::paper()
         }
     }
 }
@@ -96,8 +187,19 @@ impl SamplerConfig {
             ));
         }
         for (field, v) in [
+            ("speed_window_mps", self.speed_window_mps),
+            ("circle_lateral_accel_mps2", self.circle_lateral_accel_mps2),
+            ("clothoid_jerk_mps3", self.clothoid_jerk_mps3),
+            ("accel_window_mps2", self.accel_window_mps2),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(field, v, "must be finite and >= 0"));
+            }
+        }
+        for (field, v) in [
             ("keep_speed_prob", self.keep_speed_prob),
             ("mirror_prob", self.mirror_prob),
+            ("clothoid_relax_prob", self.clothoid_relax_prob),
             ("shape_probs", self.shape_probs[0]),
             ("shape_probs", self.shape_probs[1]),
             ("shape_probs", self.shape_probs[2]),
@@ -144,15 +246,17 @@ pub enum Shape {
         /// Signed curvature, 1/m.
         curvature_per_m: f64,
     },
-    /// A clothoid (Euler spiral) entered at the ego's curvature.
+    /// A clothoid (Euler spiral) entered at the ego's curvature: tightening (`entry_u ≥ 0`)
+    /// or relaxing (`entry_u < 0`, the spiral run from `-u₀` toward 0).
     Clothoid {
         /// Scale α, metres: curvature `π σ / α²` at spiral arc σ.
         scale_m: f64,
-        /// Fresnel argument at entry, `u₀ = σ₀ / α`.
+        /// Fresnel argument at entry, `u₀ = σ₀ / α` (negated for a relaxing clothoid).
         entry_u: f64,
         /// Fresnel integrals at entry, `(C(u₀), S(u₀))`.
         entry_cs: (f64, f64),
-        /// +1 turns left, -1 right.
+        /// +1 turns left at the growing end of the spiral, -1 right (a relaxing clothoid
+        /// of a left-turning ego has -1: it starts on the spiral's negative branch).
         turn_sign: f64,
     },
 }
@@ -169,6 +273,10 @@ pub struct CandidateSpec {
     pub accel_mps2: f64,
     /// Mirrored left-right.
     pub mirrored: bool,
+    /// The path starts along the ego's velocity, this angle left of its forward axis
+    /// ([`EgoState::slip_rad`]); headings stay the body's.
+    #[serde(default)]
+    pub slip_rad: f64,
 }
 
 impl CandidateSpec {
@@ -216,11 +324,44 @@ impl CandidateSpec {
             }
         };
         let sign = if self.mirrored { -1.0 } else { 1.0 };
-        Waypoint::new(sign * -l, f, wrap_angle_rad(sign * h))
+        let l = sign * l;
+        if self.slip_rad == 0.0 {
+            return Waypoint::new(-l, f, wrap_angle_rad(sign * h));
+        }
+        // the path's frame is the velocity's: rotated by the slip from the body's
+        let (sb, cb) = self.slip_rad.sin_cos();
+        let (fwd, left) = (cb * f - sb * l, sb * f + cb * l);
+        Waypoint::new(-left, fwd, wrap_angle_rad(sign * h))
     }
 }
 
-/// Draws `count` candidate specs for this ego state into `out` (cleared first).
+/// The prior: the ego keeping its current speed (never negative) and curvature for the
+/// whole horizon, a circle (a line when the curvature is exactly 0) at zero acceleration.
+pub fn constant_state_spec(ego: &EgoState) -> CandidateSpec {
+    let k0 = ego.curvature_per_m;
+    CandidateSpec {
+        shape: if k0 == 0.0 {
+            Shape::Line
+        } else {
+            Shape::Circle {
+                curvature_per_m: k0,
+            }
+        },
+        speed_mps: ego.speed_mps.max(0.0),
+        accel_mps2: 0.0,
+        mirrored: false,
+        slip_rad: ego.slip_rad,
+    }
+}
+
+/// The prior's waypoints at `stamps_s` ([`constant_state_spec`] evaluated there).
+pub fn constant_state_trajectory(ego: &EgoState, stamps_s: &[f64]) -> Vec<Waypoint> {
+    let spec = constant_state_spec(ego);
+    stamps_s.iter().map(|&t| spec.waypoint_at(t)).collect()
+}
+
+/// Draws `count` candidate specs for this ego state into `out` (cleared first); with
+/// [`SamplerConfig::prior_first`] the first of them is [`constant_state_spec`].
 pub fn sample_specs(
     config: &SamplerConfig,
     ego: &EgoState,
@@ -234,34 +375,74 @@ pub fn sample_specs(
     out.reserve(count);
     let mut rng = SplitMix64::new(seed);
     let k0 = ego.curvature_per_m;
+    let v0 = ego.speed_mps.max(0.0);
     let side = if k0 < 0.0 { -1.0 } else { 1.0 };
     let circle_k = side * k0.abs().max(config.min_circle_curvature_per_m);
-    let [p_line, p_circle, _] = config.shape_probs;
-    for _ in 0..count {
-        let accel_mps2 = rng.uniform(config.accel_min_mps2, config.accel_max_mps2);
+    let [p_line, p_circle, p_clothoid] = config.shape_probs;
+    let circle_window = config.circle_lateral_accel_mps2 / (v0 * v0).max(1.0);
+    let scale_max_m = if config.clothoid_jerk_mps3 > 0.0 {
+        config
+            .clothoid_scale_max_m
+            .max((std::f64::consts::PI * v0.powi(3) / config.clothoid_jerk_mps3).sqrt())
+    } else {
+        config.clothoid_scale_max_m
+    };
+    let (speed_lo, speed_hi) = if config.speed_window_mps > 0.0 {
+        (
+            (v0 - config.speed_window_mps).max(0.0),
+            config.speed_max_mps.max(v0 + config.speed_window_mps),
+        )
+    } else {
+        (0.0, config.speed_max_mps)
+    };
+    let drawn = if config.prior_first && count > 0 {
+        out.push(constant_state_spec(ego));
+        count - 1
+    } else {
+        count
+    };
+    let a0 = ego
+        .accel_mps2
+        .clamp(config.accel_min_mps2, config.accel_max_mps2);
+    for _ in 0..drawn {
+        let accel_u = rng.unit();
         let keep = rng.unit() < config.keep_speed_prob;
-        let drawn_speed = rng.uniform(0.0, config.speed_max_mps);
-        let shape_u = rng.unit();
-        let scale_m = rng.uniform(config.clothoid_scale_min_m, config.clothoid_scale_max_m);
-        let mirrored = rng.unit() < config.mirror_prob;
-        let speed_mps = if keep {
-            ego.speed_mps.max(0.0)
+        let accel_mps2 = if keep && config.accel_window_mps2 > 0.0 {
+            (a0 + (2.0 * accel_u - 1.0) * config.accel_window_mps2)
+                .clamp(config.accel_min_mps2, config.accel_max_mps2)
         } else {
-            drawn_speed
+            config.accel_min_mps2 + (config.accel_max_mps2 - config.accel_min_mps2) * accel_u
         };
+        let drawn_speed = rng.uniform(speed_lo, speed_hi);
+        let shape_u = rng.unit();
+        let scale_u = rng.unit();
+        let scale_m =
+            config.clothoid_scale_min_m + (scale_max_m - config.clothoid_scale_min_m) * scale_u;
+        let mirrored = rng.unit() < config.mirror_prob;
+        let speed_mps = if keep { v0 } else { drawn_speed };
         let shape = if shape_u < p_line {
             Shape::Line
         } else if shape_u < p_line + p_circle {
-            Shape::Circle {
-                curvature_per_m: circle_k,
-            }
+            let curvature_per_m = if circle_window > 0.0 {
+                k0 + (2.0 * scale_u - 1.0) * circle_window
+            } else {
+                circle_k
+            };
+            Shape::Circle { curvature_per_m }
         } else {
-            let entry_u = k0.abs() * scale_m / std::f64::consts::PI;
+            let u0 = k0.abs() * scale_m / std::f64::consts::PI;
+            // where the draw falls within the clothoid interval picks tighten or relax
+            let within = (shape_u - p_line - p_circle) / p_clothoid.max(f64::MIN_POSITIVE);
+            let (entry_u, turn_sign) = if within < config.clothoid_relax_prob {
+                (-u0, -side)
+            } else {
+                (u0, side)
+            };
             Shape::Clothoid {
                 scale_m,
                 entry_u,
                 entry_cs: fresnel(entry_u),
-                turn_sign: side,
+                turn_sign,
             }
         };
         out.push(CandidateSpec {
@@ -269,6 +450,7 @@ pub fn sample_specs(
             speed_mps,
             accel_mps2,
             mirrored,
+            slip_rad: ego.slip_rad,
         });
     }
     Ok(())
@@ -328,7 +510,7 @@ impl Sampler {
     }
 }
 
-/// One-shot: `count` candidates (paper configuration) at `stamps_s`.
+/// One-shot: `count` candidates (occ's default configuration) at `stamps_s`.
 pub fn sample_candidates(
     ego: &EgoState,
     count: usize,

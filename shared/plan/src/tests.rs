@@ -94,6 +94,7 @@ fn ego(speed_mps: f64, curvature_per_m: f64) -> EgoState {
     EgoState {
         speed_mps,
         curvature_per_m,
+        ..EgoState::default()
     }
 }
 
@@ -168,7 +169,7 @@ fn arc_length_never_runs_backwards() {
 
 #[test]
 fn sampler_distributions_follow_the_paper() {
-    let mut s = Sampler::new(SamplerConfig::default()).unwrap();
+    let mut s = Sampler::new(SamplerConfig::paper()).unwrap();
     let mut out = Candidates::default();
     let n = 20_000;
     s.sample_into(&ego(7.25, 0.0), n, 5, &[0.0, 3.0], &mut out)
@@ -205,7 +206,7 @@ fn circles_and_clothoids_have_the_right_geometry() {
     let k0 = 0.05;
     let mut s = Sampler::new(SamplerConfig {
         mirror_prob: 0.0,
-        ..SamplerConfig::default()
+        ..SamplerConfig::paper()
     })
     .unwrap();
     let mut out = Candidates::default();
@@ -258,6 +259,250 @@ fn circles_and_clothoids_have_the_right_geometry() {
         }
     }
     assert!(checked[0] > 10 && checked[1] > 10, "{checked:?}");
+}
+
+/// Heading-derived curvature of a spec at arc time `t_s` (central differences).
+fn curvature_at(spec: &CandidateSpec, t_s: f64) -> f64 {
+    let dt = 1e-4;
+    let (p0, p1) = (spec.waypoint_at(t_s - dt), spec.waypoint_at(t_s + dt));
+    wrap_angle_rad(p1.heading_rad - p0.heading_rad)
+        / (spec.arc_length_m(t_s + dt) - spec.arc_length_m(t_s - dt))
+}
+
+#[test]
+fn relaxing_clothoids_start_at_the_ego_curvature_and_unwind() {
+    for k0 in [0.05, -0.03] {
+        let mut s = Sampler::new(SamplerConfig {
+            mirror_prob: 0.0,
+            shape_probs: [0.0, 0.0, 1.0],
+            clothoid_relax_prob: 1.0,
+            prior_first: false,
+            ..SamplerConfig::default()
+        })
+        .unwrap();
+        let mut out = Candidates::default();
+        s.sample_into(&ego(10.0, k0), 200, 4, &[0.0], &mut out)
+            .unwrap();
+        let mut checked = 0;
+        for spec in s.specs() {
+            let Shape::Clothoid { scale_m, .. } = spec.shape else {
+                panic!("only clothoids were asked for: {spec:?}");
+            };
+            if spec.speed_mps < 1.0 || spec.accel_mps2 < 0.0 {
+                continue;
+            }
+            // Heading follows the direction of motion.
+            let (q0, q1) = (spec.waypoint_at(0.5 - 1e-4), spec.waypoint_at(0.5 + 1e-4));
+            let dir = (q1.y_m - q0.y_m).atan2(q1.x_m - q0.x_m) - std::f64::consts::FRAC_PI_2;
+            assert!(wrap_angle_rad(dir - spec.waypoint_at(0.5).heading_rad).abs() < 1e-5);
+            // Starts at k0 and moves toward zero at the spiral's rate π / α².
+            assert!((curvature_at(spec, 1e-3) - k0).abs() < 1e-3, "{spec:?}");
+            let s_mid = spec.arc_length_m(0.5);
+            let expect = k0 - k0.signum() * PI * s_mid / (scale_m * scale_m);
+            let got = curvature_at(spec, 0.5);
+            assert!((got - expect).abs() < 1e-4, "{got} vs {expect}");
+            checked += 1;
+        }
+        assert!(checked > 20, "{checked}");
+    }
+    // The default draws both kinds, about half each.
+    let mut s = Sampler::new(SamplerConfig::default()).unwrap();
+    let mut out = Candidates::default();
+    s.sample_into(&ego(8.0, 0.02), 20_000, 6, &[0.0], &mut out)
+        .unwrap();
+    let (relax, tighten) = s.specs().iter().fold((0, 0), |(r, t), sp| match sp.shape {
+        Shape::Clothoid { entry_u, .. } if entry_u < 0.0 => (r + 1, t),
+        Shape::Clothoid { .. } => (r, t + 1),
+        _ => (r, t),
+    });
+    let frac = f64::from(relax) / f64::from(relax + tighten);
+    assert!((frac - 0.5).abs() < 0.03, "{frac}");
+}
+
+#[test]
+fn speeds_are_drawn_around_the_ego_speed() {
+    let mut s = Sampler::new(SamplerConfig::default()).unwrap();
+    let mut out = Candidates::default();
+    for (v0, lo, hi) in [(27.0, 17.0, 37.0), (0.0, 0.0, 15.0), (8.0, 0.0, 18.0)] {
+        s.sample_into(&ego(v0, 0.0), 5000, 8, &[0.0], &mut out)
+            .unwrap();
+        let speeds: Vec<f64> = s.specs().iter().map(|sp| sp.speed_mps).collect();
+        assert!(speeds.iter().all(|&v| (lo..hi).contains(&v) || v == v0));
+        let max = speeds.iter().copied().fold(0.0, f64::max);
+        let min = speeds.iter().copied().fold(f64::INFINITY, f64::min);
+        assert!(max > hi - 0.1 && min < lo + 0.1, "{v0}: {min}..{max}");
+    }
+}
+
+#[test]
+fn the_prior_is_candidate_zero_and_wins_on_a_flat_cost() {
+    let grid = cpu();
+    let stamps = horizon_stamps_s(&grid);
+    let state = ego(11.0, 0.015);
+    let reference = constant_state_trajectory(&state, &stamps);
+    let cands = sample_candidates(&state, 500, 12, &stamps).unwrap();
+    assert_eq!(cands.get(0).unwrap(), reference.as_slice());
+    // The drawn candidates follow it: the paper's draws, shifted by one.
+    let drawn = {
+        let mut s = Sampler::new(SamplerConfig {
+            prior_first: false,
+            ..SamplerConfig::default()
+        })
+        .unwrap();
+        let mut out = Candidates::default();
+        s.sample_into(&state, 499, 12, &stamps, &mut out).unwrap();
+        out
+    };
+    assert_eq!(&cands.waypoints()[7..], drawn.waypoints());
+    let flat = vec![3.5f32; CostDims::of(&grid).len()];
+    let prior = Prior {
+        reference: &reference,
+        weight_per_m: PRIOR_WEIGHT_PER_M,
+    };
+    let mut scores = Vec::new();
+    let p = plan(
+        &grid,
+        CostSource::Map(&flat),
+        &cands,
+        Some(prior),
+        &mut scores,
+    )
+    .unwrap();
+    assert_eq!(p.index, 0);
+    assert!((p.cost - 7.0 * 3.5).abs() < 1e-9);
+    // Without the prior candidate in the set, the nearest one to the prior wins.
+    let p = plan(
+        &grid,
+        CostSource::Map(&flat),
+        &drawn,
+        Some(prior),
+        &mut scores,
+    )
+    .unwrap();
+    let dist = |c: &[Waypoint]| prior.trajectory(c);
+    let nearest = drawn.iter().map(dist).fold(f64::INFINITY, f64::min);
+    assert_eq!(dist(drawn.get(p.index).unwrap()), nearest);
+    // A real cost still decides: an obstacle on the prior's path moves the plan off it.
+    let dims = CostDims::of(&grid);
+    let mut blocked = flat.clone();
+    for (t, w) in reference.iter().enumerate().skip(1) {
+        for dx in -3i32..=3 {
+            for dy in -3i32..=3 {
+                let x = w.x_m + f64::from(dx) * 0.4;
+                let y = w.y_m + f64::from(dy) * 0.4;
+                blocked[t * dims.cells() + dims.clamped_cell(x, y)] = 500.0;
+            }
+        }
+    }
+    let p = plan(
+        &grid,
+        CostSource::Map(&blocked),
+        &cands,
+        Some(prior),
+        &mut scores,
+    )
+    .unwrap();
+    assert_ne!(p.index, 0);
+    assert!(p.cost < scores[0]);
+    // A bad prior is an error, not a silent zero.
+    let short = Prior {
+        reference: &reference[..3],
+        weight_per_m: 1.0,
+    };
+    assert!(
+        plan(
+            &grid,
+            CostSource::Map(&flat),
+            &cands,
+            Some(short),
+            &mut scores
+        )
+        .is_err()
+    );
+    let negative = Prior {
+        reference: &reference,
+        weight_per_m: -1.0,
+    };
+    assert!(
+        plan(
+            &grid,
+            CostSource::Map(&flat),
+            &cands,
+            Some(negative),
+            &mut scores
+        )
+        .is_err()
+    );
+}
+
+#[test]
+fn the_loss_ranks_with_the_same_prior_as_the_planner() {
+    let grid = cpu();
+    let stamps = horizon_stamps_s(&grid);
+    let state = ego(9.0, -0.01);
+    let reference = constant_state_trajectory(&state, &stamps);
+    let cands = sample_candidates(&state, 300, 13, &stamps).unwrap();
+    let flat = vec![0.0f32; CostDims::of(&grid).len()];
+    // Expert = prior. A weight of 1 makes every term relu(-w d + d) = 0 (the margin is the
+    // same distance); a weight of 0.5 leaves half of it, and the farthest candidate wins.
+    let loss = |weight_per_m: f64| {
+        let prior = Prior {
+            reference: &reference,
+            weight_per_m,
+        };
+        max_margin_loss(
+            &grid,
+            CostSource::Map(&flat),
+            &reference,
+            &cands,
+            Margin::L2,
+            Some(prior),
+        )
+        .unwrap()
+    };
+    assert_eq!(loss(1.0).loss, 0.0);
+    let half = loss(0.5);
+    let far = cands
+        .iter()
+        .map(|c| {
+            c.iter()
+                .zip(&reference)
+                .map(|(a, b)| a.distance_m(b))
+                .sum::<f64>()
+        })
+        .fold(0.0, f64::max);
+    assert!(
+        (half.loss - 0.5 * far).abs() < 1e-9,
+        "{} vs {}",
+        half.loss,
+        far
+    );
+    let none = max_margin_loss(
+        &grid,
+        CostSource::Map(&flat),
+        &reference,
+        &cands,
+        Margin::L2,
+        None,
+    )
+    .unwrap();
+    assert!((none.loss - far).abs() < 1e-9);
+    assert_eq!(none.argmax, half.argmax);
+}
+
+#[test]
+fn the_residual_source_is_the_clamped_residual_alone() {
+    let grid = cpu();
+    let n = CostDims::of(&grid).len();
+    let mut residual = random_tensor(n, 21, -30.0, 30.0);
+    residual[0] = 4000.0;
+    let cands = sample_candidates(&ego(5.0, 0.0), 200, 14, &horizon_stamps_s(&grid)).unwrap();
+    let clamped: Vec<f32> = residual.iter().map(|r| r.clamp(-1000.0, 1000.0)).collect();
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    score_candidates(&grid, CostSource::Residual(&residual), &cands, None, &mut a).unwrap();
+    score_candidates(&grid, CostSource::Map(&clamped), &cands, None, &mut b).unwrap();
+    assert_eq!(a, b);
+    assert_eq!(CostSource::Residual(&residual).at(0), 1000.0);
 }
 
 #[test]
@@ -327,7 +572,7 @@ fn scoring_matches_a_brute_force_sum_and_both_sources_agree() {
     let cands = sample_candidates(&ego(9.0, 0.02), 300, 11, &horizon_stamps_s(&grid)).unwrap();
     let mut a = Vec::new();
     let mut b = Vec::new();
-    score_candidates(&grid, CostSource::Map(&map), &cands, &mut a).unwrap();
+    score_candidates(&grid, CostSource::Map(&map), &cands, None, &mut a).unwrap();
     score_candidates(
         &grid,
         CostSource::Heads {
@@ -335,6 +580,7 @@ fn scoring_matches_a_brute_force_sum_and_both_sources_agree() {
             logits: &logits,
         },
         &cands,
+        None,
         &mut b,
     )
     .unwrap();
@@ -351,18 +597,18 @@ fn scoring_matches_a_brute_force_sum_and_both_sources_agree() {
         }
         assert!((sum - a[k]).abs() < 1e-9);
     }
-    let p = plan(&grid, CostSource::Map(&map), &cands, &mut a).unwrap();
+    let p = plan(&grid, CostSource::Map(&map), &cands, None, &mut a).unwrap();
     assert!(a.iter().all(|&v| v >= p.cost));
     // Shape mismatches are errors.
     assert!(matches!(
-        score_candidates(&grid, CostSource::Map(&map[..10]), &cands, &mut a),
+        score_candidates(&grid, CostSource::Map(&map[..10]), &cands, None, &mut a),
         Err(PlanError::ShapeMismatch {
             what: "cost map",
             ..
         })
     ));
     let short = Candidates::new(vec![0.0, 1.0]);
-    assert!(score_candidates(&grid, CostSource::Map(&map), &short, &mut a).is_err());
+    assert!(score_candidates(&grid, CostSource::Map(&map), &short, None, &mut a).is_err());
 }
 
 #[test]
@@ -409,7 +655,7 @@ fn plan_avoids_an_obstacle() {
     }
     let cands = sample_candidates(&ego(8.0, 0.0), 2000, 3, &horizon_stamps_s(&grid)).unwrap();
     let mut scratch = Vec::new();
-    let p = plan(&grid, CostSource::Map(&map), &cands, &mut scratch).unwrap();
+    let p = plan(&grid, CostSource::Map(&map), &cands, None, &mut scratch).unwrap();
     assert_eq!(p.cost, 0.0);
     let chosen = cands.get(p.index).unwrap();
     assert!(
@@ -500,6 +746,7 @@ fn loss_matches_the_oracle_for_both_margins() {
             &c.expert,
             &c.cands,
             Margin::L2,
+            None,
         )
         .unwrap();
         let oracle = loss_oracle(&c.grid, &c.map, &c.expert, &c.cands, None);
@@ -510,6 +757,7 @@ fn loss_matches_the_oracle_for_both_margins() {
             &c.expert,
             &c.cands,
             Margin::FreespaceGuided(FreeMask::Bool(&c.free)),
+            None,
         )
         .unwrap();
         let oracle = loss_oracle(&c.grid, &c.map, &c.expert, &c.cands, Some(&c.free));
@@ -523,6 +771,7 @@ fn loss_matches_the_oracle_for_both_margins() {
             &c.expert,
             &c.cands,
             Margin::FreespaceGuided(FreeMask::GtFreespace(&gt)),
+            None,
         )
         .unwrap();
         assert_eq!(fg, fg8);
@@ -536,6 +785,7 @@ fn loss_matches_the_oracle_for_both_margins() {
             &c.expert,
             &c.cands,
             Margin::L2,
+            None,
         )
         .unwrap();
         assert_eq!(heads, l2);
@@ -559,6 +809,7 @@ fn loss_gradient_matches_finite_differences() {
                 &c.expert,
                 &c.cands,
                 margin,
+                None,
             )
             .unwrap();
             // Away from ties and kinks: the maximiser must be unique by a gap, and no
@@ -612,6 +863,7 @@ fn gradient_through_the_heads_matches_finite_differences() {
             &c.expert,
             &c.cands,
             Margin::L2,
+            None,
         )
         .unwrap()
     };
@@ -667,7 +919,14 @@ fn loss_rejects_bad_input() {
     let mut bad = c.expert.clone();
     bad[3].x_m = f64::NAN;
     assert!(matches!(
-        max_margin_loss(&c.grid, CostSource::Map(&c.map), &bad, &c.cands, Margin::L2),
+        max_margin_loss(
+            &c.grid,
+            CostSource::Map(&c.map),
+            &bad,
+            &c.cands,
+            Margin::L2,
+            None
+        ),
         Err(PlanError::NonFinite { .. })
     ));
     assert!(matches!(
@@ -676,7 +935,8 @@ fn loss_rejects_bad_input() {
             CostSource::Map(&c.map[1..]),
             &c.expert,
             &c.cands,
-            Margin::L2
+            Margin::L2,
+            None
         ),
         Err(PlanError::ShapeMismatch { .. })
     ));
@@ -686,7 +946,8 @@ fn loss_rejects_bad_input() {
             CostSource::Map(&c.map),
             &c.expert,
             &c.cands,
-            Margin::FreespaceGuided(FreeMask::Bool(&c.free[1..]))
+            Margin::FreespaceGuided(FreeMask::Bool(&c.free[1..])),
+            None
         ),
         Err(PlanError::ShapeMismatch {
             what: "freespace mask",
@@ -705,7 +966,15 @@ fn expert_among_candidates_on_a_flat_map_gives_zero_loss_gradient_elsewhere() {
     let stamps = horizon_stamps_s(&grid);
     let cands = sample_candidates(&ego(5.0, 0.0), 50, 1, &stamps).unwrap();
     let expert = cands.get(0).unwrap().to_vec();
-    let res = max_margin_loss(&grid, CostSource::Map(&map), &expert, &cands, Margin::L2).unwrap();
+    let res = max_margin_loss(
+        &grid,
+        CostSource::Map(&map),
+        &expert,
+        &cands,
+        Margin::L2,
+        None,
+    )
+    .unwrap();
     assert_eq!(res.terms[0], 0.0);
     let mut g = vec![0.0f32; dims.len()];
     res.accumulate_grad_costs(&grid, 1.0, &mut g).unwrap();

@@ -228,10 +228,12 @@ mod tests {
         // A point straight above the sensor has zero length in the plane.
         assert_eq!(s.skipped_zero_length, 1);
         // Yaw +90: sensor +x maps to reference +y. The ray starts where it leaves the ego
-        // box (x_max 0.8 m of the 1 m to the point), not at the sensor.
+        // box (at x_max of the 1 m to the point), not at the sensor.
+        let exit = g.config().ego_box.x_max_m;
+        assert!(exit > 0.0 && exit < 1.0);
         let (sx, sy) = g.to_grid_xy(2.0, 4.0);
         let (ex, ey) = g.to_grid_xy(2.0, 5.0);
-        let (ox, oy) = (sx + 0.8 * (ex - sx), sy + 0.8 * (ey - sy));
+        let (ox, oy) = (sx + exit * (ex - sx), sy + exit * (ey - sy));
         assert!(
             (f64::from(rays.ox[0]) - ox).abs() < 1e-4 && (f64::from(rays.oy[0]) - oy).abs() < 1e-4
         );

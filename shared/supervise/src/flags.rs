@@ -8,9 +8,10 @@
 //! every other node). In train mode every queue is `lead + 2` deep (`--queue-depth`) and
 //! ingest may run `lead` sweeps ahead (`--credit-window lead + 1`; lead = the longest horizon
 //! in sweeps), so the critic and the scorer hold a frame's future when its forecast comes.
-//! The forecaster's `variant` goes to the forecaster (`--variant`), to the critic and the
-//! scorer when the head is read as freespace (`ff`: `--variant ff`), and `il` leaves the critic's gradient
-//! edge unwired (neither `--grad-occ` flag is passed).
+//! The forecaster's `variant` goes to the forecaster (`--variant`), to the critic when the
+//! head is read as freespace (`ff`: `--variant ff`), to the scorer whenever it is not `ours`
+//! (FF plans on its negated freespace head, IL on its learned cost alone), and `il` leaves the
+//! critic's gradient edge unwired (neither `--grad-occ` flag is passed).
 //! The recorder gets the graph file (`--graph-file`), to store it in the
 //! recording. The node's `args` come last, and a flag they already name is not generated,
 //! so a graph file can override any derived setting. Other binaries (tools, test doubles)
@@ -69,7 +70,14 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
             flags.push((service_flag(edge.message), edge.service.clone()));
         }
     }
-    if matches!(node.kind, NodeKind::Critic | NodeKind::Scorer) && variant.head_is_freespace() {
+    // the critic reads an FF head as freespace; the scorer also plans IL on its learned cost
+    // alone
+    let told = match node.kind {
+        NodeKind::Critic => variant.head_is_freespace(),
+        NodeKind::Scorer => variant != Variant::Ours,
+        _ => false,
+    };
+    if told {
         flags.push(("--variant".into(), variant.name().into()));
     }
     if let Some(ingest) = &node.ingest {
@@ -263,6 +271,8 @@ outputs = [{ service = "g_cost", message = "grad_cost" }]
         assert!(flags("il", "forecaster").contains("--grad-cost g_cost"));
         assert!(flags("il", "scorer").contains("--grad-cost g_cost"));
         assert!(flags("ff", "scorer").contains("--variant ff"));
+        assert!(flags("il", "scorer").contains("--variant il"));
+        assert!(!flags("il", "critic").contains("--variant"));
         assert!(!flags("ours", "scorer").contains("--variant"));
     }
 }
