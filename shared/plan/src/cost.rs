@@ -43,12 +43,9 @@ impl Prior<'_> {
     /// The prior's cost of waypoint `t` at `w` (0 past the reference's end).
     #[inline]
     pub fn at(&self, t: usize, w: &Waypoint) -> f64 {
-        // sqrt of the squares, not hypot: no overflow is possible at waypoint scales, and
-        // this sits in the scoring loop (2000 x 7 per frame)
-        self.reference.get(t).map_or(0.0, |r| {
-            let (dx, dy) = (w.x_m - r.x_m, w.y_m - r.y_m);
-            self.weight_per_m * (dx * dx + dy * dy).sqrt()
-        })
+        self.reference
+            .get(t)
+            .map_or(0.0, |r| self.weight_per_m * w.distance_m(r))
     }
 
     /// The prior's cost of a whole trajectory.

@@ -37,7 +37,10 @@ impl Waypoint {
 
     /// Euclidean distance of the positions, metres.
     pub fn distance_m(&self, other: &Waypoint) -> f64 {
-        (self.x_m - other.x_m).hypot(self.y_m - other.y_m)
+        // sqrt of the squares, not hypot: waypoints are metres from the ego (no overflow),
+        // and the planner computes 14 k of these per frame
+        let (dx, dy) = (self.x_m - other.x_m, self.y_m - other.y_m);
+        (dx * dx + dy * dy).sqrt()
     }
 }
 
