@@ -292,6 +292,17 @@ fn train_resumes_refuses_a_corrupt_checkpoint_and_exports_a_model_that_eval_runs
     )
     .unwrap();
     assert!(first["loss"].as_f64().unwrap().is_finite(), "{first}");
+    // the weighted losses and the raw ones (the critic's, the planner's max-margin loss)
+    let weighted = first["losses"].as_array().unwrap();
+    let raw = first["raw_losses"].as_array().unwrap();
+    assert_eq!(weighted.len(), raw.len(), "{first}");
+    assert!(!raw.is_empty(), "{first}");
+    for (w, r) in weighted.iter().zip(raw) {
+        assert_eq!(w.is_null(), r.is_null(), "{first}");
+        if let (Some(w), Some(r)) = (w.as_f64(), r.as_f64()) {
+            assert!(w.abs() <= r.abs() + 1e-6, "a loss weight above 1? {first}");
+        }
+    }
     let checkpoint = out.join("checkpoint.safetensors");
     assert!(checkpoint.is_file() && out.join("model.onnx").is_file());
 
