@@ -1,15 +1,14 @@
 //! The planning table of `occ eval`, with its reference rows (ALGORITHMS.md §7, issue 11).
 //!
 //! Every recorded plan is scored against the expert (the log's future poses), and beside it
-//! two references computed from the log alone:
+//! references computed from the log alone:
 //! - **constant**: the ego keeping its current speed and curvature
 //!   ([`occ_plan::constant_state_trajectory`]), the planner's prior and what a flat cost
 //!   plans;
 //! - **oracle**: the candidate nearest the expert (least summed L2 over the horizons) among
 //!   the candidates the scorer drew for that frame: the same sampler, the per-frame seed
 //!   [`occ_plan::frame_seed`] of the scorer's `--seed` and its `--candidates` count, from the
-//!   ego state of the same three sweep poses. It bounds what any cost could choose.
-//!
+//!   ego state of the same three sweep poses. It bounds what any cost could choose;
 //! - **oracle_turns**: the oracle on the frames whose expert turns by more than 0.3 rad
 //!   within 3 s, where straight candidates do not help.
 //!
