@@ -79,7 +79,7 @@ pub const MAX_QUEUE_DEPTH: usize = 256;
 /// The critic stage's own arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct CriticArgs {
-    /// Grid profile: cpu or reference.
+    /// Grid profile: cpu, cpu_ahead or reference.
     #[arg(long, default_value = "cpu")]
     pub profile: String,
     /// Rows of the sweep payload (as the graph's `max_points`).

@@ -37,7 +37,7 @@ pub enum BackendKind {
 /// The forecaster stage's own arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ForecasterArgs {
-    /// Grid profile: cpu or reference.
+    /// Grid profile: cpu, cpu_ahead or reference.
     #[arg(long, default_value = "cpu")]
     pub profile: String,
     /// The forecasting backend.

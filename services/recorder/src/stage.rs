@@ -52,7 +52,7 @@ pub struct RecorderArgs {
     /// recording's grid unless --profile is given (and then they must agree).
     #[arg(long)]
     pub graph_file: Option<PathBuf>,
-    /// Grid profile: cpu or reference (default: the graph file's grid, else cpu).
+    /// Grid profile: cpu, cpu_ahead or reference (default: the graph file's grid, else cpu).
     #[arg(long)]
     pub profile: Option<String>,
     /// The forecast service (primary input).

@@ -65,7 +65,7 @@ const FALLBACK_WARN_EVERY: u64 = 100;
 /// The scorer stage's own arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ScorerArgs {
-    /// Grid profile: cpu or reference.
+    /// Grid profile: cpu, cpu_ahead or reference.
     #[arg(long, default_value = "cpu")]
     pub profile: String,
     /// Rows of the sweep payload (as the graph's `max_points`).

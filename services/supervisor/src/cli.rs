@@ -136,7 +136,7 @@ pub struct EvalArgs {
 /// `occ export`.
 #[derive(Debug, Args)]
 pub struct ExportArgs {
-    /// Grid profile the network is built for: cpu or reference.
+    /// Grid profile the network is built for: cpu, cpu_ahead or reference.
     #[arg(long, default_value = "cpu")]
     pub profile: String,
     /// A checkpoint (safetensors) of `occ train`; without it, the seeded initial weights.

@@ -25,7 +25,7 @@ use crate::Voxelizer;
 /// The voxelizer stage's own arguments.
 #[derive(Debug, Clone, clap::Args)]
 pub struct VoxelizerArgs {
-    /// Grid profile: cpu or reference.
+    /// Grid profile: cpu, cpu_ahead or reference.
     #[arg(long, default_value = "cpu")]
     pub profile: String,
     /// Rows of the sweep payload (as the graph's `max_points`).

@@ -9,7 +9,7 @@
 //! [graph]
 //! name = "onboard"          # [A-Za-z0-9_-], at most 64 characters
 //! mode = "run"              # run | replay | train | eval | profile
-//! grid = "cpu"              # a profile (cpu | reference), or an inline [grid] table
+//! grid = "cpu"              # a profile (cpu | cpu_ahead | reference), or an inline [grid] table
 //!                           # (every occ_geom::GridConfig field); default cpu
 //! max_points = 131072       # sizes the sweep edge: [max_points, 4] f32 (default 131072)
 //!
