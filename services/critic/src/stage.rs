@@ -49,7 +49,6 @@
 
 use std::time::Duration;
 
-use occ_geom::{Grid, Profile};
 use occ_graph::{DEFAULT_MAX_POINTS, MAX_POINTS_LIMIT, MessageType};
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
 use occ_stage::edges::{
@@ -82,6 +81,10 @@ pub struct CriticArgs {
     /// Grid profile: cpu, cpu_ahead or reference.
     #[arg(long, default_value = "cpu")]
     pub profile: String,
+    /// The vehicle's footprint in the sensor frame, `x_min_m,x_max_m,y_min_m,y_max_m`, in
+    /// place of the profile's ego box (the graph file's `[graph] ego_box`).
+    #[arg(long, allow_hyphen_values = true)]
+    pub ego_box: Option<occ_geom::EgoBox>,
     /// Rows of the sweep payload (as the graph's `max_points`).
     #[arg(long, default_value_t = DEFAULT_MAX_POINTS as usize)]
     pub max_points: usize,
@@ -128,6 +131,7 @@ impl CriticArgs {
     pub fn new() -> CriticArgs {
         CriticArgs {
             profile: "cpu".to_string(),
+            ego_box: None,
             max_points: DEFAULT_MAX_POINTS as usize,
             subscribers: DEFAULT_EDGE_SUBSCRIBERS,
             queue_depth: DEFAULT_QUEUE_DEPTH,
@@ -174,8 +178,6 @@ impl Stage for CriticStage {
     type Args = CriticArgs;
 
     fn init(ctx: &mut StageContext, args: CriticArgs) -> Result<Self, StageError> {
-        let profile =
-            Profile::from_name(&args.profile).map_err(|e| StageError::config("--profile", e))?;
         if args.max_points == 0 || args.max_points as u64 > MAX_POINTS_LIMIT {
             return Err(StageError::config(
                 "--max-points",
@@ -200,7 +202,7 @@ impl Stage for CriticStage {
                 format!("unknown variant {:?} (ours or ff)", args.variant),
             )
         })?;
-        let grid = Grid::profile(profile);
+        let grid = occ_stage::edges::stage_grid(&args.profile, args.ego_box)?;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(args.threads)
             .thread_name(|i| format!("critic-{i}"))

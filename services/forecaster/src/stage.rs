@@ -40,6 +40,10 @@ pub struct ForecasterArgs {
     /// Grid profile: cpu, cpu_ahead or reference.
     #[arg(long, default_value = "cpu")]
     pub profile: String,
+    /// The vehicle's footprint in the sensor frame, `x_min_m,x_max_m,y_min_m,y_max_m`, in
+    /// place of the profile's ego box (the graph file's `[graph] ego_box`).
+    #[arg(long, allow_hyphen_values = true)]
+    pub ego_box: Option<occ_geom::EgoBox>,
     /// The forecasting backend.
     #[arg(long, value_enum, default_value_t = BackendKind::Persistence)]
     pub backend: BackendKind,
@@ -112,9 +116,9 @@ impl Stage for ForecasterStage {
     type Args = ForecasterArgs;
 
     fn init(ctx: &mut StageContext, args: ForecasterArgs) -> Result<Self, StageError> {
+        let grid = occ_stage::edges::stage_grid(&args.profile, args.ego_box)?;
         let profile =
             Profile::from_name(&args.profile).map_err(|e| StageError::config("--profile", e))?;
-        let grid = Grid::profile(profile);
         let hash = ctx.args().graph_hash.clone();
         let in_spec = grid_edge_spec(
             MessageType::BevInput,

@@ -55,6 +55,10 @@ pub struct RecorderArgs {
     /// Grid profile: cpu, cpu_ahead or reference (default: the graph file's grid, else cpu).
     #[arg(long)]
     pub profile: Option<String>,
+    /// The vehicle's footprint, `x_min_m,x_max_m,y_min_m,y_max_m`, in place of the profile's
+    /// ego box (the graph file's `[graph] ego_box`).
+    #[arg(long, allow_hyphen_values = true)]
+    pub ego_box: Option<occ_geom::EgoBox>,
     /// The forecast service (primary input).
     #[arg(long, default_value = "forecast")]
     pub forecast: String,
@@ -96,6 +100,7 @@ impl RecorderArgs {
             out: out.into(),
             graph_file: None,
             profile: None,
+            ego_box: None,
             forecast: MessageType::Forecast.name().to_string(),
             freespace: MessageType::Freespace.name().to_string(),
             plan: MessageType::Plan.name().to_string(),
@@ -322,9 +327,12 @@ fn resolve(args: &RecorderArgs, graph_hash: &str) -> Result<(Grid, GraphRecord),
             None
         }
     };
+    let profile_grid = |p: Profile| -> Result<Grid, StageError> {
+        occ_stage::edges::stage_grid(p.name(), args.ego_box)
+    };
     let grid = match (profile, graph_grid) {
         (Some(p), Some(g)) => {
-            let grid = Grid::profile(p);
+            let grid = profile_grid(p)?;
             if grid != g {
                 return Err(StageError::config(
                     "--profile",
@@ -333,7 +341,7 @@ fn resolve(args: &RecorderArgs, graph_hash: &str) -> Result<(Grid, GraphRecord),
             }
             grid
         }
-        (Some(p), None) => Grid::profile(p),
+        (Some(p), None) => profile_grid(p)?,
         (None, Some(g)) => g,
         (None, None) => Grid::profile(Profile::Cpu),
     };

@@ -39,7 +39,7 @@ use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use occ_geom::{Grid, Profile};
+use occ_geom::Grid;
 use occ_graph::{DEFAULT_MAX_POINTS, MessageType};
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
 use occ_plan::{Bank, Candidates, PRIOR_WEIGHT_PER_M, Trajectory};
@@ -68,6 +68,10 @@ pub struct ScorerArgs {
     /// Grid profile: cpu, cpu_ahead or reference.
     #[arg(long, default_value = "cpu")]
     pub profile: String,
+    /// The vehicle's footprint in the sensor frame, `x_min_m,x_max_m,y_min_m,y_max_m`, in
+    /// place of the profile's ego box (the graph file's `[graph] ego_box`).
+    #[arg(long, allow_hyphen_values = true)]
+    pub ego_box: Option<occ_geom::EgoBox>,
     /// Rows of the sweep payload (as the graph's `max_points`).
     #[arg(long, default_value_t = DEFAULT_MAX_POINTS as usize)]
     pub max_points: usize,
@@ -135,6 +139,7 @@ impl Default for ScorerArgs {
             lead_sweeps: None,
             variant: "ours".into(),
             prior_weight: PRIOR_WEIGHT_PER_M,
+            ego_box: None,
         }
     }
 }
@@ -474,9 +479,7 @@ impl Stage for ScorerStage {
     type Args = ScorerArgs;
 
     fn init(ctx: &mut StageContext, args: ScorerArgs) -> Result<Self, StageError> {
-        let profile =
-            Profile::from_name(&args.profile).map_err(|e| StageError::config("--profile", e))?;
-        let grid = Grid::profile(profile);
+        let grid = occ_stage::edges::stage_grid(&args.profile, args.ego_box)?;
         let config = args.scorer_config(&grid)?;
         let scorer = Scorer::new(grid.clone(), config).map_err(|e| match e {
             ScorerError::Config { field, reason } => StageError::config(field, reason),

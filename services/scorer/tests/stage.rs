@@ -283,9 +283,25 @@ fn arguments_parse_with_the_documented_defaults() {
         "32",
         "--lead-sweeps",
         "40",
+        "--ego-box",
+        "-1,1,-1.2,3.5",
+        "--prior-weight",
+        "4",
     ])
     .unwrap();
     assert_eq!(cli.scorer.grad_cost.as_deref(), Some("g2"));
+    assert_eq!(cli.scorer.prior_weight, 4.0);
+    let b = cli.scorer.ego_box.expect("--ego-box");
+    assert_eq!((b.x_min_m, b.y_max_m), (-1.0, 3.5));
+    let g = occ_stage::edges::stage_grid("cpu", Some(b)).unwrap();
+    assert_eq!(g.config().ego_box, b);
+    // a box without the sensor inside is a configuration error naming the flag
+    let bad = "0.5,1,-1,1".parse::<occ_geom::EgoBox>();
+    assert!(bad.is_err());
+    let err = occ_stage::edges::stage_grid("cpu", Some(occ_geom::EgoBox { x_min_m: 0.5, ..b }))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("--ego-box"), "{err}");
     assert_eq!(cli.scorer.queue_depth, 32);
     assert_eq!(cli.scorer.lead_sweeps, Some(40));
     let train = ScorerArgs {

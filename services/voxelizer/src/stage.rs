@@ -11,7 +11,7 @@
 
 use std::time::Duration;
 
-use occ_geom::{Grid, Profile};
+use occ_geom::Grid;
 use occ_graph::{DEFAULT_MAX_POINTS, MessageType};
 use occ_msg::{DType, FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader, TensorHeader};
 use occ_stage::edges::{
@@ -28,6 +28,10 @@ pub struct VoxelizerArgs {
     /// Grid profile: cpu, cpu_ahead or reference.
     #[arg(long, default_value = "cpu")]
     pub profile: String,
+    /// The vehicle's footprint in the sensor frame, `x_min_m,x_max_m,y_min_m,y_max_m`, in
+    /// place of the profile's ego box (the graph file's `[graph] ego_box`).
+    #[arg(long, allow_hyphen_values = true)]
+    pub ego_box: Option<occ_geom::EgoBox>,
     /// Rows of the sweep payload (as the graph's `max_points`).
     #[arg(long, default_value_t = DEFAULT_MAX_POINTS as usize)]
     pub max_points: usize,
@@ -82,9 +86,7 @@ impl Stage for VoxelizerStage {
     type Args = VoxelizerArgs;
 
     fn init(ctx: &mut StageContext, args: VoxelizerArgs) -> Result<Self, StageError> {
-        let profile =
-            Profile::from_name(&args.profile).map_err(|e| StageError::config("--profile", e))?;
-        let grid = Grid::profile(profile);
+        let grid = occ_stage::edges::stage_grid(&args.profile, args.ego_box)?;
         let hash = ctx.args().graph_hash.clone();
         let input_spec = sweep_spec_depth(
             &args.sweep,

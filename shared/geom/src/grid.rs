@@ -82,11 +82,65 @@ impl EgoBox {
         y_max_m: 2.5,
     };
 
+    /// Checks that every bound is finite and that the sensor (the origin) lies strictly
+    /// inside: the critic's footprint rule starts every ray where it leaves the box.
+    pub fn validate(&self) -> Result<(), GridError> {
+        for (field, value, below_zero) in [
+            ("x_min_m", self.x_min_m, true),
+            ("x_max_m", self.x_max_m, false),
+            ("y_min_m", self.y_min_m, true),
+            ("y_max_m", self.y_max_m, false),
+        ] {
+            let inside = if below_zero { value < 0.0 } else { value > 0.0 };
+            if !(value.is_finite() && inside) {
+                return Err(GridError::EgoBoxOutside { field, value });
+            }
+        }
+        Ok(())
+    }
+
     /// Whether a sensor-frame point (x, y) is on the ego vehicle (closed box).
     #[inline]
     pub fn contains(&self, x_m: f32, y_m: f32) -> bool {
         let (x, y) = (f64::from(x_m), f64::from(y_m));
         x >= self.x_min_m && x <= self.x_max_m && y >= self.y_min_m && y <= self.y_max_m
+    }
+}
+
+impl std::str::FromStr for EgoBox {
+    type Err = String;
+
+    /// `x_min_m,x_max_m,y_min_m,y_max_m` in metres (the stages' `--ego-box`), validated.
+    fn from_str(text: &str) -> Result<EgoBox, String> {
+        let values: Vec<f64> = text
+            .split(',')
+            .map(|v| v.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| format!("{text:?}: {e} (expected x_min_m,x_max_m,y_min_m,y_max_m)"))?;
+        let [x_min_m, x_max_m, y_min_m, y_max_m] = values[..] else {
+            return Err(format!(
+                "{text:?}: {} values, expected 4 (x_min_m,x_max_m,y_min_m,y_max_m)",
+                values.len()
+            ));
+        };
+        let b = EgoBox {
+            x_min_m,
+            x_max_m,
+            y_min_m,
+            y_max_m,
+        };
+        b.validate().map_err(|e| e.to_string())?;
+        Ok(b)
+    }
+}
+
+impl Grid {
+    /// This grid with another ego box (validated).
+    pub fn with_ego_box(&self, ego_box: EgoBox) -> Result<Grid, GridError> {
+        Grid::new(GridConfig {
+            ego_box,
+            ..self.config().clone()
+        })
     }
 }
 
@@ -241,8 +295,18 @@ pub enum GridError {
         /// Limit.
         limit: usize,
     },
+    /// The ego box does not hold the sensor strictly inside.
+    #[error(
+        "grid.ego_box.{field} = {value}: the sensor, at the origin, must lie strictly inside the ego box (x_min_m < 0 < x_max_m, y_min_m < 0 < y_max_m, all finite)"
+    )]
+    EgoBoxOutside {
+        /// Offending bound.
+        field: &'static str,
+        /// Its value.
+        value: f64,
+    },
     /// No such profile.
-    #[error("unknown grid profile {name:?} (known: reference, cpu)")]
+    #[error("unknown grid profile {name:?} (known: reference, cpu, cpu_ahead)")]
     UnknownProfile {
         /// The name asked for.
         name: String,
@@ -293,6 +357,7 @@ fn count_cells(field: &'static str, min: f64, max: f64, cell: f64) -> Result<usi
 impl Grid {
     /// Validates a configuration.
     pub fn new(config: GridConfig) -> Result<Grid, GridError> {
+        config.ego_box.validate()?;
         for (field, value) in [("cell_m", config.cell_m), ("z_cell_m", config.z_cell_m)] {
             if !(value.is_finite() && value > 0.0) {
                 return Err(GridError::NotPositive { field, value });
@@ -482,6 +547,41 @@ mod tests {
         assert_eq!(g.horizon_sweeps(), vec![0, 5, 10, 15, 20, 25, 30]);
         let r = Grid::profile(Profile::Reference);
         assert!(g.cells() * g.input_channels() * 25 < r.cells() * r.input_channels());
+    }
+
+    #[test]
+    fn an_ego_box_must_hold_the_sensor() {
+        assert_eq!(EgoBox::SIM_CAR.validate(), Ok(()));
+        for (bad, field) in [
+            (
+                EgoBox {
+                    x_min_m: 0.1,
+                    ..EgoBox::SIM_CAR
+                },
+                "x_min_m",
+            ),
+            (
+                EgoBox {
+                    y_max_m: f64::NAN,
+                    ..EgoBox::SIM_CAR
+                },
+                "y_max_m",
+            ),
+        ] {
+            let err = Grid::new(GridConfig {
+                ego_box: bad,
+                ..GridConfig::cpu()
+            })
+            .unwrap_err();
+            assert!(
+                matches!(err, GridError::EgoBoxOutside { field: f, .. } if f == field),
+                "{err}"
+            );
+        }
+        assert_eq!("-1,1,-2,3".parse::<EgoBox>().map(|b| b.y_max_m), Ok(3.0));
+        assert!("-1,1,-2".parse::<EgoBox>().is_err());
+        assert!("1,2,-2,3".parse::<EgoBox>().is_err());
+        assert!("a,1,-2,3".parse::<EgoBox>().is_err());
     }
 
     #[test]

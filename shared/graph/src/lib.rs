@@ -11,6 +11,9 @@
 //! mode = "run"              # run | replay | train | eval | profile
 //! grid = "cpu"              # a profile (cpu | cpu_ahead | reference), or an inline [grid] table
 //!                           # (every occ_geom::GridConfig field); default cpu
+//! ego_box = { x_min_m = -0.95, x_max_m = 0.95, y_min_m = -1.5, y_max_m = 2.5 }
+//!                           # optional: the vehicle's footprint in the sensor frame, in
+//!                           # place of the profile's (voxelizer filter, critic, metrics)
 //! max_points = 131072       # sizes the sweep edge: [max_points, 4] f32 (default 131072)
 //!
 //! [transport]               # optional

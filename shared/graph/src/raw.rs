@@ -26,6 +26,7 @@ pub(crate) struct RawGraphSection {
     pub mode: Option<String>,
     pub grid: Option<String>,
     pub max_points: Option<u64>,
+    pub ego_box: Option<occ_geom::EgoBox>,
 }
 
 /// `[transport]`.

@@ -171,6 +171,12 @@ fn grid_field(e: &GridError) -> &'static str {
         }
         GridError::TooLarge { .. } => "cell_m",
         GridError::UnknownProfile { .. } => "profile",
+        GridError::EgoBoxOutside { field, .. } => match *field {
+            "x_min_m" => "ego_box.x_min_m",
+            "x_max_m" => "ego_box.x_max_m",
+            "y_min_m" => "ego_box.y_min_m",
+            _ => "ego_box.y_max_m",
+        },
     }
 }
 
@@ -303,7 +309,20 @@ pub(crate) fn resolve(
         }
     };
     // Keep checking with the default grid so the other mistakes are found too.
-    let grid = grid.unwrap_or_else(|| Grid::profile(Profile::Cpu));
+    let mut grid = grid.unwrap_or_else(|| Grid::profile(Profile::Cpu));
+    // `[graph] ego_box`: the vehicle's footprint over the profile's (one value for every stage)
+    if let Some(b) = &g.ego_box {
+        match grid.with_ego_box(*b) {
+            Ok(with) => grid = with,
+            Err(e) => {
+                let field = match &e {
+                    GridError::EgoBoxOutside { field, .. } => *field,
+                    _ => "ego_box",
+                };
+                cx.root(&format!("graph.ego_box.{field}"), ErrorKind::Grid(e));
+            }
+        }
+    }
 
     let max_points = g.max_points.unwrap_or(DEFAULT_MAX_POINTS);
     if max_points == 0 {

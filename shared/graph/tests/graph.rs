@@ -952,3 +952,24 @@ fn forecaster_variant_model_path_and_tool_overrides() {
         "{err}"
     );
 }
+
+#[test]
+fn the_graph_files_ego_box_replaces_the_profiles_and_is_checked() {
+    let text = BASE.replace(
+        "grid = \"cpu\"",
+        "grid = \"cpu\"\nego_box = { x_min_m = -1.0, x_max_m = 1.0, y_min_m = -1.2, y_max_m = 3.6 }",
+    );
+    let g = parse(Path::new(FILE), &text).unwrap();
+    let b = g.grid().config().ego_box;
+    assert_eq!((b.x_min_m, b.y_max_m), (-1.0, 3.6));
+    assert_eq!(g.grid_profile().map(|p| p.name()), Some("cpu"));
+    // a different footprint is a different contract
+    let plain = parse(Path::new(FILE), BASE).unwrap();
+    assert_ne!(g.graph_hash(), plain.graph_hash());
+    // a box that does not hold the sensor is refused, naming the field
+    let bad = text.replace("x_min_m = -1.0", "x_min_m = 0.5");
+    let err = parse(Path::new(FILE), &bad).unwrap_err().to_string();
+    assert!(err.contains("graph.ego_box.x_min_m"), "{err}");
+    let unknown = text.replace("y_max_m = 3.6", "y_max_m = 3.6, z_max_m = 2.0");
+    assert!(parse(Path::new(FILE), &unknown).is_err());
+}

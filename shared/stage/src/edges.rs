@@ -99,3 +99,20 @@ pub fn sweep_pose(header: &occ_msg::SweepHeader) -> occ_geom::Pose {
         UnitQuaternion::from_quaternion(Quaternion::new(qw, qx, qy, qz)),
     )
 }
+
+/// The grid a stage runs on: the named profile (`--profile`), with the graph file's ego box
+/// in place of the profile's when the supervisor passes one (`--ego-box`).
+pub fn stage_grid(
+    profile: &str,
+    ego_box: Option<occ_geom::EgoBox>,
+) -> Result<occ_geom::Grid, crate::StageError> {
+    let profile = occ_geom::Profile::from_name(profile)
+        .map_err(|e| crate::StageError::config("--profile", e))?;
+    let grid = occ_geom::Grid::profile(profile);
+    match ego_box {
+        Some(b) => grid
+            .with_ego_box(b)
+            .map_err(|e| crate::StageError::config("--ego-box", e)),
+        None => Ok(grid),
+    }
+}

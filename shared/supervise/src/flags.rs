@@ -58,6 +58,22 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
         && let Some(profile) = graph.grid_profile()
     {
         flags.push(("--profile".into(), profile.name().into()));
+        // the graph file's ego box, where it is not the profile's, to every stage that uses it
+        let b = graph.grid().config().ego_box;
+        let uses_ego_box = matches!(
+            node.kind,
+            NodeKind::Voxelizer
+                | NodeKind::Forecaster
+                | NodeKind::Critic
+                | NodeKind::Scorer
+                | NodeKind::Recorder
+        );
+        if uses_ego_box && b != profile.config().ego_box {
+            flags.push((
+                "--ego-box".into(),
+                format!("{},{},{},{}", b.x_min_m, b.x_max_m, b.y_min_m, b.y_max_m),
+            ));
+        }
     }
     if consumes_sweeps {
         flags.push(("--max-points".into(), graph.max_points().to_string()));
@@ -192,6 +208,24 @@ inputs = [{ service = "bev", message = "bev_input" }]
         assert!(vox.contains("--profile cpu"), "{vox}");
         assert!(vox.contains("--sweep sweep --bev-input bev"), "{vox}");
         assert!(stage_flags(&g, g.node("tool").expect("tool")).is_empty());
+    }
+
+    #[test]
+    fn the_graph_files_ego_box_goes_to_every_stage_that_uses_it() {
+        let text = GRAPH.replace(
+            "[graph]\n",
+            "[graph]\nego_box = { x_min_m = -1.0, x_max_m = 1.0, y_min_m = -1.2, y_max_m = 3.5 }\n",
+        );
+        let g = graph(&text);
+        let vox = stage_flags(&g, g.node("voxelizer").expect("voxelizer")).join(" ");
+        assert!(vox.contains("--ego-box -1,1,-1.2,3.5"), "{vox}");
+        let ingest = stage_flags(&g, g.node("ingest").expect("ingest")).join(" ");
+        assert!(!ingest.contains("--ego-box"), "{ingest}");
+        assert_eq!(g.grid().config().ego_box.y_min_m, -1.2);
+        // without the override no flag
+        let plain = graph(GRAPH);
+        let vox = stage_flags(&plain, plain.node("voxelizer").expect("voxelizer")).join(" ");
+        assert!(!vox.contains("--ego-box"), "{vox}");
     }
 
     #[test]
