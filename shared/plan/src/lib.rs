@@ -51,7 +51,8 @@ pub use metrics::{
 };
 pub use rng::{SplitMix64, frame_seed};
 pub use sampler::{
-    CandidateSpec, SPEED_WINDOW_MPS, Sampler, SamplerConfig, Shape, constant_state_spec,
+    ACCEL_WINDOW_MPS2, CIRCLE_LATERAL_ACCEL_MPS2, CLOTHOID_JERK_MPS3, CandidateSpec,
+    SPEED_WINDOW_MPS, Sampler, SamplerConfig, Shape, constant_state_spec,
     constant_state_trajectory, evaluate_specs, sample_candidates, sample_specs,
 };
 pub use trajectory::{

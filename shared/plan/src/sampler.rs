@@ -16,9 +16,12 @@
 //!   length, a slip; here the entry curvature matches.)
 //!
 //! - occ's defaults widen both at speed: circles draw their curvature from a window of
-//!   ±2 m/s² lateral acceleration around κ₀ (`κ₀ ± 2 / v₀²`), and the clothoid scale's upper
-//!   bound grows to the spiral of 0.25 m/s³ lateral jerk (`sqrt(π v₀³ / 0.25)`, 497 m at 27 m/s
-//!   where the paper stops at 80 m), so a highway curve is followed, entered and left;
+//!   ±1 m/s² lateral acceleration around κ₀ (`κ₀ ± 1 / max(v₀², 1)`), and the clothoid
+//!   scale's upper bound grows to the spiral of 0.25 m/s³ lateral jerk (`sqrt(π v₀³ / 0.25)`,
+//!   497 m at 27 m/s where the paper stops at 80 m), so a highway curve is followed, entered
+//!   and left; shapes are 20 % lines, 40 % circles, 40 % clothoids, and nothing is mirrored
+//!   (the windows and the two clothoid directions cover both sides, and a mirrored candidate
+//!   would start with the opposite curvature);
 //! - **relaxing clothoid** (occ's addition, a turn's exit): the same spiral entered at
 //!   `u = -u₀` and mirrored to the side of κ₀, so the path starts with the ego's curvature
 //!   and unwinds toward straight at the same rate (past straight it curves the other way).
@@ -56,7 +59,7 @@ use crate::rng::SplitMix64;
 use crate::{Candidates, EgoState, PlanError, Waypoint, wrap_angle_rad};
 
 /// Sampler parameters; [`SamplerConfig::paper`] is the paper's, [`Default`] occ's (the
-/// paper's plus the speed window, relaxing clothoids and the prior candidate).
+/// module documentation lists the differences).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SamplerConfig {
@@ -141,8 +144,12 @@ impl SamplerConfig {
 }
 
 impl Default for SamplerConfig {
-    /// The paper's, with a speed window of [`SPEED_WINDOW_MPS`] around the ego's speed, half
-    /// the clothoids relaxing, and the prior candidate first.
+    /// The paper's, with the prior candidate first, half the candidates keeping the ego's
+    /// speed (accelerations within [`ACCEL_WINDOW_MPS2`] of the ego's), the others within
+    /// [`SPEED_WINDOW_MPS`] of it, shapes 20 / 40 / 40 %, circles within
+    /// [`CIRCLE_LATERAL_ACCEL_MPS2`] of lateral acceleration, clothoids up to
+    /// [`CLOTHOID_JERK_MPS3`] of lateral jerk and half of them relaxing, no mirroring
+    /// (RESULTS.md, "Candidate coverage", says what each step bought).
     fn default() -> Self {
         Self {
             mirror_prob: 0.0,
