@@ -304,6 +304,14 @@ pub struct PlanLoss {
     pub violated: usize,
 }
 
+/// The cost source of a plan or a loss: both heads, or the residual alone (IL).
+fn cost_source<'a>(cost: PlanCost, residual: &'a [f32], logits: &'a [f32]) -> CostSource<'a> {
+    match cost {
+        PlanCost::Heads => CostSource::Heads { residual, logits },
+        PlanCost::Residual => CostSource::Residual(residual),
+    }
+}
+
 #[derive(Debug, Clone, Copy)]
 struct PoseSample {
     sensor_time_ns: i64,
@@ -518,8 +526,8 @@ impl Scorer {
     /// their sensor times decrease strictly and lie within [`MAX_POSE_SPAN_NS`] of the present.
     /// With two or three poses, [`ego_state_from_poses`]; with fewer (the first sweep), the
     /// fallback [`EgoSource::Stationary`]: speed 0 and curvature 0, so the sampler still draws
-    /// its spread of speeds (80 % are uniform in [0, 15) m/s) and only the prior and the
-    /// keep-the-current-speed candidates start at rest.
+    /// its spread of speeds (half the candidates are uniform in [0, 15) m/s) and only the
+    /// prior and the keep-the-current-speed candidates start at rest.
     pub fn ego_state(&self, sweep_id: u64) -> EgoEstimate {
         let present_pose_missing = !self.poses.contains_key(&sweep_id);
         let mut before = self.poses.range(..=sweep_id).rev().peekable();
@@ -605,10 +613,7 @@ impl Scorer {
             reference: &self.prior,
             weight_per_m: self.prior_weight_per_m,
         };
-        let costs = match self.cost {
-            PlanCost::Heads => CostSource::Heads { residual, logits },
-            PlanCost::Residual => CostSource::Residual(residual),
-        };
+        let costs = cost_source(self.cost, residual, logits);
         let best = occ_plan::plan(
             &self.grid,
             costs,
@@ -631,13 +636,6 @@ impl Scorer {
             nan_candidates: self.scores.iter().filter(|c| c.is_nan()).count(),
             ego,
         })
-    }
-
-    fn cost_source<'a>(&self, residual: &'a [f32], logits: &'a [f32]) -> CostSource<'a> {
-        match self.cost {
-            PlanCost::Heads => CostSource::Heads { residual, logits },
-            PlanCost::Residual => CostSource::Residual(residual),
-        }
     }
 
     /// The first horizon at which `expert` lies off the grid, if any: such a frame has no
@@ -768,7 +766,7 @@ impl Scorer {
             return Err(ScorerError::ExpertOffGrid { horizon });
         }
         let (logits, residual) = forecast.split_at(cells);
-        let costs = self.cost_source(residual, logits);
+        let costs = cost_source(self.cost, residual, logits);
         let prior = Prior {
             reference: prior,
             weight_per_m: self.prior_weight_per_m,
