@@ -11,7 +11,7 @@ use occ_plan::{
     max_margin_loss,
 };
 
-pub use occ_plan::frame_seed;
+pub use occ_plan::{MAX_POSE_SPAN_NS, frame_seed};
 
 /// Candidates drawn per frame by default: the paper's test-time count (ALGORITHMS.md §6), the
 /// same as `occ bench plan`'s default (0.69 ms per frame on the cpu profile, BENCHMARKS.md).
@@ -34,10 +34,6 @@ pub fn train_pose_history(grid: &Grid, lead_sweeps: usize) -> usize {
 /// Poses the ego state is estimated from: the present and the two before it (a second-order
 /// backward difference, [`ego_state_from_poses`]).
 pub const EGO_POSES: usize = 3;
-
-/// Older poses than this before the present one are not used for the ego state (a gap in the
-/// sweeps, a restarted source): 1 s.
-pub const MAX_POSE_SPAN_NS: i64 = 1_000_000_000;
 
 /// Values per plan waypoint: x_m, y_m, heading_rad.
 pub const PLAN_VALUES: usize = occ_graph::PLAN_WAYPOINT_VALUES;

@@ -24,18 +24,14 @@ use occ_geom::{Grid, ObjectBox};
 use occ_graph::{Graph, NodeKind};
 use occ_log::LogReader;
 use occ_plan::{
-    Candidates, CostDims, EgoState, PlanningMetrics, PlanningReport, Sampler, SamplerConfig,
-    Waypoint, boxes_in_reference, constant_state_trajectory, ego_state_from_poses,
+    Candidates, CostDims, EgoState, MAX_POSE_SPAN_NS, PlanningMetrics, PlanningReport, Sampler,
+    SamplerConfig, Waypoint, boxes_in_reference, constant_state_trajectory, ego_state_from_poses,
     expert_trajectory, frame_seed, horizon_stamps_s,
 };
 use serde::Serialize;
 
 /// Candidates the scorer draws when its node names no `--candidates`.
 const SCORER_DEFAULT_CANDIDATES: usize = 2000;
-
-/// Older sweep poses than this before the present are not used for the ego state (as the
-/// scorer: 1 s).
-const MAX_POSE_SPAN_NS: i64 = 1_000_000_000;
 
 /// The row names, in table order; `oracle_turns` is the oracle on the frames where the expert
 /// turns by more than [`TURN_RAD`] within 3 s.
@@ -58,20 +54,6 @@ pub(crate) struct ScorerDraw {
     pub seed: u64,
 }
 
-/// The value of `--flag` in a node's args (`--flag V` or `--flag=V`).
-fn node_arg<'a>(args: &'a [String], flag: &str) -> Option<&'a str> {
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        if a == flag {
-            return it.next().map(String::as_str);
-        }
-        if let Some(v) = a.strip_prefix(flag).and_then(|r| r.strip_prefix('=')) {
-            return Some(v);
-        }
-    }
-    None
-}
-
 impl ScorerDraw {
     /// The draw of the graph's scorer node (its `--candidates`, `--seed`, `--bank`).
     pub fn of_graph(graph: &Graph) -> anyhow::Result<ScorerDraw> {
@@ -79,14 +61,14 @@ impl ScorerDraw {
             anyhow::bail!("the graph has no scorer node");
         };
         let parse = |flag: &str| -> anyhow::Result<Option<u64>> {
-            node_arg(&node.args, flag)
+            node.flag_value(flag)
                 .map(|v| {
                     v.parse::<u64>()
                         .with_context(|| format!("node {}: {flag} {v:?}", node.name))
                 })
                 .transpose()
         };
-        let bank = node_arg(&node.args, "--bank").is_some();
+        let bank = node.flag_value("--bank").is_some();
         let count = parse("--candidates")?
             .map_or(SCORER_DEFAULT_CANDIDATES, |c| c as usize)
             .max(1);
@@ -377,18 +359,6 @@ impl PlanningRows {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn node_args_are_read_in_both_spellings() {
-        let args: Vec<String> = ["--seed", "7", "--candidates=500", "--x"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        assert_eq!(node_arg(&args, "--seed"), Some("7"));
-        assert_eq!(node_arg(&args, "--candidates"), Some("500"));
-        assert_eq!(node_arg(&args, "--x"), None);
-        assert_eq!(node_arg(&args, "--bank"), None);
-    }
 
     #[test]
     fn the_oracle_is_the_nearest_candidate() {

@@ -476,6 +476,23 @@ pub struct Node {
     pub forecaster: Option<ForecasterConfig>,
 }
 
+impl Node {
+    /// The value `args` gives `flag` (`--flag value` or `--flag=value`; the last one when
+    /// repeated), as [`crate::Graph::set_node_flag`] writes it.
+    pub fn flag_value(&self, flag: &str) -> Option<&str> {
+        let mut found = None;
+        let mut it = self.args.iter();
+        while let Some(a) = it.next() {
+            if a == flag {
+                found = it.next().map(String::as_str);
+            } else if let Some(v) = a.strip_prefix(flag).and_then(|r| r.strip_prefix('=')) {
+                found = Some(v);
+            }
+        }
+        found
+    }
+}
+
 /// A latency budget from one node's input to another's output, rebuilt from lineage stamps.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Chain {

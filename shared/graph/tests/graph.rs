@@ -973,3 +973,17 @@ fn the_graph_files_ego_box_replaces_the_profiles_and_is_checked() {
     let unknown = text.replace("y_max_m = 3.6", "y_max_m = 3.6, z_max_m = 2.0");
     assert!(parse(Path::new(FILE), &unknown).is_err());
 }
+
+#[test]
+fn node_flags_are_read_in_both_spellings() {
+    let text = BASE.replace(
+        "name = \"forecaster\"\nkind = \"forecaster\"",
+        "name = \"forecaster\"\nkind = \"forecaster\"\nargs = [\"--seed\", \"7\", \"--candidates=500\", \"--x\"]",
+    );
+    let g = parse(Path::new(FILE), &text).unwrap();
+    let node = g.node("forecaster").unwrap();
+    assert_eq!(node.flag_value("--seed"), Some("7"));
+    assert_eq!(node.flag_value("--candidates"), Some("500"));
+    assert_eq!(node.flag_value("--x"), None);
+    assert_eq!(node.flag_value("--bank"), None);
+}

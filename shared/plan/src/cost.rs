@@ -84,6 +84,12 @@ pub fn cell_cost(residual: f32, logit: f32) -> f32 {
     (residual + OCCUPANCY_WEIGHT * sigmoid(logit)).clamp(-COST_CLAMP, COST_CLAMP)
 }
 
+/// One cell's cost from the residual head alone (IL).
+#[inline]
+pub fn residual_cost(residual: f32) -> f32 {
+    residual.clamp(-COST_CLAMP, COST_CLAMP)
+}
+
 /// `d cost / d residual` and `d cost / d logit` at one cell: `(1, 200 σ (1 - σ))` inside
 /// the clamp, `(0, 0)` where the unclamped cost lies strictly outside ±1000.
 #[inline]
@@ -232,9 +238,7 @@ impl CostSource<'_> {
     pub fn at(&self, index: usize) -> f32 {
         match self {
             CostSource::Map(m) => m.get(index).copied().unwrap_or(f32::NAN),
-            CostSource::Residual(r) => r
-                .get(index)
-                .map_or(f32::NAN, |v| v.clamp(-COST_CLAMP, COST_CLAMP)),
+            CostSource::Residual(r) => r.get(index).map_or(f32::NAN, |&v| residual_cost(v)),
             CostSource::Heads { residual, logits } => {
                 match (residual.get(index), logits.get(index)) {
                     (Some(&r), Some(&x)) => cell_cost(r, x),
@@ -289,11 +293,11 @@ pub fn score_candidates(
             );
         }
         CostSource::Residual(residual) => {
-            out.extend(candidates.iter().map(|c| {
-                candidate_cost(&dims, c, prior, |i| {
-                    residual[i].clamp(-COST_CLAMP, COST_CLAMP)
-                })
-            }));
+            out.extend(
+                candidates
+                    .iter()
+                    .map(|c| candidate_cost(&dims, c, prior, |i| residual_cost(residual[i]))),
+            );
         }
         CostSource::Heads { residual, logits } => {
             out.extend(

@@ -11,6 +11,10 @@ pub const STOPPED_SPEED_MPS: f64 = 0.2;
 /// Curvatures beyond this magnitude (a 2 m radius) are clamped: a car cannot turn
 /// tighter, so larger values are pose noise.
 pub const MAX_CURVATURE_PER_M: f64 = 0.5;
+/// Older sweep poses than this before the present one are not used for the ego state (a gap
+/// in the sweeps, a restarted source): 1 s. The scorer and `occ eval`'s reference rows
+/// both walk back no further.
+pub const MAX_POSE_SPAN_NS: i64 = 1_000_000_000;
 /// Slip angles beyond this magnitude (about 17°) are clamped: more is pose noise or a car
 /// sliding.
 pub const MAX_SLIP_RAD: f64 = 0.3;
@@ -35,29 +39,15 @@ pub struct EgoState {
 impl EgoState {
     /// Checks that both values are finite.
     pub fn validate(&self) -> Result<(), PlanError> {
-        if !self.speed_mps.is_finite() {
-            return Err(PlanError::NonFinite {
-                what: "ego.speed_mps",
-                index: 0,
-            });
-        }
-        if !self.curvature_per_m.is_finite() {
-            return Err(PlanError::NonFinite {
-                what: "ego.curvature_per_m",
-                index: 0,
-            });
-        }
-        if !self.accel_mps2.is_finite() {
-            return Err(PlanError::NonFinite {
-                what: "ego.accel_mps2",
-                index: 0,
-            });
-        }
-        if !self.slip_rad.is_finite() {
-            return Err(PlanError::NonFinite {
-                what: "ego.slip_rad",
-                index: 0,
-            });
+        for (what, v) in [
+            ("ego.speed_mps", self.speed_mps),
+            ("ego.curvature_per_m", self.curvature_per_m),
+            ("ego.accel_mps2", self.accel_mps2),
+            ("ego.slip_rad", self.slip_rad),
+        ] {
+            if !v.is_finite() {
+                return Err(PlanError::NonFinite { what, index: 0 });
+            }
         }
         Ok(())
     }

@@ -36,7 +36,7 @@ pub use cost::{
     cell_cost, cell_cost_grad, cost_map, plan, score_candidates, sigmoid, trajectory_cost,
 };
 pub use ego::{
-    EgoState, MAX_CURVATURE_PER_M, MAX_SLIP_RAD, STOPPED_SPEED_MPS, ego_state_at,
+    EgoState, MAX_CURVATURE_PER_M, MAX_POSE_SPAN_NS, MAX_SLIP_RAD, STOPPED_SPEED_MPS, ego_state_at,
     ego_state_from_poses, expert_trajectory,
 };
 pub use error::PlanError;
