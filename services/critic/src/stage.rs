@@ -10,10 +10,13 @@
 //! where undefined); in train mode `--grad-occ`, f32 `[T, L, W]`. Every service is
 //! `--queue-depth` deep (default 2; the supervisor passes `lead + 2` in train mode).
 //!
-//! Each step drains the sweep queue without blocking and, if a forecast is complete,
-//! evaluates it and publishes its freespace and metrics (one evaluation per step, so that
-//! heartbeats go out in between); otherwise it waits (bounded) for a forecast, copies it
-//! into the [`OnlineCritic`], drains the sweeps again, and evaluates one complete forecast.
+//! Each step drains the sweep queue, takes one queued forecast without blocking (copied
+//! into the [`OnlineCritic`], whose window holds a backlog of evaluations, so that a
+//! critic behind the others loses nothing to a two-deep transport queue), and, if a
+//! forecast is complete, evaluates it and publishes its freespace and metrics (one
+//! evaluation per step, under [`StageContext::busy`], so that heartbeats go out while it
+//! runs); with nothing queued and nothing to evaluate it waits (bounded) for a forecast,
+//! drains the sweeps again, and evaluates one complete forecast.
 //! Both carry the evaluated forecast's lineage (`sweep_id`, `sensor_time_ns`,
 //! `ingest_mono_ns`, flags without `END_OF_LOG`), a fresh `publish_mono_ns`, and the
 //! forecast's `grid_from_sensor`; they are published when the last horizon's sweep arrives,
@@ -272,8 +275,20 @@ impl Stage for CriticStage {
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
         let sweeps = self.drain_sweeps(ctx)?;
+        // A forecast already queued comes into the critic beside each evaluation, so that a
+        // backlog of evaluations waits in the critic's window, not in the two-deep
+        // transport queue, where a forecast would be overwritten (a drop). One of each a
+        // step: the step's lineage stamp is its forecast's, and in lock-step the intake
+        // (the credits) cannot run ahead of the evaluations.
+        let took = self.take_forecast(ctx, Duration::ZERO)?;
+        if let Some(header) = &took {
+            self.drain_sweeps(ctx)?;
+            if header.frame.flags & FrameFlags::END_OF_LOG != 0 {
+                return self.finish(ctx, header);
+            }
+        }
         // one evaluation per step, so that heartbeats go out in between
-        if self.publish_ready(ctx, MAX_EVALUATIONS_PER_STEP)? > 0 {
+        if self.publish_ready(ctx, MAX_EVALUATIONS_PER_STEP)? > 0 || took.is_some() {
             return Ok(Step::Continue);
         }
         let timeout = ctx.wait_budget().min(Duration::from_millis(100));
@@ -302,7 +317,23 @@ impl Stage for CriticStage {
             self.publish_ready(ctx, MAX_EVALUATIONS_PER_STEP)?;
             return Ok(Step::Continue);
         }
-        // end of log: evaluate whatever can be, drop the rest, publish the summary
+        self.finish(ctx, &header)
+    }
+
+    fn stop(&mut self, _ctx: &mut StageContext) -> Result<(), StageError> {
+        self.critic.summary().log();
+        Ok(())
+    }
+}
+
+impl CriticStage {
+    /// End of log (`header` is the forecast flagged `END_OF_LOG`): evaluates whatever can
+    /// be, drops the rest, publishes the summary.
+    fn finish(
+        &mut self,
+        ctx: &mut StageContext,
+        header: &TensorHeader,
+    ) -> Result<Step, StageError> {
         self.publish_ready(ctx, usize::MAX)?;
         let summary = self.critic.finish();
         // train mode: the forecasts dropped at the end get their NO_GRADIENT messages
@@ -319,13 +350,6 @@ impl Stage for CriticStage {
         Ok(Step::Done)
     }
 
-    fn stop(&mut self, _ctx: &mut StageContext) -> Result<(), StageError> {
-        self.critic.summary().log();
-        Ok(())
-    }
-}
-
-impl CriticStage {
     /// Waits at most `timeout` for a forecast and copies it into the critic (a refused one
     /// is logged, and counted there); returns its header.
     fn take_forecast(
@@ -400,8 +424,9 @@ impl CriticStage {
     /// Evaluates at most `max` complete forecasts and publishes what became of the
     /// forecasts resolved ([`Self::publish_outcomes`]); returns how many.
     fn publish_ready(&mut self, ctx: &mut StageContext, max: usize) -> Result<usize, StageError> {
-        let critic = &mut self.critic;
-        let outcomes = self.pool.install(|| critic.resolve_ready_at_most(max));
+        let (critic, pool) = (&mut self.critic, &self.pool);
+        // one evaluation of a large sweep can outlast the hang timeout: heartbeat meanwhile
+        let outcomes = ctx.busy(|| pool.install(|| critic.resolve_ready_at_most(max)))?;
         self.publish_outcomes(ctx, outcomes)
     }
 

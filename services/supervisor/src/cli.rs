@@ -192,7 +192,19 @@ pub struct SimArgs {
     /// Probability that a return is dropped.
     #[arg(long)]
     pub dropout: Option<f64>,
-    /// Number of LiDAR beams.
+    /// The LiDAR: sim32 (32 beams, -30..+10 degrees, the default), hdl64 (a Velodyne
+    /// HDL-64E-like table, +2..-24.3 degrees, up to 131k points a sweep) or os128 (an Ouster
+    /// OS1-128-like table, +-22.5 degrees, up to 262k points a sweep)
+    #[arg(long, default_value = "sim32")]
+    pub lidar: String,
+    /// The sensor's height above the road, metres (default 1.84)
+    #[arg(long)]
+    pub mount_height_m: Option<f64>,
+    /// The sensor's pitch, degrees (positive: nose down; default 0)
+    #[arg(long, allow_hyphen_values = true)]
+    pub pitch_deg: Option<f64>,
+    /// Number of LiDAR beams, evenly spaced over the sensor's vertical field (replaces a
+    /// beam table).
     #[arg(long)]
     pub beams: Option<usize>,
     /// Azimuth steps per revolution.

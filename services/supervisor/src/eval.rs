@@ -296,6 +296,59 @@ fn mean_of(v: &[Option<f64>]) -> Option<f64> {
     (!vals.is_empty()).then(|| vals.iter().sum::<f64>() / vals.len() as f64)
 }
 
+/// One log's run through the graph: what the critic should have evaluated, what it did,
+/// and what went wrong.
+#[derive(Debug, Clone, Serialize, PartialEq, Eq)]
+pub struct LogRun {
+    /// The log.
+    pub log: String,
+    /// Forecasts whose future is in the log: sweeps at least the longest horizon (less half
+    /// a sweep period) before the log's last sweep.
+    pub forecasts_expected: u64,
+    /// Forecasts the critic evaluated.
+    pub forecasts_evaluated: u64,
+    /// `forecasts_expected - forecasts_evaluated` (0 when the critic evaluated them all).
+    pub forecasts_lost: u64,
+    /// Stage restarts during this log's run, all stages.
+    pub restarts: u32,
+    /// What went wrong: the stages that restarted or hung, or why forecasts were lost; empty
+    /// when nothing did.
+    pub reason: String,
+}
+
+impl LogRun {
+    fn new(log: &Path, expected: u64, evaluated: u64, end: &crate::graph_run::RunEnd) -> LogRun {
+        let lost = expected.saturating_sub(evaluated);
+        let reason = match (end.describe(), lost) {
+            (stages, _) if !stages.is_empty() => stages,
+            (_, 0) => String::new(),
+            (_, _) => "the critic could not evaluate them (a gap in the log's sweeps, or sweeps \
+                       the ingest skipped: see `occ inspect`)"
+                .to_string(),
+        };
+        LogRun {
+            log: log.display().to_string(),
+            forecasts_expected: expected,
+            forecasts_evaluated: evaluated,
+            forecasts_lost: lost,
+            restarts: end.restarts(),
+            reason,
+        }
+    }
+}
+
+/// Forecasts of a log with sweeps at `times_ns` whose future (`max_horizon_ns` ahead,
+/// within `tolerance_ns`) is in the log.
+fn forecasts_with_future(times_ns: &[i64], max_horizon_ns: i64, tolerance_ns: i64) -> u64 {
+    let Some(&last) = times_ns.iter().max() else {
+        return 0;
+    };
+    times_ns
+        .iter()
+        .filter(|&&t| t.saturating_add(max_horizon_ns) <= last.saturating_add(tolerance_ns))
+        .count() as u64
+}
+
 /// The evaluation report (`--json`; DESIGN.md's keys).
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
@@ -309,6 +362,12 @@ pub struct EvalReport {
     pub logs: Vec<String>,
     /// Forecasts the critic evaluated (all logs).
     pub forecasts_evaluated: u64,
+    /// Forecasts whose future was in the logs but that the critic did not evaluate.
+    pub forecasts_lost: u64,
+    /// Stage restarts over all logs.
+    pub restarts: u32,
+    /// Per log: forecasts expected, evaluated and lost, restarts, and why.
+    pub runs: Vec<LogRun>,
     /// The forecast horizons, seconds.
     pub horizons_s: Vec<f64>,
     /// Table 1, per horizon (`null` where no forecast had a finite value).
@@ -379,6 +438,31 @@ impl EvalReport {
             self.planning.samples + self.planning_rows.expert_off_grid,
             self.planning_rows.table()
         ));
+        s.push_str(&self.runs_table());
+        s
+    }
+
+    /// Per log: forecasts expected, evaluated, lost, restarts and why.
+    fn runs_table(&self) -> String {
+        let mut s = format!(
+            "\nruns: {} forecast(s) lost, {} restart(s)\n{:>9}  {:>9}  {:>5}  {:>8}  log\n",
+            self.forecasts_lost, self.restarts, "expected", "evaluated", "lost", "restarts"
+        );
+        for r in &self.runs {
+            s.push_str(&format!(
+                "{:>9}  {:>9}  {:>5}  {:>8}  {}{}\n",
+                r.forecasts_expected,
+                r.forecasts_evaluated,
+                r.forecasts_lost,
+                r.restarts,
+                r.log,
+                if r.reason.is_empty() {
+                    String::new()
+                } else {
+                    format!(" ({})", r.reason)
+                }
+            ));
+        }
         s
     }
 }
@@ -455,6 +539,14 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let mut figures = Vec::new();
     let mut done_before = 0u64;
     let mut evaluated = 0u64;
+    let mut runs = Vec::new();
+    let max_horizon_ns =
+        i64::try_from(grid.config().horizons_ms.iter().copied().max().unwrap_or(0))
+            .unwrap_or(i64::MAX / 1_000_000)
+            .saturating_mul(1_000_000);
+    let tolerance_ns = i64::try_from(grid.config().sweep_period_ms)
+        .unwrap_or(0)
+        .saturating_mul(500_000);
     for (k, (log, reader)) in logs.iter().zip(&readers).enumerate() {
         bar.set_prefix(format!("eval {}/{} {}", k + 1, logs.len(), log.display()));
         let rec_path = record_path(args.record.as_deref(), tmp.path(), k, logs.len());
@@ -474,7 +566,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
             .map(|n| n.name.clone())
             .unwrap_or_default();
         let sweeps = reader.cloud_count() as u64;
-        let stopped = crate::graph_run::run_to_end(
+        let end = crate::graph_run::run_to_end(
             &graph,
             crate::graph_run::binaries(args.bin_dir.as_ref()),
             Arc::clone(&clock),
@@ -488,13 +580,16 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
             },
         )
         .with_context(|| format!("evaluating on {}", log.display()))?;
-        anyhow::ensure!(!stopped, "stopped before the end of {}", log.display());
+        anyhow::ensure!(!end.stopped, "stopped before the end of {}", log.display());
         done_before += sweeps;
         // one read of the recording serves the tables and the figures
         let recorded =
             std::fs::read(&rec_path).with_context(|| format!("reading {}", rec_path.display()))?;
         let rec = read_recording(&recorded, &rec_path)?;
         evaluated += rec.metrics.len() as u64;
+        let times_ns: Vec<i64> = reader.cloud_log_times_ns().collect();
+        let expected = forecasts_with_future(&times_ns, max_horizon_ns, tolerance_ns);
+        runs.push(LogRun::new(log, expected, rec.metrics.len() as u64, &end));
         for m in &rec.metrics {
             table.add(m);
         }
@@ -547,6 +642,9 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         variant: model.variant.name().to_string(),
         logs: logs.iter().map(|l| l.display().to_string()).collect(),
         forecasts_evaluated: evaluated,
+        forecasts_lost: runs.iter().map(|r| r.forecasts_lost).sum(),
+        restarts: runs.iter().map(|r| r.restarts).sum(),
+        runs,
         horizons_s,
         bce: per[0].clone(),
         f1: per[1].clone(),
@@ -576,6 +674,22 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
     for r in &report.recordings {
         eprintln!("occ: recording {r} (open it in Foxglove)");
     }
+    let crashed: Vec<String> = report
+        .runs
+        .iter()
+        .filter(|r| r.restarts > 0 && r.forecasts_lost > 0)
+        .map(|r| {
+            format!(
+                "{}: {} forecast(s) lost; {}",
+                r.log, r.forecasts_lost, r.reason
+            )
+        })
+        .collect();
+    anyhow::ensure!(
+        crashed.is_empty(),
+        "the evaluation lost forecasts to stage restarts, so its tables are partial:\n  {}",
+        crashed.join("\n  ")
+    );
     anyhow::ensure!(
         evaluated > 0,
         "no forecast was evaluated: are the logs longer than the longest horizon ({} ms)?",
@@ -737,6 +851,42 @@ mod tests {
         assert!((w[1].x_m - 1.0).abs() < 1e-12 && (w[1].y_m - 5.0).abs() < 1e-12);
         assert!(w[0].heading_rad.abs() < 1e-9, "{:?}", w[0]);
         assert!((w[1].heading_rad - 0.3).abs() < 1e-9, "{:?}", w[1]);
+    }
+
+    #[test]
+    fn forecasts_with_a_future_and_what_was_lost() {
+        // 200 sweeps at 10 Hz, 3 s horizon: the first 170 have their future
+        let times: Vec<i64> = (0..200).map(|k| 1_000 + k * 100_000_000).collect();
+        assert_eq!(
+            forecasts_with_future(&times, 3_000_000_000, 50_000_000),
+            170
+        );
+        assert_eq!(
+            forecasts_with_future(&times[..20], 3_000_000_000, 50_000_000),
+            0
+        );
+        assert_eq!(forecasts_with_future(&[], 3_000_000_000, 50_000_000), 0);
+        let log = Path::new("a.mcap");
+        let calm = crate::graph_run::RunEnd::default();
+        let run = LogRun::new(log, 170, 170, &calm);
+        assert_eq!(
+            (run.forecasts_lost, run.restarts, run.reason.as_str()),
+            (0, 0, "")
+        );
+        let gap = LogRun::new(log, 170, 160, &calm);
+        assert_eq!(gap.forecasts_lost, 10);
+        assert!(gap.reason.contains("gap"), "{}", gap.reason);
+        let crash = crate::graph_run::RunEnd {
+            stopped: false,
+            troubles: vec![("critic".to_string(), 1, 1)],
+        };
+        let run = LogRun::new(log, 170, 140, &crash);
+        assert_eq!((run.forecasts_lost, run.restarts), (30, 1));
+        assert!(
+            run.reason.contains("critic restarted 1 time(s)"),
+            "{}",
+            run.reason
+        );
     }
 
     #[test]

@@ -149,16 +149,45 @@ pub fn run_graph(
     Ok(GraphOutcome { report, finished })
 }
 
+/// How a graph run to its end went.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RunEnd {
+    /// Whether a stop signal ended it.
+    pub stopped: bool,
+    /// The stages that restarted or hung: `(node, restarts, hangs)`, in graph order.
+    pub troubles: Vec<(String, u32, u32)>,
+}
+
+impl RunEnd {
+    /// Restarts of every stage together.
+    pub fn restarts(&self) -> u32 {
+        self.troubles.iter().map(|t| t.1).sum()
+    }
+
+    /// `critic restarted 1 time(s) (1 hang)`, one clause a stage; empty without troubles.
+    pub fn describe(&self) -> String {
+        let parts: Vec<String> = self
+            .troubles
+            .iter()
+            .map(|(name, restarts, hangs)| {
+                format!("{name} restarted {restarts} time(s) ({hangs} hang(s) found)")
+            })
+            .collect();
+        parts.join(", ")
+    }
+}
+
 /// Runs `graph` under a supervisor until every stage finished (the end of a lock-step
 /// replay) or a stop signal came, calling `tick` about every 250 ms (progress bars).
-/// Returns whether a stop signal ended it. The stages are stopped either way.
+/// Returns whether a stop signal ended it and which stages restarted or hung. The stages
+/// are stopped either way.
 pub fn run_to_end(
     graph: &Graph,
     binaries: BinaryResolver,
     clock: Arc<dyn Clock>,
     what: &str,
     mut tick: impl FnMut(&Supervisor),
-) -> anyhow::Result<bool> {
+) -> anyhow::Result<RunEnd> {
     let mut sup =
         Supervisor::new(graph, binaries, clock)?.with_stage_log(crate::stage_log_filter());
     sup.start()
@@ -177,7 +206,13 @@ pub fn run_to_end(
     };
     sup.stop()
         .with_context(|| format!("stopping the {what} graph"))?;
-    Ok(stopped)
+    let troubles = sup
+        .stages()
+        .iter()
+        .filter(|s| s.restarts > 0 || s.hangs > 0)
+        .map(|s| (s.name.clone(), s.restarts, s.hangs))
+        .collect();
+    Ok(RunEnd { stopped, troubles })
 }
 
 /// What a graph holds in `/dev/shm`.

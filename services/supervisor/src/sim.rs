@@ -7,7 +7,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use occ_clock::Stopwatch;
 use occ_geom::{Grid, Profile};
 use occ_log::LogTopics;
-use occ_sim::{Scenario, SimConfig};
+use occ_sim::{LidarConfig, Scenario, SimConfig};
 use serde_json::json;
 
 use crate::cli::{DemoArgs, InspectArgs, SimArgs, SimBenchArgs};
@@ -16,6 +16,13 @@ use crate::output;
 fn sim_config(args: &SimArgs) -> anyhow::Result<SimConfig> {
     let scenario = Scenario::from_name(&args.scenario)?;
     let mut config = SimConfig::new(scenario, args.seed, args.duration);
+    config.lidar = LidarConfig::named(&args.lidar).context("--lidar")?;
+    if let Some(v) = args.mount_height_m {
+        config.lidar.mount_height_m = v;
+    }
+    if let Some(v) = args.pitch_deg {
+        config.lidar.pitch_deg = v;
+    }
     if let Some(v) = args.noise_m {
         config.lidar.range_noise_m = v;
     }
@@ -24,6 +31,7 @@ fn sim_config(args: &SimArgs) -> anyhow::Result<SimConfig> {
     }
     if let Some(v) = args.beams {
         config.lidar.beams = v;
+        config.lidar.elevations_deg.clear();
     }
     if let Some(v) = args.azimuth_steps {
         config.lidar.azimuth_steps = v;

@@ -161,7 +161,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
                     ));
                 }
             };
-            let stopped = crate::graph_run::run_to_end(
+            let end = crate::graph_run::run_to_end(
                 &graph,
                 crate::graph_run::binaries(args.bin_dir.as_ref()),
                 Arc::clone(&clock),
@@ -170,7 +170,10 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
             )
             .with_context(|| format!("training on {}", log.display()))?;
             done_before += log_sweeps;
-            if stopped {
+            if !end.troubles.is_empty() {
+                tracing::warn!(log = %log.display(), troubles = %end.describe(), "stages restarted while training");
+            }
+            if end.stopped {
                 progress.abandon_with_message("stopped; the checkpoint holds the last saved state");
                 return Ok(());
             }

@@ -30,6 +30,7 @@
 //! # ready_timeout_ms = 10000     # default 10000, > 0
 //! # stop_timeout_ms = 2000       # default 2000, > 0: cooperative, then SIGTERM, then SIGKILL
 //! restart = "on-failure"    # never | on-failure (default)
+//! # cpu_priority = "normal" # normal (default) | idle: Linux SCHED_IDLE, for stages off every chain
 //! max_restarts = 3          # default 3
 //! backoff_ms = 100          # default 100, doubling per restart ...
 //! backoff_max_ms = 5000     # ... capped here (default max(5000, backoff_ms)), >= backoff_ms
@@ -81,9 +82,9 @@ use std::sync::Arc;
 pub use error::{ErrorKind, GraphError, GraphErrors, Location};
 pub use graph::{GRAPH_HASH_VERSION, Graph};
 pub use model::{
-    Backend, Chain, Edge, ForecasterConfig, IngestConfig, METRICS_PER_HORIZON, MessageType, Mode,
-    Node, NodeKind, PLAN_WAYPOINT_VALUES, Pace, Restart, RestartPolicy, SWEEP_POINT_VALUES,
-    Service, Source, TensorSpec, TransportConfig, Variant,
+    Backend, Chain, CpuPriority, Edge, ForecasterConfig, IngestConfig, METRICS_PER_HORIZON,
+    MessageType, Mode, Node, NodeKind, PLAN_WAYPOINT_VALUES, Pace, Restart, RestartPolicy,
+    SWEEP_POINT_VALUES, Service, Source, TensorSpec, TransportConfig, Variant,
 };
 pub use validate::{
     DEFAULT_BACKOFF_MAX_MS, DEFAULT_BACKOFF_MS, DEFAULT_HEARTBEAT_MS,

@@ -420,6 +420,20 @@ pub enum Restart {
     OnFailure,
 }
 
+/// The CPU scheduling class a node runs in.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CpuPriority {
+    /// The ordinary time-sharing class (`SCHED_OTHER`, nice 0).
+    #[default]
+    Normal,
+    /// Linux's `SCHED_IDLE`: the node runs only on CPU time no normal process wants. For
+    /// stages off the latency chains (the online critic, whose evaluation of a forecast
+    /// waits for the sweep 3 s later anyway), so that they never delay a plan. Not for a
+    /// stage the others wait on (the critic in lock-step training).
+    Idle,
+}
+
 /// Restart policy and its budget.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RestartPolicy {
@@ -470,6 +484,8 @@ pub struct Node {
     pub stop_timeout_ms: u64,
     /// Restart policy.
     pub restart: RestartPolicy,
+    /// CPU scheduling class of the node's process and every thread it starts.
+    pub cpu_priority: CpuPriority,
     /// Ingest settings; `Some` exactly for ingest nodes.
     pub ingest: Option<IngestConfig>,
     /// Forecaster settings; `Some` exactly for forecaster nodes.

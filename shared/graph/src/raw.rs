@@ -16,7 +16,7 @@ use toml::Spanned;
 use toml::de::{DeArray, DeTable, DeValue, ValueDeserializer};
 
 use crate::error::{ErrorKind, Location};
-use crate::model::{Backend, Restart, Source};
+use crate::model::{Backend, CpuPriority, Restart, Source};
 
 /// `[graph]`.
 #[derive(Debug, Clone, Default, serde::Deserialize)]
@@ -104,6 +104,7 @@ pub(crate) struct RawNode {
     pub ready_timeout_ms: Option<u64>,
     pub stop_timeout_ms: Option<u64>,
     pub restart: Option<Restart>,
+    pub cpu_priority: Option<CpuPriority>,
     pub max_restarts: Option<u32>,
     pub backoff_ms: Option<u64>,
     pub backoff_max_ms: Option<u64>,
@@ -123,6 +124,7 @@ pub(crate) struct RawOverlay {
     pub ready_timeout_ms: Option<u64>,
     pub stop_timeout_ms: Option<u64>,
     pub restart: Option<Restart>,
+    pub cpu_priority: Option<CpuPriority>,
     pub max_restarts: Option<u32>,
     pub backoff_ms: Option<u64>,
     pub backoff_max_ms: Option<u64>,
@@ -154,6 +156,7 @@ impl RawNode {
             ready_timeout_ms: top.ready_timeout_ms.or(self.ready_timeout_ms),
             stop_timeout_ms: top.stop_timeout_ms.or(self.stop_timeout_ms),
             restart: top.restart.or(self.restart),
+            cpu_priority: top.cpu_priority.or(self.cpu_priority),
             max_restarts: top.max_restarts.or(self.max_restarts),
             backoff_ms: top.backoff_ms.or(self.backoff_ms),
             backoff_max_ms: top.backoff_max_ms.or(self.backoff_max_ms),

@@ -646,6 +646,7 @@ fn resolve_node(cx: &mut Ctx<'_>, i: usize, raw: &RawNode) -> Option<Node> {
         ready_timeout_ms,
         stop_timeout_ms,
         restart,
+        cpu_priority: raw.cpu_priority.unwrap_or_default(),
         ingest,
         forecaster,
     })

@@ -146,11 +146,18 @@ impl Scenario {
     }
 }
 
+/// The sensors `occ sim --lidar` knows ([`LidarConfig::named`]).
+pub const LIDAR_NAMES: [&str; 3] = ["sim32", "hdl64", "os128"];
+
 /// The spinning LiDAR.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LidarConfig {
-    /// Number of beams (rings), evenly spaced in elevation.
+    /// Number of beams (rings), evenly spaced in elevation unless `elevations_deg` lists
+    /// them.
     pub beams: usize,
+    /// The beams' elevations, degrees, lowest first (a sensor's beam table); empty: `beams`
+    /// evenly spaced over `[elevation_min_deg, elevation_max_deg]`.
+    pub elevations_deg: Vec<f64>,
     /// Elevation of the lowest beam, degrees (negative: down).
     pub elevation_min_deg: f64,
     /// Elevation of the highest beam, degrees.
@@ -167,6 +174,8 @@ pub struct LidarConfig {
     pub dropout_prob: f64,
     /// Height of the sensor above `base_link` (on the ground), metres.
     pub mount_height_m: f64,
+    /// Pitch of the sensor on its mount, degrees, positive nose down (0: level).
+    pub pitch_deg: f64,
 }
 
 impl Default for LidarConfig {
@@ -175,6 +184,7 @@ impl Default for LidarConfig {
     fn default() -> Self {
         LidarConfig {
             beams: 32,
+            elevations_deg: Vec::new(),
             elevation_min_deg: -30.0,
             elevation_max_deg: 10.0,
             azimuth_steps: 1024,
@@ -183,6 +193,7 @@ impl Default for LidarConfig {
             range_noise_m: 0.02,
             dropout_prob: 0.01,
             mount_height_m: 1.84,
+            pitch_deg: 0.0,
         }
     }
 }
@@ -194,6 +205,54 @@ impl LidarConfig {
         LidarConfig {
             beams: 128,
             ..LidarConfig::default()
+        }
+    }
+
+    /// A named sensor (`occ sim --lidar NAME`, [`LIDAR_NAMES`]), 10 Hz, mounted 1.84 m up
+    /// (change `mount_height_m` for another mounting); the vertical angles are the
+    /// datasheets' nominal ones:
+    /// - `sim32`: the default, 32 beams evenly from -30 to +10 degrees, 1024 columns
+    ///   (about 31k points an urban sweep);
+    /// - `hdl64`: a Velodyne HDL-64E-like table, 64 beams over +2.0 .. -24.33 degrees: the
+    ///   upper block of 32 from +2.0 down in steps of 1/3 degree, the lower block of 32
+    ///   from -8.83 down in steps of 1/2 degree; 2048 columns (0.18 degree at 10 Hz), 120 m
+    ///   (at most 131,072 returns a sweep);
+    /// - `os128`: an Ouster OS1-128-like table, 128 beams evenly over +-22.5 degrees
+    ///   (0.354 degree apart), 2048 columns, 120 m (at most 262,144 returns a sweep).
+    pub fn named(name: &str) -> Result<LidarConfig, SimError> {
+        let base = LidarConfig::default();
+        match name {
+            "sim32" => Ok(base),
+            "hdl64" => {
+                let upper = (0..32).map(|k| 2.0 - f64::from(k) / 3.0);
+                let lower = (0..32).map(|k| -8.83 - 0.5 * f64::from(k));
+                let mut elevations_deg: Vec<f64> = upper.chain(lower).collect();
+                elevations_deg.sort_by(f64::total_cmp);
+                Ok(LidarConfig::with_table(base, elevations_deg))
+            }
+            "os128" => {
+                let elevations_deg = (0..128)
+                    .map(|k| -22.5 + 45.0 * f64::from(k) / 127.0)
+                    .collect();
+                Ok(LidarConfig::with_table(base, elevations_deg))
+            }
+            other => Err(SimError::InvalidConfig {
+                field: "lidar",
+                value: other.to_string(),
+                reason: "unknown sensor; known: sim32, hdl64, os128",
+            }),
+        }
+    }
+
+    fn with_table(base: LidarConfig, elevations_deg: Vec<f64>) -> LidarConfig {
+        LidarConfig {
+            beams: elevations_deg.len(),
+            elevation_min_deg: elevations_deg.first().copied().unwrap_or(0.0),
+            elevation_max_deg: elevations_deg.last().copied().unwrap_or(0.0),
+            elevations_deg,
+            azimuth_steps: 2048,
+            max_range_m: 120.0,
+            ..base
         }
     }
 
@@ -232,6 +291,27 @@ impl LidarConfig {
                     field,
                     v.to_string(),
                     "must be finite, strictly between -89 and 89",
+                );
+            }
+        }
+        if !self.elevations_deg.is_empty() {
+            let table = &self.elevations_deg;
+            if table.len() != self.beams {
+                return bad(
+                    "lidar.elevations_deg",
+                    format!("{} entries", table.len()),
+                    "must list exactly lidar.beams elevations",
+                );
+            }
+            let sorted = table.windows(2).all(|w| w[0] <= w[1]);
+            let inside = table
+                .iter()
+                .all(|&e| e >= self.elevation_min_deg && e <= self.elevation_max_deg);
+            if !sorted || !inside {
+                return bad(
+                    "lidar.elevations_deg",
+                    format!("{table:?}"),
+                    "must be sorted, lowest first, within [elevation_min_deg, elevation_max_deg]",
                 );
             }
         }
@@ -279,6 +359,13 @@ impl LidarConfig {
                 "lidar.mount_height_m",
                 self.mount_height_m.to_string(),
                 "must be in (0, 10]",
+            );
+        }
+        if !(self.pitch_deg.is_finite() && self.pitch_deg.abs() <= 30.0) {
+            return bad(
+                "lidar.pitch_deg",
+                self.pitch_deg.to_string(),
+                "must be in [-30, 30]",
             );
         }
         Ok(())

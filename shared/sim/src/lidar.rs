@@ -95,8 +95,11 @@ pub(crate) struct Caster {
     columns: Vec<Vec<u32>>,
 }
 
-/// Elevation of beam `i` of `config`, radians (evenly spaced, lowest first).
+/// Elevation of beam `i` of `config`, radians (its table, or evenly spaced; lowest first).
 pub(crate) fn beam_elevation_rad(config: &LidarConfig, i: usize) -> f64 {
+    if let Some(&e) = config.elevations_deg.get(i) {
+        return e.to_radians();
+    }
     let (lo, hi) = (config.elevation_min_deg, config.elevation_max_deg);
     let e = if config.beams > 1 {
         lo + (hi - lo) * i as f64 / (config.beams - 1) as f64

@@ -500,3 +500,27 @@ fn a_longer_log_starts_like_a_shorter_one() {
         assert_eq!(a.world_from_sensor, b.world_from_sensor);
     }
 }
+
+#[test]
+fn named_lidars_carry_their_beam_tables() {
+    for name in LIDAR_NAMES {
+        let c = LidarConfig::named(name).unwrap();
+        c.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+    }
+    let hdl = LidarConfig::named("hdl64").unwrap();
+    assert_eq!((hdl.beams, hdl.elevations_deg.len()), (64, 64));
+    assert!((hdl.elevations_deg[0] + 24.33).abs() < 1e-9);
+    assert!((hdl.elevations_deg[63] - 2.0).abs() < 1e-12);
+    // the upper block is 1/3 degree apart, the lower 1/2
+    assert!((hdl.elevations_deg[63] - hdl.elevations_deg[62] - 1.0 / 3.0).abs() < 1e-9);
+    assert!((hdl.elevations_deg[1] - hdl.elevations_deg[0] - 0.5).abs() < 1e-9);
+    assert_eq!(beam_elevation_rad(&hdl, 0), (-24.33f64).to_radians());
+    let os = LidarConfig::named("os128").unwrap();
+    assert_eq!((os.beams, os.azimuth_steps), (128, 2048));
+    assert!((os.elevations_deg[127] - os.elevations_deg[0] - 45.0).abs() < 1e-9);
+    assert!(LidarConfig::named("vlp99").is_err());
+    let mut short = hdl.clone();
+    short.elevations_deg.pop();
+    let err = short.validate().unwrap_err().to_string();
+    assert!(err.contains("lidar.elevations_deg"), "{err}");
+}

@@ -67,7 +67,11 @@ impl World {
         let scene = scene::build(config.scenario, config.seed, config.duration_s);
         let base_from_sensor = Pose::from_parts(
             Translation3::new(0.0, LIDAR_FORWARD_M, config.lidar.mount_height_m),
-            UnitQuaternion::identity(),
+            // nose down: the forward axis (y) turns toward -z, about the x axis (right)
+            UnitQuaternion::from_axis_angle(
+                &Vector3::x_axis(),
+                -config.lidar.pitch_deg.to_radians(),
+            ),
         );
         let mut world = World {
             config: config.clone(),
@@ -131,6 +135,10 @@ impl World {
         put("tf_rate_hz", (1e9 / TF_PERIOD_NS as f64).to_string());
         put("base_frame", BASE_FRAME.to_string());
         put("lidar.beams", l.beams.to_string());
+        if !l.elevations_deg.is_empty() {
+            let table: Vec<String> = l.elevations_deg.iter().map(|e| format!("{e:.4}")).collect();
+            put("lidar.elevations_deg", table.join(","));
+        }
         put("lidar.elevation_min_deg", l.elevation_min_deg.to_string());
         put("lidar.elevation_max_deg", l.elevation_max_deg.to_string());
         put("lidar.azimuth_steps", l.azimuth_steps.to_string());
@@ -139,6 +147,7 @@ impl World {
         put("lidar.range_noise_m", l.range_noise_m.to_string());
         put("lidar.dropout_prob", l.dropout_prob.to_string());
         put("lidar.mount_height_m", l.mount_height_m.to_string());
+        put("lidar.pitch_deg", l.pitch_deg.to_string());
         put("lidar.forward_m", LIDAR_FORWARD_M.to_string());
         m
     }

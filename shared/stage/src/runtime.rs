@@ -177,7 +177,8 @@ pub enum Step {
 /// Ports are opened in `init` from [`StageContext::transport`] and owned by the stage. The
 /// runtime publishes heartbeats between steps, so `process` must not block for long: wait for
 /// input with [`StageContext::receive`] (bounded by the time to the next heartbeat) or with a
-/// timeout of at most [`StageContext::wait_budget`].
+/// timeout of at most [`StageContext::wait_budget`]; run one long computation that cannot be
+/// split through [`StageContext::busy`], which heartbeats while it runs.
 pub trait Stage: Sized {
     /// The stage's own command-line arguments (after the common [`StageArgs`]).
     type Args: Args + std::fmt::Debug;
@@ -200,6 +201,9 @@ pub trait Stage: Sized {
 /// statistics and the stop flag.
 #[derive(Debug)]
 pub struct StageContext {
+    /// The runtime's status port (`None` until the runtime opened it); declared before
+    /// `transport`, so that it is dropped before the node that made it.
+    status: Option<StatusPublisher>,
     args: StageArgs,
     transport: Transport,
     clock: Arc<dyn Clock>,
@@ -229,6 +233,7 @@ impl StageContext {
             .unwrap_or(i64::MAX / 1_000_000)
             .saturating_mul(1_000_000);
         Ok(Self {
+            status: None,
             args,
             transport,
             clock,
@@ -489,12 +494,65 @@ impl StampPublisher {
     }
 }
 
-/// The runtime's own ports: status and stamps.
-#[derive(Debug)]
-struct RuntimePorts {
-    status: StatusPublisher,
-    stamps: StampPublisher,
+impl StageContext {
+    /// Publishes the stage's status now (a heartbeat when `Running`); without a status
+    /// port (before the runtime opened it) nothing.
+    fn publish_status(&mut self, state: StageState) -> Result<(), StageError> {
+        let Some(mut status) = self.status.take() else {
+            return Ok(());
+        };
+        let result = status.publish(self, state);
+        self.status = Some(status);
+        result
+    }
+
+    /// [`Self::publish_status`] for a final state: a failure is logged, not returned (the
+    /// run's outcome wins).
+    fn publish_final_status(&mut self, state: StageState) {
+        if let Some(mut status) = self.status.take() {
+            status.publish_final(self, state);
+            self.status = Some(status);
+        }
+    }
+
+    /// Runs `work`, one long computation that cannot wait for input in between (one
+    /// evaluation of a 128-beam sweep takes longer than a hang timeout), on a scoped thread,
+    /// while this thread goes on heartbeating every `--heartbeat-ms`. The heartbeats stop
+    /// after [`MAX_BUSY_MS`], so that a computation that never ends is still found hung.
+    ///
+    /// # Errors
+    /// A failed heartbeat; [`StageError::Runtime`] if `work` panicked.
+    pub fn busy<T: Send>(&mut self, work: impl FnOnce() -> T + Send) -> Result<T, StageError> {
+        let deadline_ns = self.mono_now_ns().saturating_add(MAX_BUSY_MS * 1_000_000);
+        std::thread::scope(|scope| {
+            let (done_tx, done_rx) = std::sync::mpsc::channel::<()>();
+            let worker = scope.spawn(move || {
+                let out = work();
+                // the receiver outlives the worker (it is joined below)
+                let _ = done_tx.send(());
+                out
+            });
+            loop {
+                match done_rx.recv_timeout(self.wait_budget()) {
+                    Ok(()) | Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => break,
+                    Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                        let now_ns = self.mono_now_ns();
+                        if now_ns >= self.next_heartbeat_mono_ns && now_ns < deadline_ns {
+                            self.publish_status(StageState::Running)?;
+                        }
+                    }
+                }
+            }
+            worker.join().map_err(|_| StageError::Runtime {
+                what: "a busy computation".into(),
+                reason: "it panicked".into(),
+            })
+        })
+    }
 }
+
+/// Longest a [`StageContext::busy`] computation is covered by heartbeats, milliseconds.
+pub const MAX_BUSY_MS: i64 = 60_000;
 
 /// Run stage `S` in this process with already-parsed arguments, until `stop` is set, a stop
 /// signal arrives (if handlers are installed), or the stage is done. For tests and benchmarks
@@ -508,52 +566,51 @@ pub fn run_stage_with<S: Stage>(
         Ok(ctx) => ctx,
         Err(e) => return StageOutcome::failed(e, StatsSnapshot::default()),
     };
-    let ports = StatusPublisher::new(&ctx).and_then(|status| {
-        Ok(RuntimePorts {
-            status,
-            stamps: StampPublisher::new(&ctx)?,
-        })
-    });
-    let mut ports = match ports {
-        Ok(ports) => ports,
+    let ports =
+        StatusPublisher::new(&ctx).and_then(|status| Ok((status, StampPublisher::new(&ctx)?)));
+    let mut stamps = match ports {
+        Ok((status, stamps)) => {
+            ctx.status = Some(status);
+            stamps
+        }
         Err(e) => return StageOutcome::failed(e, StatsSnapshot::default()),
     };
-    let outcome = run_lifecycle::<S>(&mut ctx, &mut ports, stage_args);
+    let outcome = run_lifecycle::<S>(&mut ctx, &mut stamps, stage_args);
     // ports before the node that made them
-    drop(ports);
+    drop(stamps);
+    ctx.status = None;
     drop(ctx);
     outcome
 }
 
 fn run_lifecycle<S: Stage>(
     ctx: &mut StageContext,
-    ports: &mut RuntimePorts,
+    stamps: &mut StampPublisher,
     stage_args: S::Args,
 ) -> StageOutcome {
-    let RuntimePorts { status, stamps } = ports;
-    if let Err(e) = status.publish(ctx, StageState::Init) {
+    if let Err(e) = ctx.publish_status(StageState::Init) {
         return StageOutcome::failed(e, ctx.stats());
     }
     let mut stage = match S::init(ctx, stage_args) {
         Ok(stage) => stage,
         Err(e) => {
-            status.publish_final(ctx, StageState::Failed);
+            ctx.publish_final_status(StageState::Failed);
             return StageOutcome::failed(e, ctx.stats());
         }
     };
-    if let Err(e) = status.publish(ctx, StageState::Ready) {
+    if let Err(e) = ctx.publish_status(StageState::Ready) {
         drop(stage);
         return StageOutcome::failed(e, ctx.stats());
     }
     tracing::info!(heartbeat_ms = ctx.args.heartbeat_ms, clock = ?ctx.args.clock, "ready");
 
-    let mut failure = process_loop(&mut stage, ctx, status, stamps).err();
+    let mut failure = process_loop(&mut stage, ctx, stamps).err();
     match (&failure, signal::last_stop_signal()) {
         (Some(_), _) => tracing::info!("process failed; stopping"),
         (None, Some(sig)) => tracing::info!(signal = sig, "stop requested by signal"),
         (None, None) => tracing::info!("stopping"),
     }
-    status.publish_final(ctx, StageState::Stopping);
+    ctx.publish_final_status(StageState::Stopping);
     if let Err(e) = stage.stop(ctx) {
         match &failure {
             // the process error is the one returned; this one is only logged
@@ -565,11 +622,11 @@ fn run_lifecycle<S: Stage>(
     let stats = ctx.stats();
     match failure {
         Some(e) => {
-            status.publish_final(ctx, StageState::Failed);
+            ctx.publish_final_status(StageState::Failed);
             StageOutcome::failed(e, stats)
         }
         None => {
-            status.publish_final(ctx, StageState::Stopped);
+            ctx.publish_final_status(StageState::Stopped);
             tracing::info!(
                 processed = stats.processed,
                 drops = stats.drops,
@@ -590,7 +647,6 @@ fn run_lifecycle<S: Stage>(
 fn process_loop<S: Stage>(
     stage: &mut S,
     ctx: &mut StageContext,
-    status: &mut StatusPublisher,
     stamps: &mut StampPublisher,
 ) -> Result<(), StageError> {
     loop {
@@ -598,7 +654,7 @@ fn process_loop<S: Stage>(
             return Ok(());
         }
         if ctx.mono_now_ns() >= ctx.next_heartbeat_mono_ns {
-            status.publish(ctx, StageState::Running)?;
+            ctx.publish_status(StageState::Running)?;
         }
         ctx.step_input_mono_ns = None;
         ctx.step_lineage = None;

@@ -27,7 +27,8 @@ const GRAPH_HASH: &str = "toygraph";
 
 #[derive(Debug, clap::Args)]
 struct ToyArgs {
-    /// serve | hang | count | notify | notify-unset | fail-init-config | fail-init-runtime
+    /// serve | hang | busy | count | notify | notify-unset | fail-init-config |
+    /// fail-init-runtime
     #[arg(long, default_value = "serve")]
     mode: String,
     /// hang: steps before process stops returning; count: steps before Done.
@@ -71,7 +72,7 @@ impl Stage for Toy {
                     ));
                 }
             }
-            "serve" | "hang" | "count" => {}
+            "serve" | "hang" | "busy" | "count" => {}
             other => return Err(StageError::config("--mode", format!("unknown {other:?}"))),
         }
         let input = ctx
@@ -96,6 +97,11 @@ impl Stage for Toy {
                     std::thread::sleep(Duration::from_millis(20));
                 }
                 Ok(Step::Idle)
+            }
+            "busy" if self.steps > self.done_after => {
+                // one computation 30 heartbeat periods long, then done
+                ctx.busy(|| std::thread::sleep(Duration::from_millis(1500)))?;
+                Ok(Step::Done)
             }
             "count" if self.steps > self.done_after => Ok(Step::Done),
             "count" => Ok(Step::Continue),
@@ -388,6 +394,37 @@ fn a_stage_that_stops_heartbeating_misses_its_deadline() {
 
     // the hung process still honours SIGTERM
     terminate(&child);
+    assert_eq!(wait_exit(&mut child, &graph), 0, "{}", graph.log());
+    drop(watcher);
+    drop(transport);
+    graph.finish();
+}
+
+#[test]
+fn a_busy_computation_keeps_heartbeating() {
+    let graph = Graph::new("busy");
+    let transport = graph.transport("watcher");
+    let mut watcher = graph.watcher(&transport, "toy");
+    let mut child = graph.spawn("toy", &["--mode", "busy", "--steps", "3"]);
+    watcher
+        .wait_ready(WAIT)
+        .unwrap()
+        .unwrap_or_else(|| panic!("never ready\n{}", graph.log()));
+    let deadline_ns = 300_000_000; // six heartbeat periods; the computation takes 30
+    let watch = occ_clock::Stopwatch::start();
+    let mut alive_checks = 0;
+    let state = loop {
+        match watcher.check(deadline_ns).unwrap() {
+            Health::Missed { age_ns } => panic!("missed, {age_ns} ns\n{}", graph.log()),
+            Health::Exited { state } => break state,
+            Health::Alive { .. } => alive_checks += 1,
+            Health::Awaiting { .. } => {}
+        }
+        assert!(watch.elapsed() < WAIT, "never done\n{}", graph.log());
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_eq!(state, StageState::Stopped, "{}", graph.log());
+    assert!(alive_checks > 30, "{alive_checks} checks while busy");
     assert_eq!(wait_exit(&mut child, &graph), 0, "{}", graph.log());
     drop(watcher);
     drop(transport);

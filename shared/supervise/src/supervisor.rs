@@ -583,7 +583,17 @@ impl Supervisor {
             c.env("RUST_LOG", filter);
         }
         let parent = std::process::id();
+        let idle = node.cpu_priority == occ_graph::CpuPriority::Idle;
         let hook = move || {
+            #[cfg(target_os = "linux")]
+            if idle {
+                let param = libc::sched_param { sched_priority: 0 };
+                // SAFETY: sched_setscheduler reads `param` and touches no other memory; the
+                // policy holds for the process and every thread it starts after exec.
+                if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+            }
             #[cfg(target_os = "linux")]
             {
                 let sig = libc::c_ulong::try_from(libc::SIGTERM).unwrap_or(15);
@@ -601,7 +611,8 @@ impl Supervisor {
             Ok(())
         };
         // SAFETY: the hook runs in the forked child before exec and only makes
-        // async-signal-safe calls (prctl, getppid); it allocates nothing (a raw OS error).
+        // async-signal-safe calls (sched_setscheduler, prctl, getppid); it allocates
+        // nothing (a raw OS error).
         unsafe { c.pre_exec(hook) };
         c
     }

@@ -287,3 +287,50 @@ fn missing_binary_names_the_node() {
     );
     assert_eq!(shm_files(&p), Vec::<String>::new());
 }
+
+/// The scheduling policy of every thread of `pid` (field 41 of `/proc/PID/task/TID/stat`).
+fn thread_policies(pid: u32) -> Vec<u32> {
+    let mut policies = Vec::new();
+    for task in std::fs::read_dir(format!("/proc/{pid}/task")).expect("tasks") {
+        let stat = std::fs::read_to_string(task.expect("task").path().join("stat")).expect("stat");
+        // Fields after the command name, which ends at the last ')': state is field 3.
+        let rest = &stat[stat.rfind(')').expect("comm") + 2..];
+        let policy = rest.split_whitespace().nth(41 - 3).expect("policy field");
+        policies.push(policy.parse().expect("policy"));
+    }
+    policies
+}
+
+#[cfg(target_os = "linux")]
+#[test]
+fn idle_cpu_priority_puts_the_node_and_its_threads_in_sched_idle() {
+    let p = prefix("idle");
+    let g = graph(
+        &p,
+        &["--mode", "ok"],
+        &["--mode", "ok"],
+        "cpu_priority = \"idle\"",
+    );
+    let mut sup = supervisor(&g);
+    sup.start().expect("start");
+    let pid_of = |name: &str| {
+        sup.stages()
+            .iter()
+            .find(|s| s.name == name)
+            .and_then(|s| s.pid)
+            .expect("running")
+    };
+    let (ingest, recorder) = (pid_of("ingest"), pid_of("recorder"));
+    let idle = thread_policies(ingest);
+    let normal = thread_policies(recorder);
+    sup.stop().expect("stop");
+    let sched_idle = u32::try_from(libc::SCHED_IDLE).expect("policy");
+    assert!(
+        !idle.is_empty() && idle.iter().all(|&p| p == sched_idle),
+        "{idle:?}"
+    );
+    assert!(
+        !normal.is_empty() && normal.iter().all(|&p| p == 0),
+        "{normal:?}"
+    );
+}
