@@ -212,10 +212,144 @@ fn eval_reports_the_papers_metrics_with_figures_and_a_recording() {
         let width = u32::from_be_bytes(bytes[16..20].try_into().unwrap());
         assert_eq!(width, 8 * 160 + 7 * 4);
     }
+    // every forecast with a future was evaluated, nothing restarted
+    assert_eq!(
+        (r["forecasts_lost"].as_u64(), r["restarts"].as_u64()),
+        (Some(0), Some(0))
+    );
+    assert_eq!(r["runs"][0]["forecasts_expected"], 10, "{r}");
+    assert!(
+        f.stdout.contains("runs: 0 forecast(s) lost, 0 restart(s)"),
+        "{}",
+        f.stdout
+    );
     let counts = topic_counts(&record);
     assert_eq!(counts["/occ/forecast/occupancy"], 40, "{counts:?}");
     assert_eq!(counts["/occ/freespace"], 10, "{counts:?}");
     assert_eq!(counts["/occ/plan"], 40, "{counts:?}");
+}
+
+#[test]
+fn an_eval_that_loses_forecasts_to_a_crash_says_so_and_fails() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let log = simulate(d, "6", "2");
+    let g = graph(d, "replay.toml", "evalcrash");
+    // the stage binaries, but a critic killed 2 s into its first run (then the real one)
+    occ_tests::require_stage_binaries();
+    let bins = d.join("bin");
+    std::fs::create_dir(&bins).unwrap();
+    for name in [
+        "occ-ingest",
+        "occ-voxelizer",
+        "occ-forecaster",
+        "occ-scorer",
+        "occ-recorder",
+    ] {
+        std::os::unix::fs::symlink(occ_tests::bin(name), bins.join(name)).unwrap();
+    }
+    let critic = bins.join("occ-critic");
+    std::fs::write(
+        &critic,
+        format!(
+            "#!/bin/sh\nmarker=\"$(dirname \"$0\")/crashed\"\nif [ ! -e \"$marker\" ]; then\n  touch \"$marker\"\n  \"{real}\" \"$@\" &\n  pid=$!\n  sleep 2\n  kill -9 $pid\n  exit 1\nfi\nexec \"{real}\" \"$@\"\n",
+            real = occ_tests::bin("occ-critic").display()
+        ),
+    )
+    .unwrap();
+    use std::os::unix::fs::PermissionsExt as _;
+    std::fs::set_permissions(&critic, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let json = d.join("eval.json");
+    let f = occ(
+        d,
+        &[
+            "eval",
+            g.to_str().unwrap(),
+            "--model",
+            "persistence",
+            log.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+            "--bin-dir",
+            bins.to_str().unwrap(),
+        ],
+    );
+    assert!(!f.ok, "a run that lost forecasts must fail:\n{}", f.stdout);
+    assert!(
+        f.stderr.contains("lost forecasts to stage restarts")
+            && f.stderr.contains("critic restarted 1 time(s)"),
+        "{}",
+        f.stderr
+    );
+    // the report is still written, and says what was lost and why
+    let r = read_json(&json);
+    let run = &r["runs"][0];
+    assert_eq!(run["forecasts_expected"], 30, "{r}");
+    assert_eq!(run["restarts"], 1, "{r}");
+    let lost = run["forecasts_lost"].as_u64().unwrap();
+    assert!(lost > 0 && lost <= 30, "{r}");
+    assert_eq!(
+        run["forecasts_evaluated"].as_u64().unwrap() + lost,
+        30,
+        "{r}"
+    );
+    assert!(
+        f.stdout.contains("critic restarted 1 time(s)"),
+        "{}",
+        f.stdout
+    );
+}
+
+#[test]
+fn eval_reads_a_log_with_other_topics_and_frames_from_flags_or_the_graph_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let log = d.join("velodyne.mcap");
+    let names = [
+        ("--points-topic", "/velodyne_points"),
+        ("--world-frame", "map"),
+        ("--sensor-frame", "velodyne"),
+    ];
+    let mut sim = vec!["sim", "--duration", "4", "--out", log.to_str().unwrap()];
+    for (flag, value) in names {
+        sim.extend([flag, value]);
+    }
+    assert_ok(&occ(d, &sim), "occ sim with other names");
+    let g = graph(d, "replay.toml", "topics");
+    let eval = |graph: &Path, extra: &[&str]| {
+        let json = d.join("eval.json");
+        let _ = std::fs::remove_file(&json);
+        let mut args = vec![
+            "eval",
+            graph.to_str().unwrap(),
+            "--model",
+            "persistence",
+            log.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        (occ(d, &args), json)
+    };
+    // with the defaults there is no sweep: a clear error naming the topic
+    let (f, _) = eval(&g, &[]);
+    assert!(!f.ok, "{}", f.stdout);
+    assert!(f.stderr.contains("/lidar/points"), "{}", f.stderr);
+    // the flags reach the reader and the ingest stage
+    let flags: Vec<&str> = names.iter().flat_map(|(f, v)| [*f, *v]).collect();
+    let (f, json) = eval(&g, &flags);
+    assert_ok(&f, "occ eval with the log's names as flags");
+    assert_eq!(read_json(&json)["forecasts_evaluated"], 10);
+    // the same names in the graph file's [node.ingest]
+    let text = std::fs::read_to_string(&g).unwrap().replace(
+        "[node.ingest]\n",
+        "[node.ingest]\npoints_topic = \"/velodyne_points\"\nworld_frame = \"map\"\nsensor_frame = \"velodyne\"\n",
+    );
+    let named = d.join("replay_named.toml");
+    std::fs::write(&named, text).unwrap();
+    let (f, json) = eval(&named, &[]);
+    assert_ok(&f, "occ eval with the log's names in the graph file");
+    assert_eq!(read_json(&json)["forecasts_evaluated"], 10);
 }
 
 #[test]

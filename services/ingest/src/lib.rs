@@ -91,6 +91,21 @@ pub struct IngestArgs {
     /// Rows of the sweep payload; points beyond are dropped and counted.
     #[arg(long, default_value_t = DEFAULT_MAX_POINTS as usize)]
     pub max_points: usize,
+    /// The log's point-cloud topic (source log).
+    #[arg(long, default_value = "/lidar/points")]
+    pub points_topic: String,
+    /// The log's transform topic.
+    #[arg(long, default_value = "/tf")]
+    pub tf_topic: String,
+    /// The log's box topic.
+    #[arg(long, default_value = "/annotations/cuboids")]
+    pub boxes_topic: String,
+    /// The log's fixed world frame.
+    #[arg(long, default_value = "world")]
+    pub world_frame: String,
+    /// The LiDAR's frame in the log.
+    #[arg(long, default_value = "lidar")]
+    pub sensor_frame: String,
     /// The sweep service to publish on.
     #[arg(long, default_value = "sweep")]
     pub sweep: String,
@@ -403,9 +418,16 @@ impl Stage for IngestStage {
                     .log
                     .clone()
                     .ok_or_else(|| StageError::config("--log", "required with --source log"))?;
-                let reader = occ_log::LogReader::open(&path, &occ_log::LogTopics::default())
+                let topics = occ_log::LogTopics {
+                    points: args.points_topic.clone(),
+                    tf: args.tf_topic.clone(),
+                    boxes: args.boxes_topic.clone(),
+                    world_frame: args.world_frame.clone(),
+                    sensor_frame: args.sensor_frame.clone(),
+                };
+                let reader = occ_log::LogReader::open(&path, &topics)
                     .map_err(|e| StageError::config("--log", e))?;
-                tracing::info!(log = %path.display(), sweeps = reader.cloud_count(), pace = %args.pace, "replaying");
+                tracing::info!(log = %path.display(), sweeps = reader.cloud_count(), pace = %args.pace, points_topic = %topics.points, sensor_frame = %topics.sensor_frame, "replaying");
                 spawn_source(
                     "log",
                     move |out| {

@@ -3,7 +3,7 @@
 
 use anyhow::{Context, bail};
 use occ_geom::{Grid, Profile};
-use occ_log::{LogReader, LogTopics};
+use occ_log::LogReader;
 use occ_plan::{EgoState, Trajectory, build_bank, ego_state_at, expert_trajectory};
 
 use crate::cli::BankArgs;
@@ -15,6 +15,7 @@ const EGO_STATE_DT_NS: i64 = 100_000_000;
 /// Builds the bank and writes it.
 pub fn run(args: &BankArgs) -> anyhow::Result<()> {
     let profile = Profile::from_name(&args.profile)?;
+    let topics = crate::cli::log_topics(&args.topics.names());
     let grid = Grid::profile(profile);
     let horizons_ns: Vec<i64> = grid
         .config()
@@ -25,8 +26,8 @@ pub fn run(args: &BankArgs) -> anyhow::Result<()> {
     let mut items: Vec<(EgoState, Trajectory)> = Vec::new();
     let mut skipped = 0u64;
     for log in &args.logs {
-        let reader = LogReader::open(log, &LogTopics::default())
-            .with_context(|| format!("opening {}", log.display()))?;
+        let reader =
+            LogReader::open(log, &topics).with_context(|| format!("opening {}", log.display()))?;
         let pose_at = |t| reader.world_from_sensor(t);
         for t0 in reader.cloud_log_times_ns() {
             // Frames near the ends of the log lack the past or the future poses.

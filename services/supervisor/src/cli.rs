@@ -50,6 +50,59 @@ pub enum Command {
     Bench(BenchArgs),
 }
 
+/// Where a log keeps its sweeps and poses, on every command that reads a log; each one
+/// left out comes from the graph file's `[node.ingest]`, else the default.
+#[derive(Debug, Clone, Default, Args)]
+pub struct TopicArgs {
+    /// Point-cloud topic [default: /lidar/points]
+    #[arg(long)]
+    pub points_topic: Option<String>,
+    /// Transform topic [default: /tf]
+    #[arg(long)]
+    pub tf_topic: Option<String>,
+    /// Box topic [default: /annotations/cuboids]
+    #[arg(long)]
+    pub boxes_topic: Option<String>,
+    /// The fixed world frame [default: world]
+    #[arg(long)]
+    pub world_frame: Option<String>,
+    /// The LiDAR's frame [default: lidar]
+    #[arg(long)]
+    pub sensor_frame: Option<String>,
+}
+
+impl TopicArgs {
+    /// The names this command line sets.
+    pub fn names(&self) -> occ_graph::LogNames {
+        occ_graph::LogNames {
+            points_topic: self.points_topic.clone(),
+            tf_topic: self.tf_topic.clone(),
+            boxes_topic: self.boxes_topic.clone(),
+            world_frame: self.world_frame.clone(),
+            sensor_frame: self.sensor_frame.clone(),
+        }
+    }
+
+    /// Sets them on `graph`'s ingest nodes, and returns the topics a reader of the log
+    /// uses: the command line's, else the graph's, else the defaults.
+    pub fn apply(&self, graph: &mut occ_graph::Graph) -> occ_log::LogTopics {
+        graph.set_ingest_topics(&self.names());
+        log_topics(&graph.ingest_topics())
+    }
+}
+
+/// `names` over the defaults of [`occ_log::LogTopics`].
+pub fn log_topics(names: &occ_graph::LogNames) -> occ_log::LogTopics {
+    let d = occ_log::LogTopics::default();
+    occ_log::LogTopics {
+        points: names.points_topic.clone().unwrap_or(d.points),
+        tf: names.tf_topic.clone().unwrap_or(d.tf),
+        boxes: names.boxes_topic.clone().unwrap_or(d.boxes),
+        world_frame: names.world_frame.clone().unwrap_or(d.world_frame),
+        sensor_frame: names.sensor_frame.clone().unwrap_or(d.sensor_frame),
+    }
+}
+
 /// `occ run | replay | profile`.
 #[derive(Debug, Args)]
 pub struct GraphArgs {
@@ -74,6 +127,8 @@ pub struct GraphArgs {
     /// Folder of the stage binaries (default: next to `occ`).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
+    #[command(flatten)]
+    pub topics: TopicArgs,
 }
 
 /// `occ train`.
@@ -96,6 +151,8 @@ pub struct TrainArgs {
     /// Folder of the stage binaries (default: next to `occ`).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
+    #[command(flatten)]
+    pub topics: TopicArgs,
 }
 
 /// `occ eval`.
@@ -131,6 +188,8 @@ pub struct EvalArgs {
     /// Folder of the stage binaries (default: next to `occ`).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
+    #[command(flatten)]
+    pub topics: TopicArgs,
 }
 
 /// `occ export`.
@@ -169,6 +228,8 @@ pub struct BankArgs {
     /// Grid profile whose horizons the trajectories use.
     #[arg(long, default_value = "cpu")]
     pub profile: String,
+    #[command(flatten)]
+    pub topics: TopicArgs,
 }
 
 /// `occ sim`.
@@ -210,6 +271,9 @@ pub struct SimArgs {
     /// Azimuth steps per revolution.
     #[arg(long)]
     pub azimuth_steps: Option<usize>,
+    /// The topics and frames to write the log with.
+    #[command(flatten)]
+    pub topics: TopicArgs,
 }
 
 /// `occ inspect`.
@@ -217,21 +281,8 @@ pub struct SimArgs {
 pub struct InspectArgs {
     /// The MCAP log.
     pub log: PathBuf,
-    /// Point-cloud topic.
-    #[arg(long, default_value = "/lidar/points")]
-    pub points_topic: String,
-    /// Transform topic.
-    #[arg(long, default_value = "/tf")]
-    pub tf_topic: String,
-    /// Box topic.
-    #[arg(long, default_value = "/annotations/cuboids")]
-    pub boxes_topic: String,
-    /// World frame.
-    #[arg(long, default_value = "world")]
-    pub world_frame: String,
-    /// Sensor frame.
-    #[arg(long, default_value = "lidar")]
-    pub sensor_frame: String,
+    #[command(flatten)]
+    pub topics: TopicArgs,
     /// Also draw a bird's-eye view of one sweep with its boxes into this PNG.
     #[arg(long)]
     pub png: Option<PathBuf>,

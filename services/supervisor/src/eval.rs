@@ -29,7 +29,7 @@ use foxglove::messages as fg;
 use occ_clock::{Clock, SystemMonotonicClock};
 use occ_geom::{Grid, yaw_of};
 use occ_graph::{Backend, Mode, NodeKind, Pace, Variant};
-use occ_log::{LogReader, LogTopics};
+use occ_log::LogReader;
 use occ_plan::{PlanningReport, Waypoint, boxes_in_reference, expert_trajectory};
 use occ_recorder::{ForecastMetrics, TOPIC_FREESPACE, TOPIC_METRICS, TOPIC_OCCUPANCY, TOPIC_PLAN};
 use prost::Message as _;
@@ -490,7 +490,8 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         "no log to evaluate on: give LOG... or --log FILE"
     );
     let model = model_choice(args)?;
-    let base = crate::graph_run::resolve_graph(&args.graph, Mode::Eval)?;
+    let mut base = crate::graph_run::resolve_graph(&args.graph, Mode::Eval)?;
+    let topics = args.topics.apply(&mut base);
     let recorder = base
         .nodes()
         .iter()
@@ -512,8 +513,8 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
     }
     let mut readers = Vec::new();
     for log in &logs {
-        let reader = LogReader::open(log, &LogTopics::default())
-            .with_context(|| format!("--log {}", log.display()))?;
+        let reader =
+            LogReader::open(log, &topics).with_context(|| format!("--log {}", log.display()))?;
         readers.push(reader);
     }
     let grid = base.grid().clone();

@@ -44,6 +44,7 @@ pub fn resolve_graph(path: &Path, mode: Mode) -> anyhow::Result<Graph> {
 /// A graph file resolved for `mode`, with the command line's settings applied.
 pub fn load_graph(path: &Path, mode: Mode, args: &GraphArgs) -> anyhow::Result<Graph> {
     let mut graph = resolve_graph(path, mode)?;
+    args.topics.apply(&mut graph);
     if let Some(log) = &args.log {
         anyhow::ensure!(log.exists(), "--log {}: no such file", log.display());
         graph.set_ingest_log(log.clone());

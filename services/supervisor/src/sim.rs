@@ -23,6 +23,7 @@ fn sim_config(args: &SimArgs) -> anyhow::Result<SimConfig> {
     if let Some(v) = args.pitch_deg {
         config.lidar.pitch_deg = v;
     }
+    config.topics = crate::cli::log_topics(&args.topics.names());
     if let Some(v) = args.noise_m {
         config.lidar.range_noise_m = v;
     }
@@ -134,13 +135,7 @@ fn draw_sweep(
 
 /// `occ inspect`.
 pub fn run_inspect(args: &InspectArgs) -> anyhow::Result<()> {
-    let topics = LogTopics {
-        points: args.points_topic.clone(),
-        tf: args.tf_topic.clone(),
-        boxes: args.boxes_topic.clone(),
-        world_frame: args.world_frame.clone(),
-        sensor_frame: args.sensor_frame.clone(),
-    };
+    let topics = crate::cli::log_topics(&args.topics.names());
     let report = inspect_and_print(&args.log, &topics)?;
     if let Some(png) = &args.png {
         draw_sweep(

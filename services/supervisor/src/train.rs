@@ -65,7 +65,8 @@ fn last_record(path: &Path, offset: &mut u64, lines: &mut u64) -> Option<serde_j
 
 /// `occ train`.
 pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
-    let base = crate::graph_run::resolve_graph(&args.graph, Mode::Train)?;
+    let mut base = crate::graph_run::resolve_graph(&args.graph, Mode::Train)?;
+    let topics = args.topics.apply(&mut base);
     let forecaster = base
         .nodes()
         .iter()
@@ -84,7 +85,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.epochs > 0, "--epochs must be at least 1");
     let mut sweeps = Vec::new();
     for log in &args.logs {
-        let reader = occ_log::LogReader::open(log, &occ_log::LogTopics::default())
+        let reader = occ_log::LogReader::open(log, &topics)
             .with_context(|| format!("--log {}", log.display()))?;
         sweeps.push(reader.cloud_count() as u64);
     }

@@ -204,6 +204,9 @@ pub enum ErrorKind {
         /// The pace as written.
         pace: String,
     },
+    /// A name that must not be empty (a topic, a frame).
+    #[error("must not be empty")]
+    EmptyName,
     /// The onnx backend without a model.
     #[error("backend \"onnx\" needs a model path (model = \"path/to/model.onnx\")")]
     MissingModel,

@@ -387,6 +387,25 @@ impl Graph {
         true
     }
 
+    /// Sets the topics and frames of every ingest node where `names` sets them
+    /// (`--points-topic` ... on the command line). The hash does not change.
+    pub fn set_ingest_topics(&mut self, names: &crate::LogNames) {
+        for n in &mut self.nodes {
+            if let Some(ing) = &mut n.ingest {
+                ing.topics = ing.topics.overlaid(names);
+            }
+        }
+    }
+
+    /// The topics and frames of the first ingest node (all unset without one).
+    pub fn ingest_topics(&self) -> crate::LogNames {
+        self.nodes
+            .iter()
+            .find_map(|n| n.ingest.as_ref())
+            .map(|i| i.topics.clone())
+            .unwrap_or_default()
+    }
+
     /// Sets the pace of every ingest node (`--pace` on the command line). The hash does not
     /// change.
     pub fn set_ingest_pace(&mut self, pace: Pace) {

@@ -38,6 +38,11 @@
 //! source = "sim"            # log | sim (default sim)
 //! # log = "drive.mcap"      # source = log; else --log on the command line
 //! pace = "realtime"         # realtime | lockstep | x<factor> such as "x2.0" (default realtime)
+//! # points_topic = "/lidar/points"  # source = log: where the log keeps its sweeps ...
+//! # tf_topic = "/tf"                # ... its transforms,
+//! # boxes_topic = "/annotations/cuboids"
+//! # world_frame = "world"           # the fixed frame,
+//! # sensor_frame = "lidar"          # and the LiDAR's frame (defaults shown)
 //!
 //! [[node]]
 //! name = "forecaster"
@@ -82,9 +87,9 @@ use std::sync::Arc;
 pub use error::{ErrorKind, GraphError, GraphErrors, Location};
 pub use graph::{GRAPH_HASH_VERSION, Graph};
 pub use model::{
-    Backend, Chain, CpuPriority, Edge, ForecasterConfig, IngestConfig, METRICS_PER_HORIZON,
-    MessageType, Mode, Node, NodeKind, PLAN_WAYPOINT_VALUES, Pace, Restart, RestartPolicy,
-    SWEEP_POINT_VALUES, Service, Source, TensorSpec, TransportConfig, Variant,
+    Backend, Chain, CpuPriority, Edge, ForecasterConfig, IngestConfig, LogNames,
+    METRICS_PER_HORIZON, MessageType, Mode, Node, NodeKind, PLAN_WAYPOINT_VALUES, Pace, Restart,
+    RestartPolicy, SWEEP_POINT_VALUES, Service, Source, TensorSpec, TransportConfig, Variant,
 };
 pub use validate::{
     DEFAULT_BACKOFF_MAX_MS, DEFAULT_BACKOFF_MS, DEFAULT_HEARTBEAT_MS,

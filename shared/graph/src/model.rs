@@ -322,6 +322,54 @@ pub struct IngestConfig {
     pub scenario: Option<String>,
     /// Simulator seed (source `sim`, default 0).
     pub seed: u64,
+    /// Where a log keeps its sweeps and poses (source `log`); unset: the defaults.
+    pub topics: LogNames,
+}
+
+/// The topics and frames of a log (`[node.ingest]`, or `--points-topic` ... on the command
+/// line); `None` takes the default of `occ_log::LogTopics` (`/lidar/points`, `/tf`,
+/// `/annotations/cuboids`, `world`, `lidar`).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct LogNames {
+    /// The point-cloud topic.
+    pub points_topic: Option<String>,
+    /// The transform topic.
+    pub tf_topic: Option<String>,
+    /// The box topic.
+    pub boxes_topic: Option<String>,
+    /// The fixed world frame.
+    pub world_frame: Option<String>,
+    /// The LiDAR's frame.
+    pub sensor_frame: Option<String>,
+}
+
+impl LogNames {
+    /// `(flag, value)` of each name set: `--points-topic`, `--tf-topic`, `--boxes-topic`,
+    /// `--world-frame`, `--sensor-frame`.
+    pub fn flags(&self) -> Vec<(&'static str, &str)> {
+        [
+            ("--points-topic", &self.points_topic),
+            ("--tf-topic", &self.tf_topic),
+            ("--boxes-topic", &self.boxes_topic),
+            ("--world-frame", &self.world_frame),
+            ("--sensor-frame", &self.sensor_frame),
+        ]
+        .into_iter()
+        .filter_map(|(flag, v)| v.as_deref().map(|v| (flag, v)))
+        .collect()
+    }
+
+    /// These names with `top`'s on top (where `top` sets one).
+    pub fn overlaid(&self, top: &LogNames) -> LogNames {
+        let pick = |a: &Option<String>, b: &Option<String>| b.clone().or_else(|| a.clone());
+        LogNames {
+            points_topic: pick(&self.points_topic, &top.points_topic),
+            tf_topic: pick(&self.tf_topic, &top.tf_topic),
+            boxes_topic: pick(&self.boxes_topic, &top.boxes_topic),
+            world_frame: pick(&self.world_frame, &top.world_frame),
+            sensor_frame: pick(&self.sensor_frame, &top.sensor_frame),
+        }
+    }
 }
 
 /// The forecaster's implementation.

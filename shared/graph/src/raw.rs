@@ -54,6 +54,11 @@ pub(crate) struct RawIngest {
     pub pace: Option<String>,
     pub scenario: Option<String>,
     pub seed: Option<u64>,
+    pub points_topic: Option<String>,
+    pub tf_topic: Option<String>,
+    pub boxes_topic: Option<String>,
+    pub world_frame: Option<String>,
+    pub sensor_frame: Option<String>,
 }
 
 impl RawIngest {
@@ -64,6 +69,17 @@ impl RawIngest {
             pace: top.pace.clone().or_else(|| self.pace.clone()),
             scenario: top.scenario.clone().or_else(|| self.scenario.clone()),
             seed: top.seed.or(self.seed),
+            points_topic: top
+                .points_topic
+                .clone()
+                .or_else(|| self.points_topic.clone()),
+            tf_topic: top.tf_topic.clone().or_else(|| self.tf_topic.clone()),
+            boxes_topic: top.boxes_topic.clone().or_else(|| self.boxes_topic.clone()),
+            world_frame: top.world_frame.clone().or_else(|| self.world_frame.clone()),
+            sensor_frame: top
+                .sensor_frame
+                .clone()
+                .or_else(|| self.sensor_frame.clone()),
         }
     }
 }

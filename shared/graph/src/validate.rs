@@ -10,8 +10,8 @@ use occ_geom::{Grid, GridError, Profile};
 use crate::error::{ErrorKind, GraphError};
 use crate::graph::Graph;
 use crate::model::{
-    Backend, Chain, Edge, ForecasterConfig, IngestConfig, MessageType, Mode, Node, NodeKind, Pace,
-    Restart, RestartPolicy, Source, TransportConfig,
+    Backend, Chain, Edge, ForecasterConfig, IngestConfig, LogNames, MessageType, Mode, Node,
+    NodeKind, Pace, Restart, RestartPolicy, Source, TransportConfig,
 };
 use crate::raw::{RawDoc, RawEdge, RawIssue, RawNode, RawOverlay, SourceMap};
 
@@ -596,12 +596,27 @@ fn resolve_node(cx: &mut Ctx<'_>, i: usize, raw: &RawNode) -> Option<Node> {
                     Pace::Realtime
                 }),
             };
+            let topics = LogNames {
+                points_topic: r.points_topic,
+                tf_topic: r.tf_topic,
+                boxes_topic: r.boxes_topic,
+                world_frame: r.world_frame,
+                sensor_frame: r.sensor_frame,
+            };
+            for (flag, value) in topics.flags() {
+                if value.trim().is_empty() {
+                    let field =
+                        format!("ingest.{}", flag.trim_start_matches("--").replace('-', "_"));
+                    cx.node(i, Some(n), &field, ErrorKind::EmptyName);
+                }
+            }
             ingest = Some(IngestConfig {
                 source: r.source.unwrap_or(Source::Sim),
                 log: r.log,
                 pace,
                 scenario: r.scenario,
                 seed: r.seed.unwrap_or(0),
+                topics,
             });
         }
         if kind == NodeKind::Forecaster {

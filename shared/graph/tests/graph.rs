@@ -383,6 +383,38 @@ fn zero_heartbeat_and_backoff_below_cap() {
 }
 
 #[test]
+fn log_names_in_the_ingest_section_are_kept_and_an_empty_one_is_refused() {
+    let text = BASE.replace(
+        "pace = \"realtime\"",
+        "pace = \"realtime\"\npoints_topic = \"/velodyne_points\"\nsensor_frame = \"velodyne\"",
+    );
+    let g = parse(Path::new(FILE), &text).unwrap();
+    let names = g.ingest_topics();
+    assert_eq!(names.points_topic.as_deref(), Some("/velodyne_points"));
+    assert_eq!(names.sensor_frame.as_deref(), Some("velodyne"));
+    assert_eq!(names.tf_topic, None);
+    assert_eq!(
+        names.flags(),
+        vec![
+            ("--points-topic", "/velodyne_points"),
+            ("--sensor-frame", "velodyne")
+        ]
+    );
+    let text = BASE.replace(
+        "pace = \"realtime\"",
+        "pace = \"realtime\"\nworld_frame = \" \"",
+    );
+    let errs = errors(&text);
+    let e = find(&errs, |k| matches!(k, ErrorKind::EmptyName));
+    assert_at(
+        &e,
+        "ingest",
+        "ingest.world_frame",
+        line_of(&text, "world_frame = "),
+    );
+}
+
+#[test]
 fn malformed_pace() {
     for bad in ["x0", "2x", "x-1", "fast", "xinf", "x"] {
         let text = BASE.replace("pace = \"realtime\"", &format!("pace = \"{bad}\""));

@@ -106,6 +106,9 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
             flags.push(("--scenario".into(), scenario.clone()));
         }
         flags.push(("--seed".into(), ingest.seed.to_string()));
+        for (flag, value) in ingest.topics.flags() {
+            flags.push((flag.into(), value.into()));
+        }
         if ingest.pace == Pace::Lockstep {
             let others: Vec<&str> = graph
                 .nodes()
@@ -204,6 +207,14 @@ inputs = [{ service = "bev", message = "bev_input" }]
         assert!(joined.contains("--source log --log drive.mcap"), "{joined}");
         assert!(!joined.contains("--pace"), "args set --pace: {joined}");
         assert!(joined.contains("--credit-from voxelizer,tool"), "{joined}");
+        assert!(!joined.contains("--points-topic"), "no names set: {joined}");
+        let mut named = g.clone();
+        named.set_ingest_topics(&occ_graph::LogNames {
+            points_topic: Some("/velodyne_points".into()),
+            ..Default::default()
+        });
+        let flags = stage_flags(&named, named.node("ingest").expect("ingest")).join(" ");
+        assert!(flags.contains("--points-topic /velodyne_points"), "{flags}");
         let vox = stage_flags(&g, g.node("voxelizer").expect("voxelizer")).join(" ");
         assert!(vox.contains("--profile cpu"), "{vox}");
         assert!(vox.contains("--sweep sweep --bev-input bev"), "{vox}");
