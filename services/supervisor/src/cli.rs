@@ -309,6 +309,12 @@ pub struct DemoArgs {
     /// Replay pace: realtime (the default), x<N> or lockstep.
     #[arg(long, default_value = "realtime")]
     pub pace: String,
+    /// The simulated LiDAR: sim32 (the default), hdl64 or os128 (as `occ sim --lidar`).
+    #[arg(long, default_value = "sim32")]
+    pub lidar: String,
+    /// The sensor's height above the road, metres (default 1.84).
+    #[arg(long)]
+    pub mount_height_m: Option<f64>,
     /// The forecaster's ONNX model, or `persistence`; default: the shipped `cpu` model
     /// (deploy/models/cpu.onnx, built into occ).
     #[arg(long)]

@@ -517,6 +517,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
             LogReader::open(log, &topics).with_context(|| format!("--log {}", log.display()))?;
         readers.push(reader);
     }
+    crate::graph_run::fit_max_points(&mut base, &readers);
     let grid = base.grid().clone();
     let horizons_ms: Vec<u32> = grid
         .config()

@@ -41,14 +41,49 @@ pub fn resolve_graph(path: &Path, mode: Mode) -> anyhow::Result<Graph> {
     }
 }
 
+/// Raises `graph`'s `max_points` where a log's sweeps would not fit: the first sweep of
+/// each reader, plus a quarter for the sweeps around it, rounded up to 4096 (points beyond
+/// `max_points` are dropped and counted by ingest). Says so on stderr when it does.
+pub fn fit_max_points<'a>(
+    graph: &mut Graph,
+    readers: impl IntoIterator<Item = &'a occ_log::LogReader>,
+) {
+    let before = graph.max_points();
+    let mut most = 0usize;
+    for reader in readers {
+        if let Some(sweep) = reader.sweeps().find_map(Result::ok) {
+            most = most.max(sweep.points_sensor.len());
+        }
+    }
+    let wanted = (most + most / 4).div_ceil(4096) * 4096;
+    if wanted > before {
+        let after = graph.fit_max_points(wanted);
+        eprintln!(
+            "occ: the log's sweeps have about {most} points: max_points raised from {before} to {after}"
+        );
+    }
+}
+
 /// A graph file resolved for `mode`, with the command line's settings applied.
 pub fn load_graph(path: &Path, mode: Mode, args: &GraphArgs) -> anyhow::Result<Graph> {
     let mut graph = resolve_graph(path, mode)?;
-    args.topics.apply(&mut graph);
+    let topics = args.topics.apply(&mut graph);
     if let Some(log) = &args.log {
         anyhow::ensure!(log.exists(), "--log {}: no such file", log.display());
         graph.set_ingest_log(log.clone());
     }
+    let logs: Vec<std::path::PathBuf> = graph
+        .nodes()
+        .iter()
+        .filter_map(|n| n.ingest.as_ref().and_then(|i| i.log.clone()))
+        .collect();
+    let mut readers = Vec::new();
+    for log in &logs {
+        let reader = occ_log::LogReader::open(log, &topics)
+            .with_context(|| format!("--log {}", log.display()))?;
+        readers.push(reader);
+    }
+    fit_max_points(&mut graph, &readers);
     if let Some(pace) = &args.pace {
         let pace = Pace::parse(pace).ok_or_else(|| {
             anyhow::anyhow!("--pace {pace:?}: expected realtime, lockstep or x<N>")

@@ -168,7 +168,11 @@ fn toml_escape(text: &str) -> String {
 /// `recording.mcap`, `latency.json` and `latency.svg`.
 pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
     let scenario = Scenario::from_name(&args.scenario)?;
-    let config = SimConfig::new(scenario, args.seed, args.duration);
+    let mut config = SimConfig::new(scenario, args.seed, args.duration);
+    config.lidar = LidarConfig::named(&args.lidar).context("--lidar")?;
+    if let Some(v) = args.mount_height_m {
+        config.lidar.mount_height_m = v;
+    }
     let log = args
         .out
         .join(format!("{}-seed{}.mcap", scenario.name(), args.seed));
@@ -224,6 +228,9 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
     if model.is_none() {
         graph.set_forecaster_model(occ_graph::Backend::Persistence, None);
     }
+    let reader = occ_log::LogReader::open(&log, &config.topics)
+        .with_context(|| format!("reading {}", log.display()))?;
+    crate::graph_run::fit_max_points(&mut graph, [&reader]);
     output::line(&format!(
         "forecaster: {}",
         model.as_ref().map_or_else(

@@ -88,6 +88,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
         let reader = occ_log::LogReader::open(log, &topics)
             .with_context(|| format!("--log {}", log.display()))?;
         sweeps.push(reader.cloud_count() as u64);
+        crate::graph_run::fit_max_points(&mut base, [&reader]);
     }
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;

@@ -309,6 +309,15 @@ impl Graph {
             .collect()
     }
 
+    /// Raises `graph.max_points` to at least `points` (at most `MAX_POINTS_LIMIT`), so that
+    /// a denser sensor's sweeps travel whole; returns the new value. The sweep edge's shape
+    /// carries it, so the hash changes with it.
+    pub fn fit_max_points(&mut self, points: usize) -> usize {
+        let limit = usize::try_from(crate::MAX_POINTS_LIMIT).unwrap_or(usize::MAX);
+        self.max_points = self.max_points.max(points.min(limit));
+        self.max_points
+    }
+
     /// Sets the log of every ingest node that reads a log (`--log` on the command line).
     /// The hash does not change.
     pub fn set_ingest_log(&mut self, log: PathBuf) {

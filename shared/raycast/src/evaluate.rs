@@ -12,7 +12,10 @@
 //! - abs-rel is taken over the obstacle rays whose endpoint cell the ground truth marks
 //!   occupied (rays that end on the freespace contour). Densities are the raymaxed
 //!   probability sharpened as `p' = sigmoid(3 * logit)`, `s = -ln(1 - p') =
-//!   softplus(3 * logit)`; the measured distance is the origin-to-endpoint length.
+//!   softplus(3 * logit)`; the measured distance is the origin-to-endpoint length. A
+//!   dense sensor's horizon has more such rays than the mean needs, and rendering is the
+//!   costliest kernel: at most [`MAX_CONTOUR_RAYS`] are rendered, evenly strided in the
+//!   sweep's order (all of them for a 32-beam sweep, which has about 15k).
 
 use occ_metrics::{MetricsAccumulator, MetricsError, SampleInput, SampleMetrics};
 
@@ -20,6 +23,9 @@ use crate::{
     DistanceLoss, FREE, FreespaceWorkspace, GridDims, OCCUPIED, RaycastError, Raymax, Rays,
     RenderWorkspace, gt_freespace_with, render_distance,
 };
+
+/// Most contour rays a horizon's abs-rel is taken over (evenly strided beyond it).
+pub const MAX_CONTOUR_RAYS: usize = 32_768;
 
 /// Why an evaluation failed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -49,6 +55,7 @@ pub struct ForecastEvaluator {
     gt: Vec<i8>,
     densities: Vec<f32>,
     contour: Vec<Rays>,
+    contour_index: Vec<usize>,
     labels: Vec<bool>,
     scores: Vec<f32>,
     measured_m: Vec<f32>,
@@ -154,11 +161,13 @@ impl ForecastEvaluator {
                 .densities
                 .extend(logits.iter().map(|&f| softplus(-3.0 * f))),
         }
-        // Rays ending on the freespace contour.
+        // Rays ending on the freespace contour: at most MAX_CONTOUR_RAYS a horizon, evenly
+        // strided in the sweep's order.
         self.contour.resize_with(horizons, Rays::new);
         for (t, (r, out)) in rays.iter().zip(self.contour.iter_mut()).enumerate() {
             out.clear();
             let gt_t = &self.gt[t * cells..(t + 1) * cells];
+            self.contour_index.clear();
             for i in 0..r.len() {
                 if !r.obstacle[i] {
                     continue;
@@ -169,8 +178,14 @@ impl ForecastEvaluator {
                     && (ex as usize) < dims.width
                     && (ey as usize) < dims.length;
                 if inside && gt_t.get(ey as usize * dims.width + ex as usize) == Some(&OCCUPIED) {
-                    out.push((r.ox[i], r.oy[i]), (r.ex[i], r.ey[i]), true);
+                    self.contour_index.push(i);
                 }
+            }
+            let n = self.contour_index.len();
+            let kept = n.min(MAX_CONTOUR_RAYS);
+            for k in 0..kept {
+                let i = self.contour_index[k * n / kept];
+                out.push((r.ox[i], r.oy[i]), (r.ex[i], r.ey[i]), true);
             }
         }
         let rendered = render_distance(
@@ -277,6 +292,38 @@ mod tests {
         assert!(bad_rel > abs_rel, "{bad_rel} vs {abs_rel}");
         let report = acc_good.report();
         assert_eq!(report.per_horizon[0].samples, 1);
+    }
+
+    /// A dense sweep's contour rays are capped at MAX_CONTOUR_RAYS, evenly strided; the
+    /// abs-rel of a wall every ray meets at the same distance is the same either way.
+    #[test]
+    fn abs_rel_renders_at_most_the_contour_ray_cap_evenly_strided() {
+        let dims = GridDims::new(20, 20, 0.5).unwrap();
+        let mut rays = Rays::new();
+        let n = MAX_CONTOUR_RAYS + 5_000;
+        for k in 0..n {
+            let ey = 2.0 + 16.0 * k as f32 / n as f32;
+            rays.push((10.2, 10.3), (15.5, ey), true);
+        }
+        let rays = vec![rays];
+        let mut logits = vec![-6.0f32; dims.cells()];
+        for row in 0..20 {
+            logits[row * 20 + 15] = 6.0;
+        }
+        let mut ev = ForecastEvaluator::new();
+        let mut acc = MetricsAccumulator::new(1).unwrap();
+        let m = ev.evaluate(&dims, &logits, &rays, &mut acc).unwrap();
+        assert_eq!(ev.contour[0].len(), MAX_CONTOUR_RAYS);
+        assert_eq!(m[0].abs_rel.rays_used, MAX_CONTOUR_RAYS);
+        // evenly strided: the kept rays span the whole fan
+        let ey = &ev.contour[0].ey;
+        assert!(
+            ey[0] < 2.01 && ey[ey.len() - 1] > 17.9,
+            "{} .. {}",
+            ey[0],
+            ey[ey.len() - 1]
+        );
+        assert!(m[0].abs_rel.mean.unwrap() < 0.15, "{:?}", m[0].abs_rel);
     }
 
     /// The ego footprint rule (`build_rays`): a forecast that differs from another only in
