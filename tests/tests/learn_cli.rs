@@ -353,6 +353,55 @@ fn eval_reads_a_log_with_other_topics_and_frames_from_flags_or_the_graph_file() 
 }
 
 #[test]
+fn a_low_mounted_sensor_is_evaluated_on_its_own_road_and_the_graph_can_say_the_height() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // a sensor 0.4 m above the road, the height written nowhere but in its transform
+    let log = d.join("low.mcap");
+    let sim = [
+        "sim",
+        "--duration",
+        "4",
+        "--seed",
+        "4",
+        "--mount-height-m",
+        "0.4",
+        "--out",
+        log.to_str().unwrap(),
+    ];
+    assert_ok(&occ(d, &sim), "occ sim --mount-height-m 0.4");
+    let g = graph(d, "replay.toml", "mount");
+    let eval = |graph: &Path| {
+        let json = d.join("eval.json");
+        let _ = std::fs::remove_file(&json);
+        let args = [
+            "eval",
+            graph.to_str().unwrap(),
+            "--model",
+            "persistence",
+            log.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+        ];
+        let f = occ(d, &args);
+        assert_ok(&f, "occ eval");
+        read_json(&json)
+    };
+    let r = eval(&g);
+    assert!(floats(&r, "f1")[0] > 0.9, "{r}");
+    assert!(r["mean"]["f1"].as_f64().unwrap() > 0.6, "{r}");
+    // the graph file's setting wins: told the default 1.84 m, no road is found, and every
+    // ground return stops its ray
+    let text = std::fs::read_to_string(&g)
+        .unwrap()
+        .replace("[node.ingest]\n", "[node.ingest]\nsensor_height_m = 1.84\n");
+    let told = d.join("replay_told.toml");
+    std::fs::write(&told, text).unwrap();
+    let wrong = eval(&told);
+    assert!(wrong["mean"]["f1"].as_f64().unwrap() < 0.3, "{wrong}");
+}
+
+#[test]
 fn a_model_whose_shapes_do_not_fit_the_graph_is_refused_with_both_shapes() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();

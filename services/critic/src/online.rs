@@ -314,7 +314,7 @@ impl CriticCounters {
 }
 
 /// What [`OnlineCritic::push_sweep`] did with one sweep.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct SweepStats {
     /// Points the header carried.
     pub points: usize,
@@ -328,6 +328,8 @@ pub struct SweepStats {
     pub on_ego: usize,
     /// The sweep id was the newest one already: nothing stored.
     pub duplicate: bool,
+    /// The sensor's height above the ground its segmentation used, metres.
+    pub sensor_height_m: f64,
 }
 
 /// One evaluated forecast: the ground truth and the metrics of each horizon.
@@ -674,6 +676,11 @@ impl OnlineCritic {
             }
         }
         let mut ground = self.spare_ground.pop().unwrap_or_default();
+        // the mounting ingest resolved, else this sweep's own estimate (one rule for all)
+        let said_m = f64::from(header.sensor_height_m);
+        let height_m = occ_ground::resolve_sensor_height_m((said_m > 0.0).then_some(said_m), &kept);
+        self.segmenter.set_sensor_height_m(height_m)?;
+        stats.sensor_height_m = height_m;
         let ground_stats = self.segmenter.segment(&kept, &mut ground);
         stats.kept = kept.len();
         stats.ground = ground_stats.ground_points;

@@ -412,6 +412,7 @@ impl CriticStage {
                 sweep_id = header.frame.sweep_id,
                 kept = stats.kept,
                 ground = stats.ground,
+                sensor_height_m = stats.sensor_height_m,
                 "sweep stored"
             ),
             Err(error) => {

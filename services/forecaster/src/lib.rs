@@ -36,6 +36,12 @@ pub trait Backend {
         out_logits: &mut [f32],
         out_residual: &mut [f32],
     ) -> Result<(), ForecastError>;
+
+    /// The sensor's height above the ground for the next forecasts, metres (what the
+    /// `bev_input` frame carries). A learned backend ignores it (the default).
+    fn set_sensor_height_m(&mut self, height_m: f64) {
+        let _ = height_m;
+    }
 }
 
 /// Checks the three slice lengths against a grid, as every backend must before writing.

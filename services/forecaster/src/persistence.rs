@@ -11,8 +11,20 @@ pub const PERSISTENCE_LOGIT: f32 = 4.0;
 
 /// Height bins whose centre lies below this height in the sensor frame are left out of the
 /// persistence map: they hold the ground (about 1.84 m below the simulated sensor), which
-/// the critic rightly scores as free (ground returns end no obstacle ray).
+/// the critic rightly scores as free (ground returns end no obstacle ray). For another
+/// mounting the cutoff is [`GROUND_CLEARANCE_M`] above its road.
 pub const GROUND_CUTOFF_Z_M: f64 = -1.5;
+
+/// How far above the road the ground cutoff lies, metres (1.84 - 1.5).
+pub const GROUND_CLEARANCE_M: f64 = 0.34;
+
+/// The first height bin whose centre lies at or above `cutoff_z_m`.
+fn first_bin_above(grid: &Grid, cutoff_z_m: f64) -> usize {
+    let c = grid.config();
+    (0..grid.height)
+        .take_while(|&z| c.z_min_m + (z as f64 + 0.5) * c.z_cell_m < cutoff_z_m)
+        .count()
+}
 
 /// The last observed occupancy carried forward.
 ///
@@ -36,10 +48,7 @@ impl Persistence {
 
     /// A persistence forecaster with another logit magnitude `L` (its absolute value is used).
     pub fn with_logit(grid: &Grid, logit: f32) -> Self {
-        let c = grid.config();
-        let min_bin = (0..grid.height)
-            .take_while(|&z| c.z_min_m + (z as f64 + 0.5) * c.z_cell_m < GROUND_CUTOFF_Z_M)
-            .count();
+        let min_bin = first_bin_above(grid, GROUND_CUTOFF_Z_M);
         Self {
             grid: grid.clone(),
             logit: logit.abs(),
@@ -59,6 +68,12 @@ pub fn present_channels(grid: &Grid) -> Vec<usize> {
 }
 
 impl Backend for Persistence {
+    fn set_sensor_height_m(&mut self, height_m: f64) {
+        if occ_ground::plausible_height(height_m) {
+            self.min_bin = first_bin_above(&self.grid, GROUND_CLEARANCE_M - height_m);
+        }
+    }
+
     fn forecast(
         &mut self,
         input_u8: &[u8],

@@ -204,9 +204,14 @@ impl Stage for ForecasterStage {
             let out = loan.payload_f32_mut()?;
             let (logits, residual) = out.split_at_mut(self.out_len / 2);
             match (&mut self.backend, &mut self.trainable) {
-                (Some(backend), _) => backend
-                    .forecast(sample.payload(), logits, residual)
-                    .map_err(|e| StageError::runtime("forecast", e))?,
+                (Some(backend), _) => {
+                    if let Some(h) = header.frame.sensor_height_m() {
+                        backend.set_sensor_height_m(f64::from(h));
+                    }
+                    backend
+                        .forecast(sample.payload(), logits, residual)
+                        .map_err(|e| StageError::runtime("forecast", e))?
+                }
                 (None, Some(trainer)) => {
                     trainer.forward(header.frame, sample.payload(), logits, residual)?;
                 }

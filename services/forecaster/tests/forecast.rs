@@ -330,6 +330,33 @@ fn persistence_carries_the_present_sweep_forward() {
 }
 
 #[test]
+fn persistence_leaves_out_the_road_where_the_mounting_puts_it() {
+    let grid = tiny_grid(); // height bins centred at -1.4, -0.2 and 1.0 m
+    let [c, l, w] = grid.input_shape();
+    let cells = l * w;
+    let h = grid.height;
+    let mut input = vec![0_u8; c * cells];
+    let (bin0, bin1, top) = (3 * w + 4, 5 * w + 6, 11 * w + 15);
+    input[h * cells + bin0] = 1;
+    input[(h + 1) * cells + bin1] = 1;
+    input[(h + h - 1) * cells + top] = 1;
+    let occupied =
+        |logits: &[f32]| -> Vec<usize> { (0..cells).filter(|&k| logits[k] > 0.0).collect() };
+    let mut p = Persistence::new(&grid);
+    // mounted 1.84 m up (the default): the cutoff is at -1.5 m, every bin counts
+    assert_eq!(
+        occupied(&run(&mut p, &grid, &input).0),
+        vec![bin0, bin1, top]
+    );
+    // 0.4 m up: the road is at -0.4 m, the cutoff at -0.06 m
+    p.set_sensor_height_m(0.4);
+    assert_eq!(occupied(&run(&mut p, &grid, &input).0), vec![top]);
+    // an implausible height changes nothing
+    p.set_sensor_height_m(-3.0);
+    assert_eq!(occupied(&run(&mut p, &grid, &input).0), vec![top]);
+}
+
+#[test]
 fn wrong_buffer_lengths_are_refused() {
     let grid = tiny_grid();
     let mut p = Persistence::new(&grid);

@@ -106,6 +106,10 @@ pub struct IngestArgs {
     /// The LiDAR's frame in the log.
     #[arg(long, default_value = "lidar")]
     pub sensor_frame: String,
+    /// The sensor's height above the road, metres; without it, the log's `base_link ->
+    /// sensor` transform, else each sweep's own estimate (`occ_ground`).
+    #[arg(long)]
+    pub sensor_height_m: Option<f64>,
     /// The sweep service to publish on.
     #[arg(long, default_value = "sweep")]
     pub sweep: String,
@@ -270,6 +274,9 @@ struct SourceSweep {
     points_sensor: Vec<[f32; 3]>,
     intensity: Option<Vec<f32>>,
     world_from_sensor: Pose,
+    /// The sensor's height above the ground as the source knows it (the log's
+    /// `base_link -> sensor` transform, the simulator's mounting), if it does.
+    known_height_m: Option<f64>,
 }
 
 /// What the source thread hands over.
@@ -392,6 +399,8 @@ pub struct IngestStage {
     credits: Option<Credits>,
     sequence: u64,
     dropped_points_total: u64,
+    /// `--sensor-height-m`: wins over what the source knows.
+    sensor_height_m: Option<f64>,
 }
 
 fn sim_source(args: &IngestArgs) -> Result<occ_sim::World, StageError> {
@@ -409,6 +418,15 @@ impl Stage for IngestStage {
             return Err(StageError::config(
                 "--max-points",
                 format!("{} is outside 1..={MAX_POINTS_LIMIT}", args.max_points),
+            ));
+        }
+        if let Some(h) = args.sensor_height_m
+            && !occ_ground::plausible_height(h)
+        {
+            let (lo, hi) = occ_ground::SENSOR_HEIGHT_RANGE_M;
+            return Err(StageError::config(
+                "--sensor-height-m",
+                format!("{h} is outside [{lo}, {hi}] m"),
             ));
         }
         let (tx, rx) = sync_channel(READ_AHEAD_SWEEPS);
@@ -432,7 +450,8 @@ impl Stage for IngestStage {
                     "log",
                     move |out| {
                         for item in reader.sweeps() {
-                            if !out.emit(item.map(from_log).map_err(|e| e.to_string())) {
+                            let item = item.map(|s| from_log(&reader, s));
+                            if !out.emit(item.map_err(|e| e.to_string())) {
                                 return;
                             }
                         }
@@ -446,12 +465,14 @@ impl Stage for IngestStage {
                 spawn_source(
                     "sim",
                     move |out| {
+                        let mounted_m = world.base_from_sensor().translation.vector.z;
                         while let Some(s) = world.next_sweep() {
                             let sweep = SourceSweep {
                                 time_ns: s.time_ns,
                                 points_sensor: s.points_sensor,
                                 intensity: Some(s.intensity),
                                 world_from_sensor: s.world_from_sensor,
+                                known_height_m: Some(mounted_m),
                             };
                             if !out.emit(Ok(sweep)) {
                                 return;
@@ -475,6 +496,7 @@ impl Stage for IngestStage {
             tracing::info!(credit_from = ?args.credit_from, window = c.window, "lock-step");
         }
         Ok(Self {
+            sensor_height_m: args.sensor_height_m,
             publisher,
             max_points: args.max_points,
             items: Some(rx),
@@ -593,7 +615,11 @@ impl IngestStage {
             world_from_sensor_rotation_xyzw: [q.x, q.y, q.z, q.w],
             points: u32::try_from(kept).unwrap_or(u32::MAX),
             dropped_points: u32::try_from(dropped).unwrap_or(u32::MAX),
-            reserved: [0; 4],
+            sensor_height_m: occ_ground::resolve_sensor_height_m(
+                self.sensor_height_m.or(sweep.known_height_m),
+                &sweep.points_sensor,
+            ) as f32,
+            reserved: [0; 3],
         };
         loan.send()?;
         ctx.set_lineage(&frame);
@@ -605,13 +631,29 @@ impl IngestStage {
     }
 }
 
-/// Converts a log sweep into what the source thread hands over.
-fn from_log(sweep: occ_log::Sweep) -> SourceSweep {
+/// The frame whose z = 0 plane is the road, when a log has it (REP 105's `base_link` on
+/// the ground, as occ's simulator writes it).
+pub const GROUND_FRAME: &str = "base_link";
+
+/// Converts a log sweep into what the source thread hands over; the sensor's height is
+/// its z in [`GROUND_FRAME`] when the log's transforms reach that frame (and it is
+/// plausible).
+fn from_log(reader: &occ_log::LogReader, sweep: occ_log::Sweep) -> SourceSweep {
+    let known_height_m = reader
+        .world_from_frame(GROUND_FRAME, sweep.time_ns)
+        .map(|world_from_ground| {
+            (world_from_ground.inverse() * sweep.world_from_sensor)
+                .translation
+                .vector
+                .z
+        })
+        .filter(|&h| occ_ground::plausible_height(h));
     SourceSweep {
         time_ns: sweep.time_ns,
         points_sensor: sweep.points_sensor,
         intensity: sweep.intensity,
         world_from_sensor: sweep.world_from_sensor,
+        known_height_m,
     }
 }
 

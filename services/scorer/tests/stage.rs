@@ -58,7 +58,8 @@ fn sweep_header(k: u64) -> SweepHeader {
         world_from_sensor_rotation_xyzw: [q.x, q.y, q.z, q.w],
         points: 0,
         dropped_points: 0,
-        reserved: [0; 4],
+        sensor_height_m: 0.0,
+        reserved: [0; 3],
     }
 }
 

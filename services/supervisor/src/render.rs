@@ -112,7 +112,8 @@ pub fn sweep_bev_png(
             canvas.line(pixel(a[0], a[1]), pixel(z[0], z[1]), [120, 40, 40]);
         }
     }
-    let ground_z = -1.84f32 + 0.25;
+    // grey below 0.25 m above the road, the road where the sweep itself puts it
+    let ground_z = (0.25 - occ_ground::resolve_sensor_height_m(None, points_sensor)) as f32;
     for p in points_sensor {
         let (x, y) = pixel(f64::from(p[0]), f64::from(p[1]));
         let color = if p[2] < ground_z {
@@ -288,7 +289,7 @@ pub fn eval_figure_png(grid: &Grid, frame: &EvalFrame<'_>, path: &Path) -> anyho
     // Top left: the input sweep.
     fill(&mut canvas, 0, 0, &|_| [16, 16, 20]);
     draw_boxes(&mut canvas, 0, 0);
-    let ground_z = -1.84f32 + 0.25;
+    let ground_z = (0.25 - occ_ground::resolve_sensor_height_m(None, frame.points_sensor)) as f32;
     for p in frame.points_sensor {
         let (x, y) = pixel(0, 0, f64::from(p[0]), f64::from(p[1]));
         let (ox, oy) = origin(0, 0);

@@ -166,6 +166,7 @@ impl Stage for VoxelizerStage {
             flags,
             reserved: 0,
         };
+        frame.set_sensor_height_m(header.sensor_height_m);
         ctx.stamp_publish(&mut frame);
         let tensor = TensorHeader::new(frame, DType::U8, &self.shape, self.grid_from_sensor)
             .ok_or_else(|| StageError::runtime("tensor header", "rank above MAX_RANK"))?;

@@ -204,6 +204,12 @@ pub enum ErrorKind {
         /// The pace as written.
         pace: String,
     },
+    /// A sensor height outside what a vehicle can carry.
+    #[error("sensor_height_m = {value} must be within [0.1, 5.0] m")]
+    SensorHeight {
+        /// The value as written.
+        value: f64,
+    },
     /// A name that must not be empty (a topic, a frame).
     #[error("must not be empty")]
     EmptyName,

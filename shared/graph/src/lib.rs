@@ -43,6 +43,8 @@
 //! # boxes_topic = "/annotations/cuboids"
 //! # world_frame = "world"           # the fixed frame,
 //! # sensor_frame = "lidar"          # and the LiDAR's frame (defaults shown)
+//! # sensor_height_m = 1.84  # the sensor above the road; default: the log's base_link ->
+//! #                         # sensor transform, else estimated from each sweep
 //!
 //! [[node]]
 //! name = "forecaster"

@@ -324,6 +324,9 @@ pub struct IngestConfig {
     pub seed: u64,
     /// Where a log keeps its sweeps and poses (source `log`); unset: the defaults.
     pub topics: LogNames,
+    /// The sensor's height above the road, metres, when set: it wins over the log's
+    /// transforms and the per-sweep estimate (`--sensor-height-m` of ingest).
+    pub sensor_height_m: Option<f64>,
 }
 
 /// The topics and frames of a log (`[node.ingest]`, or `--points-topic` ... on the command

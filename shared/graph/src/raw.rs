@@ -59,6 +59,7 @@ pub(crate) struct RawIngest {
     pub boxes_topic: Option<String>,
     pub world_frame: Option<String>,
     pub sensor_frame: Option<String>,
+    pub sensor_height_m: Option<f64>,
 }
 
 impl RawIngest {
@@ -80,6 +81,7 @@ impl RawIngest {
                 .sensor_frame
                 .clone()
                 .or_else(|| self.sensor_frame.clone()),
+            sensor_height_m: top.sensor_height_m.or(self.sensor_height_m),
         }
     }
 }

@@ -610,6 +610,16 @@ fn resolve_node(cx: &mut Ctx<'_>, i: usize, raw: &RawNode) -> Option<Node> {
                     cx.node(i, Some(n), &field, ErrorKind::EmptyName);
                 }
             }
+            if let Some(value) = r.sensor_height_m
+                && !(value.is_finite() && (0.1..=5.0).contains(&value))
+            {
+                cx.node(
+                    i,
+                    Some(n),
+                    "ingest.sensor_height_m",
+                    ErrorKind::SensorHeight { value },
+                );
+            }
             ingest = Some(IngestConfig {
                 source: r.source.unwrap_or(Source::Sim),
                 log: r.log,
@@ -617,6 +627,7 @@ fn resolve_node(cx: &mut Ctx<'_>, i: usize, raw: &RawNode) -> Option<Node> {
                 scenario: r.scenario,
                 seed: r.seed.unwrap_or(0),
                 topics,
+                sensor_height_m: r.sensor_height_m,
             });
         }
         if kind == NodeKind::Forecaster {

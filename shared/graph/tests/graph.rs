@@ -412,6 +412,28 @@ fn log_names_in_the_ingest_section_are_kept_and_an_empty_one_is_refused() {
         "ingest.world_frame",
         line_of(&text, "world_frame = "),
     );
+    let text = BASE.replace(
+        "pace = \"realtime\"",
+        "pace = \"realtime\"\nsensor_height_m = 0.4",
+    );
+    let g = parse(Path::new(FILE), &text).unwrap();
+    let ingest = g.nodes().iter().find_map(|n| n.ingest.as_ref()).unwrap();
+    assert_eq!(ingest.sensor_height_m, Some(0.4));
+    let text = BASE.replace(
+        "pace = \"realtime\"",
+        "pace = \"realtime\"\nsensor_height_m = 40.0",
+    );
+    let errs = errors(&text);
+    let e = find(
+        &errs,
+        |k| matches!(k, ErrorKind::SensorHeight { value } if *value == 40.0),
+    );
+    assert_at(
+        &e,
+        "ingest",
+        "ingest.sensor_height_m",
+        line_of(&text, "sensor_height_m = "),
+    );
 }
 
 #[test]

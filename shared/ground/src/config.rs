@@ -59,7 +59,7 @@ impl Default for GroundConfig {
             long_threshold_m: 2.0,
             max_long_height_m: 0.2,
             max_start_height_m: 0.4,
-            sensor_height_m: 1.84,
+            sensor_height_m: crate::DEFAULT_SENSOR_HEIGHT_M,
             line_search_angle_rad: 0.2,
             range_min_m: 0.8,
             range_max_m: 70.4,

@@ -41,10 +41,15 @@
 
 mod config;
 mod eval;
+mod mounting;
 mod segmenter;
 
 pub use config::{GroundConfig, MAX_BINS};
 pub use eval::LabelConfusion;
+pub use mounting::{
+    DEFAULT_SENSOR_HEIGHT_M, INLIER_M, SENSOR_HEIGHT_RANGE_M, estimate_sensor_height_m,
+    plausible_height, resolve_sensor_height_m,
+};
 pub use segmenter::{GroundSegmenter, GroundStats, LINE_RANGE_MARGIN_M, segment_ground};
 
 /// Errors of ground segmentation: configuration and input mistakes.

@@ -224,6 +224,19 @@ impl GroundSegmenter {
         &self.config
     }
 
+    /// Sets the sensor's height above the ground for the next sweeps (where lines start;
+    /// [`crate::resolve_sensor_height_m`] says what it is).
+    pub fn set_sensor_height_m(&mut self, height_m: f64) -> Result<(), GroundError> {
+        if !(height_m.is_finite() && height_m > 0.0) {
+            return Err(GroundError::NotPositive {
+                field: "sensor_height_m",
+                value: height_m,
+            });
+        }
+        self.config.sensor_height_m = height_m;
+        Ok(())
+    }
+
     /// Labels each sensor-frame point: `out_is_ground` is cleared and refilled with one
     /// entry per point, `true` for ground.
     pub fn segment(

@@ -55,7 +55,22 @@ impl FrameHeader {
     /// gradient messages of training.
     pub fn set_loss(&mut self, loss: f32) {
         self.reserved = loss.to_bits();
-        self.flags |= FrameFlags::HAS_LOSS;
+        self.flags = (self.flags | FrameFlags::HAS_LOSS) & !FrameFlags::HAS_SENSOR_HEIGHT;
+    }
+
+    /// Carry the sensor's height above the ground (metres) in `reserved` (as `f32` bits)
+    /// and set [`FrameFlags::HAS_SENSOR_HEIGHT`]; for the `bev_input` frames, so that
+    /// persistence knows where the road is. Not finite or not positive: nothing is set.
+    pub fn set_sensor_height_m(&mut self, height_m: f32) {
+        if height_m.is_finite() && height_m > 0.0 {
+            self.reserved = height_m.to_bits();
+            self.flags = (self.flags | FrameFlags::HAS_SENSOR_HEIGHT) & !FrameFlags::HAS_LOSS;
+        }
+    }
+
+    /// The height [`Self::set_sensor_height_m`] stored, if any.
+    pub fn sensor_height_m(&self) -> Option<f32> {
+        (self.flags & FrameFlags::HAS_SENSOR_HEIGHT != 0).then(|| f32::from_bits(self.reserved))
     }
 
     /// The loss [`Self::set_loss`] stored, if any.
@@ -79,6 +94,9 @@ impl FrameFlags {
     /// A gradient message whose `reserved` field carries the loss of its frame as `f32` bits
     /// ([`FrameHeader::set_loss`], [`FrameHeader::loss`]).
     pub const HAS_LOSS: u32 = 1 << 3;
+    /// A frame whose `reserved` field carries the sensor's height above the ground as `f32`
+    /// bits ([`FrameHeader::set_sensor_height_m`]); never together with `HAS_LOSS`.
+    pub const HAS_SENSOR_HEIGHT: u32 = 1 << 4;
 }
 
 /// Element type of a tensor payload.
@@ -212,8 +230,12 @@ pub struct SweepHeader {
     pub points: u32,
     /// Points of the source sweep beyond `max_points`, not carried.
     pub dropped_points: u32,
+    /// The sensor's height above the ground, metres, as ingest resolved it (a setting, the
+    /// log's transforms, or the sweep's own estimate: `occ_ground::resolve_sensor_height_m`);
+    /// 0 when the publisher did not say (a reader then resolves it from the points).
+    pub sensor_height_m: f32,
     /// Reserved, zero.
-    pub reserved: [u32; 4],
+    pub reserved: [u32; 3],
 }
 
 impl Default for SweepHeader {
@@ -225,7 +247,8 @@ impl Default for SweepHeader {
             world_from_sensor_rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
             points: 0,
             dropped_points: 0,
-            reserved: [0; 4],
+            sensor_height_m: 0.0,
+            reserved: [0; 3],
         }
     }
 }
@@ -265,7 +288,8 @@ const _: () = {
     assert!(offset_of!(SweepHeader, world_from_sensor_rotation_xyzw) == 72);
     assert!(offset_of!(SweepHeader, points) == 104);
     assert!(offset_of!(SweepHeader, dropped_points) == 108);
-    assert!(offset_of!(SweepHeader, reserved) == 112);
+    assert!(offset_of!(SweepHeader, sensor_height_m) == 112);
+    assert!(offset_of!(SweepHeader, reserved) == 116);
 };
 
 #[cfg(test)]

@@ -109,6 +109,9 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
         for (flag, value) in ingest.topics.flags() {
             flags.push((flag.into(), value.into()));
         }
+        if let Some(h) = ingest.sensor_height_m {
+            flags.push(("--sensor-height-m".into(), h.to_string()));
+        }
         if ingest.pace == Pace::Lockstep {
             let others: Vec<&str> = graph
                 .nodes()
