@@ -12,6 +12,7 @@ mod convert;
 mod error;
 mod inspect;
 mod reader;
+pub mod ros2;
 mod tf;
 mod writer;
 

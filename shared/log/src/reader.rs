@@ -14,6 +14,7 @@ use tracing::{debug, warn};
 
 use crate::cloud::{CloudFault, decode_cloud};
 use crate::convert::{ns_from_timestamp, pose_from_fg, pose_from_parts};
+use crate::ros2;
 use crate::tf::{Step, TfBuffer};
 use crate::{LogError, LogTopics, Sweep};
 
@@ -232,6 +233,8 @@ pub struct LogReader {
     bytes: Bytes,
     summary: Option<mcap::Summary>,
     cloud_channels: BTreeSet<u16>,
+    /// The clouds are ROS 2 `PointCloud2` (CDR), not `foxglove.PointCloud`.
+    ros_clouds: bool,
     clouds: Vec<CloudEntry>,
     owned_clouds: Vec<Vec<u8>>,
     tf: TfBuffer,
@@ -268,10 +271,17 @@ struct Collector<'a> {
 
 impl Collector<'_> {
     fn take_tf(&mut self, schema: &str, log_time_ns: i64, data: &[u8]) {
-        let transforms = if schema == FRAME_TRANSFORMS {
-            fg::FrameTransforms::decode(data).map(|m| m.transforms)
+        let transforms = if schema == ros2::TF_MESSAGE {
+            ros2::from_cdr::<ros2::TfMessage>(data)
+                .map(|m| ros2::frame_transforms(&m, &self.topics.world_frame))
+        } else if schema == FRAME_TRANSFORMS {
+            fg::FrameTransforms::decode(data)
+                .map(|m| m.transforms)
+                .map_err(|e| e.to_string())
         } else {
-            fg::FrameTransform::decode(data).map(|m| vec![m])
+            fg::FrameTransform::decode(data)
+                .map(|m| vec![m])
+                .map_err(|e| e.to_string())
         };
         let transforms = match transforms {
             Ok(t) => t,
@@ -429,6 +439,7 @@ impl LogReader {
         let mut clouds = Vec::new();
         let mut owned_clouds = Vec::new();
         let mut cloud_channels = BTreeSet::new();
+        let mut ros_clouds = false;
         let mut channel_infos: BTreeMap<u16, TopicInfo> = BTreeMap::new();
         let mut time_range_ns = None;
         let mut issue = None;
@@ -452,6 +463,7 @@ impl LogReader {
                 }
                 let kinds = classify(&channel_infos, topics, &mut issue);
                 cloud_channels = kinds.clouds.clone();
+                ros_clouds = kinds.ros_clouds;
                 // Chunks in time order, so that equal log times keep file order.
                 let mut order: Vec<usize> = (0..summary.chunk_indexes.len()).collect();
                 order.sort_by_key(|&i| {
@@ -562,6 +574,7 @@ impl LogReader {
                     let Some(k) = kinds.as_ref() else { continue };
                     if k.clouds.contains(&m.channel.id) {
                         cloud_channels.insert(m.channel.id);
+                        ros_clouds = k.ros_clouds;
                         clouds.push(CloudEntry {
                             log_time_ns: t,
                             loc: Loc::Owned(owned_clouds.len()),
@@ -595,6 +608,7 @@ impl LogReader {
             bytes,
             summary,
             cloud_channels,
+            ros_clouds,
             clouds,
             owned_clouds,
             tf,
@@ -639,7 +653,7 @@ impl LogReader {
         let mut sweeps = self.sweeps();
         let first_frame = (0..self.clouds.len().min(16)).find_map(|i| {
             let data = sweeps.message_data(i).ok()?;
-            let frame = fg::PointCloud::decode(data.as_slice()).ok()?.frame_id;
+            let frame = self.decode_cloud_message(data.as_slice()).ok()?.frame_id;
             (!frame.is_empty()).then_some(frame)
         });
         if let Some(frame) = first_frame
@@ -653,6 +667,17 @@ impl LogReader {
             sensor_frame: self.topics.sensor_frame.clone(),
             edges_present: self.tf.describe_edges(),
         })
+    }
+
+    /// One point-cloud message as a `foxglove.PointCloud`: decoded as protobuf, or, in a
+    /// ROS 2 bag, as a CDR `PointCloud2` turned into occ's frame convention
+    /// ([`crate::ros2`]).
+    fn decode_cloud_message(&self, data: &[u8]) -> Result<fg::PointCloud, String> {
+        if self.ros_clouds {
+            ros2::from_cdr::<ros2::PointCloud2>(data).and_then(|c| ros2::point_cloud(&c))
+        } else {
+            fg::PointCloud::decode(data).map_err(|e| e.to_string())
+        }
     }
 
     /// The clear error when the log lacks what occ needs; `Ok` for a log that
@@ -847,6 +872,8 @@ fn topic_info(ch: &mcap::Channel<'_>, count: u64) -> TopicInfo {
 /// Channel ids of the occ topics with the right schema.
 struct Kinds {
     clouds: BTreeSet<u16>,
+    /// The clouds are ROS 2 `PointCloud2`.
+    ros_clouds: bool,
     /// Channel id -> schema name (FrameTransform or FrameTransforms).
     tf: BTreeMap<u16, String>,
     boxes: BTreeSet<u16>,
@@ -861,25 +888,31 @@ fn classify(
 ) -> Kinds {
     let mut k = Kinds {
         clouds: BTreeSet::new(),
+        ros_clouds: false,
         tf: BTreeMap::new(),
         boxes: BTreeSet::new(),
     };
     let protobuf =
         |i: &TopicInfo| i.schema_encoding == "protobuf" && i.message_encoding == "protobuf";
+    let cdr = |i: &TopicInfo| i.message_encoding == "cdr";
+    let is_tf = |name: &str| name == topics.tf || name == ros2::TF_STATIC_TOPIC;
     for (id, info) in infos {
         let expected: &[&str] = if info.name == topics.points {
-            &[POINT_CLOUD]
-        } else if info.name == topics.tf {
-            &[FRAME_TRANSFORM, FRAME_TRANSFORMS]
+            &[POINT_CLOUD, ros2::POINT_CLOUD2]
+        } else if is_tf(&info.name) {
+            &[FRAME_TRANSFORM, FRAME_TRANSFORMS, ros2::TF_MESSAGE]
         } else if info.name == topics.boxes {
             &[SCENE_UPDATE]
         } else {
             continue;
         };
-        if expected.contains(&info.schema_name.as_str()) && protobuf(info) {
+        let ros = info.schema_name == ros2::POINT_CLOUD2 || info.schema_name == ros2::TF_MESSAGE;
+        let encoded = if ros { cdr(info) } else { protobuf(info) };
+        if expected.contains(&info.schema_name.as_str()) && encoded {
             if info.name == topics.points {
                 k.clouds.insert(*id);
-            } else if info.name == topics.tf {
+                k.ros_clouds = ros;
+            } else if is_tf(&info.name) {
                 k.tf.insert(*id, info.schema_name.clone());
             } else {
                 k.boxes.insert(*id);
@@ -1055,7 +1088,7 @@ impl Sweeps<'_> {
         let data = self.message_data(i)?;
         let log_time_ns = r.clouds.get(i).map_or(0, |c| c.log_time_ns);
         let topic = &r.topics.points;
-        let cloud = match fg::PointCloud::decode(data.as_slice()) {
+        let cloud = match r.decode_cloud_message(data.as_slice()) {
             Ok(c) => c,
             Err(e) => {
                 warn!(%topic, index = i, log_time_ns, error = %e, "skipping malformed PointCloud");
