@@ -115,6 +115,31 @@ fn floats(v: &serde_json::Value, key: &str) -> Vec<f64> {
         .collect()
 }
 
+/// `occ eval GRAPH --model persistence LOG EXTRA... --json` in `dir`: the command's
+/// output, and its report when it wrote one.
+fn persistence_eval(
+    dir: &Path,
+    graph: &Path,
+    log: &Path,
+    extra: &[&str],
+) -> (Finished, Option<serde_json::Value>) {
+    let json = dir.join("eval.json");
+    let _ = std::fs::remove_file(&json);
+    let mut args = vec![
+        "eval",
+        graph.to_str().unwrap(),
+        "--model",
+        "persistence",
+        log.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    let f = occ(dir, &args);
+    let report = json.exists().then(|| read_json(&json));
+    (f, report)
+}
+
 /// Messages per topic of an MCAP file.
 fn topic_counts(path: &Path) -> std::collections::BTreeMap<String, usize> {
     let bytes = std::fs::read(path).unwrap();
@@ -316,30 +341,16 @@ fn eval_reads_a_log_with_other_topics_and_frames_from_flags_or_the_graph_file() 
     }
     assert_ok(&occ(d, &sim), "occ sim with other names");
     let g = graph(d, "replay.toml", "topics");
-    let eval = |graph: &Path, extra: &[&str]| {
-        let json = d.join("eval.json");
-        let _ = std::fs::remove_file(&json);
-        let mut args = vec![
-            "eval",
-            graph.to_str().unwrap(),
-            "--model",
-            "persistence",
-            log.to_str().unwrap(),
-            "--json",
-            json.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        (occ(d, &args), json)
-    };
+    let eval = |graph: &Path, extra: &[&str]| persistence_eval(d, graph, &log, extra);
     // with the defaults there is no sweep: a clear error naming the topic
     let (f, _) = eval(&g, &[]);
     assert!(!f.ok, "{}", f.stdout);
     assert!(f.stderr.contains("/lidar/points"), "{}", f.stderr);
     // the flags reach the reader and the ingest stage
     let flags: Vec<&str> = names.iter().flat_map(|(f, v)| [*f, *v]).collect();
-    let (f, json) = eval(&g, &flags);
+    let (f, report) = eval(&g, &flags);
     assert_ok(&f, "occ eval with the log's names as flags");
-    assert_eq!(read_json(&json)["forecasts_evaluated"], 10);
+    assert_eq!(report.expect("a report")["forecasts_evaluated"], 10);
     // the same names in the graph file's [node.ingest]
     let text = std::fs::read_to_string(&g).unwrap().replace(
         "[node.ingest]\n",
@@ -347,9 +358,9 @@ fn eval_reads_a_log_with_other_topics_and_frames_from_flags_or_the_graph_file() 
     );
     let named = d.join("replay_named.toml");
     std::fs::write(&named, text).unwrap();
-    let (f, json) = eval(&named, &[]);
+    let (f, report) = eval(&named, &[]);
     assert_ok(&f, "occ eval with the log's names in the graph file");
-    assert_eq!(read_json(&json)["forecasts_evaluated"], 10);
+    assert_eq!(report.expect("a report")["forecasts_evaluated"], 10);
 }
 
 #[test]
@@ -372,20 +383,9 @@ fn a_low_mounted_sensor_is_evaluated_on_its_own_road_and_the_graph_can_say_the_h
     assert_ok(&occ(d, &sim), "occ sim --mount-height-m 0.4");
     let g = graph(d, "replay.toml", "mount");
     let eval = |graph: &Path| {
-        let json = d.join("eval.json");
-        let _ = std::fs::remove_file(&json);
-        let args = [
-            "eval",
-            graph.to_str().unwrap(),
-            "--model",
-            "persistence",
-            log.to_str().unwrap(),
-            "--json",
-            json.to_str().unwrap(),
-        ];
-        let f = occ(d, &args);
+        let (f, report) = persistence_eval(d, graph, &log, &[]);
         assert_ok(&f, "occ eval");
-        read_json(&json)
+        report.expect("a report")
     };
     let r = eval(&g);
     assert!(floats(&r, "f1")[0] > 0.9, "{r}");
@@ -399,6 +399,76 @@ fn a_low_mounted_sensor_is_evaluated_on_its_own_road_and_the_graph_can_say_the_h
     std::fs::write(&told, text).unwrap();
     let wrong = eval(&told);
     assert!(wrong["mean"]["f1"].as_f64().unwrap() < 0.3, "{wrong}");
+}
+
+#[test]
+fn a_ros2_bag_inspects_and_evaluates_as_the_same_drive_in_foxglove() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let names = [
+        "--points-topic",
+        "/velodyne_points",
+        "--world-frame",
+        "map",
+        "--sensor-frame",
+        "velodyne",
+    ];
+    let bag = d.join("drive_ros2.mcap");
+    let mut sim = vec![
+        "sim",
+        "--duration",
+        "4",
+        "--seed",
+        "6",
+        "--format",
+        "ros2",
+        "--out",
+        bag.to_str().unwrap(),
+    ];
+    sim.extend(names);
+    assert_ok(&occ(d, &sim), "occ sim --format ros2");
+    let fox = d.join("drive.mcap");
+    let sim = [
+        "sim",
+        "--duration",
+        "4",
+        "--seed",
+        "6",
+        "--out",
+        fox.to_str().unwrap(),
+    ];
+    assert_ok(&occ(d, &sim), "occ sim");
+    // inspect lists what it found
+    let mut inspect = vec!["inspect", bag.to_str().unwrap()];
+    inspect.extend(names);
+    let f = occ(d, &inspect);
+    assert_ok(&f, "occ inspect of a ROS 2 bag");
+    for want in [
+        "sensor_msgs/msg/PointCloud2",
+        "tf2_msgs/msg/TFMessage",
+        "/tf_static",
+        "40 usable of 40 clouds",
+        "base_link -> velodyne",
+        "usable      yes",
+    ] {
+        assert!(f.stdout.contains(want), "{want:?} in:\n{}", f.stdout);
+    }
+    // the same drive, the same figures
+    let g = graph(d, "replay.toml", "ros2");
+    let eval = |log: &Path, extra: &[&str]| {
+        let (f, report) = persistence_eval(d, &g, log, extra);
+        assert_ok(&f, "occ eval");
+        report.expect("a report")
+    };
+    let a = eval(&bag, &names);
+    let b = eval(&fox, &[]);
+    assert_eq!(a["forecasts_evaluated"], 10, "{a}");
+    assert_eq!(a["forecasts_evaluated"], b["forecasts_evaluated"]);
+    for key in ["f1", "ap"] {
+        for (x, y) in floats(&a, key).iter().zip(floats(&b, key)) {
+            assert!((x - y).abs() < 1e-3, "{key}: {x} against {y}");
+        }
+    }
 }
 
 #[test]

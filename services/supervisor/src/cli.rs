@@ -274,6 +274,10 @@ pub struct SimArgs {
     /// The topics and frames to write the log with.
     #[command(flatten)]
     pub topics: TopicArgs,
+    /// foxglove (protobuf, occ's frames; the default) or ros2 (a rosbag2 MCAP:
+    /// sensor_msgs/msg/PointCloud2 and tf2_msgs/msg/TFMessage in CDR, ROS's frames).
+    #[arg(long, default_value = "foxglove")]
+    pub format: String,
 }
 
 /// `occ inspect`.

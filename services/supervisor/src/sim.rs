@@ -24,6 +24,11 @@ fn sim_config(args: &SimArgs) -> anyhow::Result<SimConfig> {
         config.lidar.pitch_deg = v;
     }
     config.topics = crate::cli::log_topics(&args.topics.names());
+    config.format = match args.format.as_str() {
+        "foxglove" => occ_log::LogFormat::Foxglove,
+        "ros2" => occ_log::LogFormat::Ros2,
+        other => bail!("--format {other:?}: expected foxglove or ros2"),
+    };
     if let Some(v) = args.noise_m {
         config.lidar.range_noise_m = v;
     }

@@ -21,7 +21,7 @@ use occ_geom::{ObjectBox, Pose};
 pub use error::LogError;
 pub use inspect::{LogReport, PointsStats, inspect};
 pub use reader::{LogReader, MetadataRecord, ReadOptions, SkipCounts, Sweeps, TopicInfo};
-pub use writer::LogWriter;
+pub use writer::{LogFormat, LogWriter};
 
 /// Topic and frame names. The defaults are occ's conventions.
 #[derive(Debug, Clone, PartialEq, Eq)]

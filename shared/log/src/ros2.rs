@@ -19,6 +19,13 @@ use crate::convert::timestamp_from_ns;
 pub const POINT_CLOUD2: &str = "sensor_msgs/msg/PointCloud2";
 /// The transform schema.
 pub const TF_MESSAGE: &str = "tf2_msgs/msg/TFMessage";
+/// The message definition of [`POINT_CLOUD2`] (`ros2msg`, with its dependencies), as a
+/// rosbag2 writer stores it in the schema record.
+pub const POINT_CLOUD2_DEFINITION: &str = "std_msgs/Header header\nuint32 height\nuint32 width\nPointField[] fields\nbool is_bigendian\nuint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense\n================================================================================\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n================================================================================\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n================================================================================\nMSG: sensor_msgs/PointField\nuint8 INT8    = 1\nuint8 UINT8   = 2\nuint8 INT16   = 3\nuint8 UINT16  = 4\nuint8 INT32   = 5\nuint8 UINT32  = 6\nuint8 FLOAT32 = 7\nuint8 FLOAT64 = 8\nstring name\nuint32 offset\nuint8  datatype\nuint32 count\n";
+
+/// The message definition of [`TF_MESSAGE`].
+pub const TF_MESSAGE_DEFINITION: &str = "geometry_msgs/TransformStamped[] transforms\n================================================================================\nMSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\nTransform transform\n================================================================================\nMSG: geometry_msgs/Transform\nVector3 translation\nQuaternion rotation\n================================================================================\nMSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n================================================================================\nMSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n================================================================================\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n";
+
 /// The static transform topic of ROS 2, read beside the transform topic.
 pub const TF_STATIC_TOPIC: &str = "/tf_static";
 
@@ -302,4 +309,95 @@ pub fn frame_transforms(message: &TfMessage, world_frame: &str) -> Vec<fg::Frame
             }
         })
         .collect()
+}
+
+fn time_of(time_ns: i64) -> Time {
+    Time {
+        sec: i32::try_from(time_ns.div_euclid(1_000_000_000)).unwrap_or(i32::MAX),
+        nanosec: u32::try_from(time_ns.rem_euclid(1_000_000_000)).unwrap_or(0),
+    }
+}
+
+/// Points in occ's frame as a PointCloud2 in ROS's (the inverse of [`point_cloud`]):
+/// float32 x, y, z and intensity, 16 bytes a point, little-endian, one row.
+pub fn ros_point_cloud(
+    time_ns: i64,
+    frame_id: &str,
+    points_occ: &[[f32; 3]],
+    intensity: Option<&[f32]>,
+) -> PointCloud2 {
+    let ros_from_occ = occ_from_ros().inverse();
+    let mut data = Vec::with_capacity(points_occ.len() * 16);
+    for (k, p) in points_occ.iter().enumerate() {
+        let q =
+            ros_from_occ * nalgebra::Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let i = intensity.and_then(|i| i.get(k)).copied().unwrap_or(0.0);
+        for v in [q.x as f32, q.y as f32, q.z as f32, i] {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    let field = |name: &str, offset: u32| PointField {
+        name: name.to_string(),
+        offset,
+        datatype: 7,
+        count: 1,
+    };
+    let n = u32::try_from(points_occ.len()).unwrap_or(u32::MAX);
+    PointCloud2 {
+        header: Header {
+            stamp: time_of(time_ns),
+            frame_id: frame_id.to_string(),
+        },
+        height: 1,
+        width: n,
+        fields: vec![
+            field("x", 0),
+            field("y", 4),
+            field("z", 8),
+            field("intensity", 12),
+        ],
+        is_bigendian: false,
+        point_step: 16,
+        row_step: n.saturating_mul(16),
+        data,
+        is_dense: false,
+    }
+}
+
+/// An occ transform (`parent_from_child`, occ's frames) as ROS's (the inverse of
+/// [`frame_transforms`]).
+pub fn ros_transform(
+    time_ns: i64,
+    parent: &str,
+    child: &str,
+    parent_from_child: &Isometry3<f64>,
+    world_frame: &str,
+) -> TransformStamped {
+    let rot = Isometry3::from_parts(Translation3::identity(), occ_from_ros());
+    let ros = if parent == world_frame {
+        parent_from_child * rot
+    } else {
+        rot.inverse() * parent_from_child * rot
+    };
+    let (v, q) = (ros.translation.vector, ros.rotation.coords);
+    TransformStamped {
+        header: Header {
+            stamp: time_of(time_ns),
+            frame_id: parent.to_string(),
+        },
+        child_frame_id: child.to_string(),
+        transform: Transform {
+            translation: Vec3 {
+                x: v.x,
+                y: v.y,
+                z: v.z,
+            },
+            rotation: Quat {
+                x: q.x,
+                y: q.y,
+                z: q.z,
+                w: q.w,
+            },
+        },
+    }
 }

@@ -36,8 +36,44 @@ struct TopicChannel {
 pub struct LogWriter<W: Write + Seek> {
     mcap: mcap::Writer<W>,
     topics: LogTopics,
+    format: LogFormat,
     channels: BTreeMap<String, TopicChannel>,
     buf: Vec<u8>,
+}
+
+/// What a [`LogWriter`] writes sweeps and transforms as.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum LogFormat {
+    /// `foxglove.PointCloud` and `foxglove.FrameTransform` (protobuf), occ's frames.
+    #[default]
+    Foxglove,
+    /// A ROS 2 bag: `sensor_msgs/msg/PointCloud2` and `tf2_msgs/msg/TFMessage` (CDR) in
+    /// ROS's frames (REP 103, [`crate::ros2`]); transforms between two body frames go to
+    /// `/tf_static`. Boxes stay `foxglove.SceneUpdate`.
+    Ros2,
+}
+
+/// Writes `data` on `channel` at `log_time` (also its publish time), the channel's next
+/// sequence number.
+fn send<W: Write + Seek>(
+    mcap: &mut mcap::Writer<W>,
+    channel: &mut TopicChannel,
+    topic: &str,
+    log_time: u64,
+    data: &[u8],
+) -> Result<(), LogError> {
+    let header = mcap::records::MessageHeader {
+        channel_id: channel.channel_id,
+        sequence: channel.next_sequence,
+        log_time,
+        publish_time: log_time,
+    };
+    channel.next_sequence = channel.next_sequence.wrapping_add(1);
+    mcap.write_to_known_channel(&header, data)
+        .map_err(|source| LogError::Write {
+            what: format!("message on {topic} at {log_time} ns"),
+            source,
+        })
 }
 
 impl<W: Write + Seek> std::fmt::Debug for LogWriter<W> {
@@ -77,12 +113,78 @@ impl<W: Write + Seek> LogWriter<W> {
         Ok(Self {
             mcap,
             topics: topics.clone(),
+            format: LogFormat::Foxglove,
             channels: BTreeMap::new(),
             buf: Vec::new(),
         })
     }
 
     /// The topic and frame names this writer uses.
+    /// Writes sweeps and transforms as `format` from now on (before the first message).
+    pub fn with_format(mut self, format: LogFormat) -> Self {
+        self.format = format;
+        self
+    }
+
+    /// Writes one CDR message (its encapsulation header included) on `topic`, registering
+    /// the topic with the ROS 2 schema `schema_name` (`ros2msg` `definition`) on first use.
+    fn write_cdr(
+        &mut self,
+        topic: &str,
+        time_ns: i64,
+        schema_name: &str,
+        definition: &str,
+        data: &[u8],
+    ) -> Result<(), LogError> {
+        let log_time = u64::try_from(time_ns).map_err(|_| LogError::NegativeTime {
+            topic: topic.to_string(),
+            time_ns,
+        })?;
+        if !self.channels.contains_key(topic) {
+            let schema_id = self
+                .mcap
+                .add_schema(schema_name, "ros2msg", definition.as_bytes())
+                .map_err(|source| LogError::Write {
+                    what: format!("schema {schema_name} for topic {topic}"),
+                    source,
+                })?;
+            let channel_id = self
+                .mcap
+                .add_channel(schema_id, topic, "cdr", &BTreeMap::new())
+                .map_err(|source| LogError::Write {
+                    what: format!("channel for topic {topic}"),
+                    source,
+                })?;
+            self.channels.insert(
+                topic.to_string(),
+                TopicChannel {
+                    schema_name: schema_name.to_string(),
+                    channel_id,
+                    next_sequence: 0,
+                },
+            );
+        }
+        let Some(channel) = self.channels.get_mut(topic) else {
+            return Ok(());
+        };
+        if channel.schema_name != schema_name {
+            return Err(LogError::TopicSchemaConflict {
+                topic: topic.to_string(),
+                registered: channel.schema_name.clone(),
+                attempted: schema_name.to_string(),
+            });
+        }
+        send(&mut self.mcap, channel, topic, log_time, data)
+    }
+
+    fn cdr_error(topic: &str, schema: &str, reason: String) -> LogError {
+        LogError::Encode {
+            topic: topic.to_string(),
+            schema: schema.to_string(),
+            reason,
+        }
+    }
+
     pub fn topics(&self) -> &LogTopics {
         &self.topics
     }
@@ -158,19 +260,7 @@ impl<W: Write + Seek> LogWriter<W> {
                 schema: schema_name.clone(),
                 reason: e.to_string(),
             })?;
-        let header = mcap::records::MessageHeader {
-            channel_id: channel.channel_id,
-            sequence: channel.next_sequence,
-            log_time,
-            publish_time: log_time,
-        };
-        channel.next_sequence = channel.next_sequence.wrapping_add(1);
-        self.mcap
-            .write_to_known_channel(&header, &self.buf)
-            .map_err(|source| LogError::Write {
-                what: format!("message on {topic} at {time_ns} ns"),
-                source,
-            })?;
+        send(&mut self.mcap, channel, topic, log_time, &self.buf)?;
         debug!(topic, time_ns, bytes = self.buf.len(), "wrote message");
         Ok(())
     }
@@ -213,6 +303,34 @@ impl<W: Write + Seek> LogWriter<W> {
                 reason: format!("transform {parent_frame} -> {child_frame} is not finite"),
             });
         }
+        if self.format == LogFormat::Ros2 {
+            let world = self.topics.world_frame.clone();
+            let t = crate::ros2::ros_transform(
+                time_ns,
+                parent_frame,
+                child_frame,
+                parent_from_child,
+                &world,
+            );
+            let message = crate::ros2::TfMessage {
+                transforms: vec![t],
+            };
+            let schema = crate::ros2::TF_MESSAGE;
+            let topic = if parent_frame == world {
+                topic
+            } else {
+                crate::ros2::TF_STATIC_TOPIC.to_string()
+            };
+            let data =
+                crate::ros2::to_cdr(&message).map_err(|e| Self::cdr_error(&topic, schema, e))?;
+            return self.write_cdr(
+                &topic,
+                time_ns,
+                schema,
+                crate::ros2::TF_MESSAGE_DEFINITION,
+                &data,
+            );
+        }
         let msg = fg::FrameTransform {
             timestamp: Some(timestamp),
             parent_frame_id: parent_frame.to_string(),
@@ -243,6 +361,19 @@ impl<W: Write + Seek> LogWriter<W> {
                 time_ns,
                 reason: format!("{} intensities for {} points", i.len(), points.len()),
             });
+        }
+        if self.format == LogFormat::Ros2 {
+            let cloud = crate::ros2::ros_point_cloud(time_ns, frame_id, points, intensity);
+            let schema = crate::ros2::POINT_CLOUD2;
+            let data =
+                crate::ros2::to_cdr(&cloud).map_err(|e| Self::cdr_error(&topic, schema, e))?;
+            return self.write_cdr(
+                &topic,
+                time_ns,
+                schema,
+                crate::ros2::POINT_CLOUD2_DEFINITION,
+                &data,
+            );
         }
         let field = |name: &str, offset: u32| fg::PackedElementField {
             name: name.to_string(),

@@ -15,9 +15,6 @@ use occ_log::ros2::{
 };
 use occ_log::{LogReader, LogTopics};
 
-const POINT_CLOUD2_DEF: &str = "std_msgs/Header header\nuint32 height\nuint32 width\nPointField[] fields\nbool is_bigendian\nuint32 point_step\nuint32 row_step\nuint8[] data\nbool is_dense\n================================================================================\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n================================================================================\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n================================================================================\nMSG: sensor_msgs/PointField\nuint8 INT8    = 1\nuint8 UINT8   = 2\nuint8 INT16   = 3\nuint8 UINT16  = 4\nuint8 INT32   = 5\nuint8 UINT32  = 6\nuint8 FLOAT32 = 7\nuint8 FLOAT64 = 8\nstring name\nuint32 offset\nuint8  datatype\nuint32 count\n";
-const TF_MESSAGE_DEF: &str = "geometry_msgs/TransformStamped[] transforms\n================================================================================\nMSG: geometry_msgs/TransformStamped\nstd_msgs/Header header\nstring child_frame_id\nTransform transform\n================================================================================\nMSG: geometry_msgs/Transform\nVector3 translation\nQuaternion rotation\n================================================================================\nMSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z\n================================================================================\nMSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n================================================================================\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n";
-
 fn stamp(t_ns: u64) -> Time {
     Time {
         sec: (t_ns / 1_000_000_000) as i32,
@@ -141,14 +138,14 @@ fn bag(clouds: &[PointCloud2]) -> Vec<u8> {
         .add_schema(
             "sensor_msgs/msg/PointCloud2",
             "ros2msg",
-            POINT_CLOUD2_DEF.as_bytes(),
+            occ_log::ros2::POINT_CLOUD2_DEFINITION.as_bytes(),
         )
         .unwrap();
     let tf_schema = w
         .add_schema(
             "tf2_msgs/msg/TFMessage",
             "ros2msg",
-            TF_MESSAGE_DEF.as_bytes(),
+            occ_log::ros2::TF_MESSAGE_DEFINITION.as_bytes(),
         )
         .unwrap();
     let no_meta = BTreeMap::new();

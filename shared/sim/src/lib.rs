@@ -390,6 +390,8 @@ pub struct SimConfig {
     pub lidar: LidarConfig,
     /// Topic and frame names of the log.
     pub topics: occ_log::LogTopics,
+    /// Foxglove protobuf (occ's own) or a ROS 2 bag (CDR, ROS frames).
+    pub format: occ_log::LogFormat,
 }
 
 impl Default for SimConfig {
@@ -408,6 +410,7 @@ impl SimConfig {
             duration_s,
             lidar: LidarConfig::default(),
             topics: occ_log::LogTopics::default(),
+            format: occ_log::LogFormat::Foxglove,
         }
     }
 

@@ -33,7 +33,9 @@ pub fn write_log(
         source: Box::new(source),
     };
     let topics = &config.topics;
-    let mut writer = LogWriter::create(path, topics).map_err(log_err)?;
+    let mut writer = LogWriter::create(path, topics)
+        .map_err(log_err)?
+        .with_format(config.format);
     writer
         .write_metadata("occ.sim", &world.metadata())
         .map_err(log_err)?;
