@@ -274,9 +274,11 @@ struct SourceSweep {
     points_sensor: Vec<[f32; 3]>,
     intensity: Option<Vec<f32>>,
     world_from_sensor: Pose,
-    /// The sensor's height above the ground as the source knows it (the log's
-    /// `base_link -> sensor` transform, the simulator's mounting), if it does.
-    known_height_m: Option<f64>,
+    /// The sensor's height above the road, resolved in the source thread (off the
+    /// chain): `--sensor-height-m`, else the source's own (the log's `base_link -> sensor`
+    /// transform checked against the sweep, the simulator's mounting), else the sweep's
+    /// estimate ([`occ_ground::resolve_sensor_height_m`]).
+    sensor_height_m: f64,
 }
 
 /// What the source thread hands over.
@@ -399,8 +401,6 @@ pub struct IngestStage {
     credits: Option<Credits>,
     sequence: u64,
     dropped_points_total: u64,
-    /// `--sensor-height-m`: wins over what the source knows.
-    sensor_height_m: Option<f64>,
 }
 
 fn sim_source(args: &IngestArgs) -> Result<occ_sim::World, StageError> {
@@ -429,6 +429,7 @@ impl Stage for IngestStage {
                 format!("{h} is outside [{lo}, {hi}] m"),
             ));
         }
+        let setting_m = args.sensor_height_m;
         let (tx, rx) = sync_channel(READ_AHEAD_SWEEPS);
         let thread = match args.source {
             SourceKind::Log => {
@@ -449,8 +450,9 @@ impl Stage for IngestStage {
                 spawn_source(
                     "log",
                     move |out| {
+                        let mut warned = false;
                         for item in reader.sweeps() {
-                            let item = item.map(|s| from_log(&reader, s));
+                            let item = item.map(|s| from_log(&reader, s, setting_m, &mut warned));
                             if !out.emit(item.map_err(|e| e.to_string())) {
                                 return;
                             }
@@ -472,7 +474,10 @@ impl Stage for IngestStage {
                                 points_sensor: s.points_sensor,
                                 intensity: Some(s.intensity),
                                 world_from_sensor: s.world_from_sensor,
-                                known_height_m: Some(mounted_m),
+                                sensor_height_m: occ_ground::resolve_sensor_height_m(
+                                    setting_m.or(Some(mounted_m)),
+                                    &[],
+                                ),
                             };
                             if !out.emit(Ok(sweep)) {
                                 return;
@@ -496,7 +501,6 @@ impl Stage for IngestStage {
             tracing::info!(credit_from = ?args.credit_from, window = c.window, "lock-step");
         }
         Ok(Self {
-            sensor_height_m: args.sensor_height_m,
             publisher,
             max_points: args.max_points,
             items: Some(rx),
@@ -615,10 +619,7 @@ impl IngestStage {
             world_from_sensor_rotation_xyzw: [q.x, q.y, q.z, q.w],
             points: u32::try_from(kept).unwrap_or(u32::MAX),
             dropped_points: u32::try_from(dropped).unwrap_or(u32::MAX),
-            sensor_height_m: occ_ground::resolve_sensor_height_m(
-                self.sensor_height_m.or(sweep.known_height_m),
-                &sweep.points_sensor,
-            ) as f32,
+            sensor_height_m: sweep.sensor_height_m as f32,
             reserved: [0; 3],
         };
         loan.send()?;
@@ -635,11 +636,17 @@ impl IngestStage {
 /// the ground, as occ's simulator writes it).
 pub const GROUND_FRAME: &str = "base_link";
 
-/// Converts a log sweep into what the source thread hands over; the sensor's height is
-/// its z in [`GROUND_FRAME`] when the log's transforms reach that frame (and it is
-/// plausible).
-fn from_log(reader: &occ_log::LogReader, sweep: occ_log::Sweep) -> SourceSweep {
-    let known_height_m = reader
+/// Converts a log sweep into what the source thread hands over. The sensor's height:
+/// `setting_m`, else its z in [`GROUND_FRAME`] when the log's transforms reach that frame
+/// and the sweep's road agrees ([`occ_ground::checked_transform_height_m`]: a warning when
+/// it does not), else the sweep's own estimate.
+fn from_log(
+    reader: &occ_log::LogReader,
+    sweep: occ_log::Sweep,
+    setting_m: Option<f64>,
+    warned: &mut bool,
+) -> SourceSweep {
+    let transform_m = reader
         .world_from_frame(GROUND_FRAME, sweep.time_ns)
         .map(|world_from_ground| {
             (world_from_ground.inverse() * sweep.world_from_sensor)
@@ -648,12 +655,27 @@ fn from_log(reader: &occ_log::LogReader, sweep: occ_log::Sweep) -> SourceSweep {
                 .z
         })
         .filter(|&h| occ_ground::plausible_height(h));
+    let known_m = setting_m.or_else(|| {
+        transform_m.map(|t| {
+            let (h, overruled) = occ_ground::checked_transform_height_m(t, &sweep.points_sensor);
+            if overruled && !*warned {
+                *warned = true;
+                tracing::warn!(
+                    time_ns = sweep.time_ns,
+                    transform_m = t,
+                    road_m = h,
+                    "the {GROUND_FRAME} transform puts the sensor {t:.2} m up, the road lies {h:.2} m below it: the road wins (said once)"
+                );
+            }
+            h
+        })
+    });
     SourceSweep {
         time_ns: sweep.time_ns,
+        sensor_height_m: occ_ground::resolve_sensor_height_m(known_m, &sweep.points_sensor),
         points_sensor: sweep.points_sensor,
         intensity: sweep.intensity,
         world_from_sensor: sweep.world_from_sensor,
-        known_height_m,
     }
 }
 

@@ -47,8 +47,9 @@ mod segmenter;
 pub use config::{GroundConfig, MAX_BINS};
 pub use eval::LabelConfusion;
 pub use mounting::{
-    DEFAULT_SENSOR_HEIGHT_M, INLIER_M, SENSOR_HEIGHT_RANGE_M, estimate_sensor_height_m,
-    plausible_height, resolve_sensor_height_m,
+    DEFAULT_SENSOR_HEIGHT_M, INLIER_M, SENSOR_HEIGHT_RANGE_M, TRANSFORM_TOLERANCE_M,
+    checked_transform_height_m, estimate_sensor_height_m, plausible_height,
+    resolve_sensor_height_m,
 };
 pub use segmenter::{GroundSegmenter, GroundStats, LINE_RANGE_MARGIN_M, segment_ground};
 

@@ -119,6 +119,21 @@ fn fit_plane(points: &[[f64; 3]]) -> Option<[f64; 3]> {
     Some(out)
 }
 
+/// Largest disagreement between a transform's height and the sweep's own estimate before
+/// the estimate wins, metres.
+pub const TRANSFORM_TOLERANCE_M: f64 = 0.3;
+
+/// A height read from the log's transforms, checked against the sweep: the transform's
+/// when the sweep's own estimate agrees within [`TRANSFORM_TOLERANCE_M`] (or there is no
+/// estimate), else the estimate (a `base_link` that is not on the road: at the rear axle,
+/// say). Returns the height and whether the transform was overruled.
+pub fn checked_transform_height_m(transform_m: f64, points_sensor: &[[f32; 3]]) -> (f64, bool) {
+    match estimate_sensor_height_m(points_sensor) {
+        Some(e) if (e - transform_m).abs() > TRANSFORM_TOLERANCE_M => (e, true),
+        _ => (transform_m, false),
+    }
+}
+
 /// A sweep's sensor height from what is known, in this order: `known_m` (a setting, or
 /// the log's transforms) when plausible, else the sweep's own estimate, else
 /// [`DEFAULT_SENSOR_HEIGHT_M`]. Every reader of a sweep (the critic, persistence, the
@@ -180,6 +195,16 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_transform_that_disagrees_with_the_road_is_overruled() {
+        let points = scene(1.84, 0.0);
+        assert_eq!(checked_transform_height_m(1.9, &points), (1.9, false));
+        // base_link at a 0.35 m axle: the transform says 1.49 m
+        let (h, overruled) = checked_transform_height_m(1.49, &points);
+        assert!(overruled && (h - 1.84).abs() < 0.03, "{h}");
+        assert_eq!(checked_transform_height_m(1.49, &[]), (1.49, false));
     }
 
     #[test]
