@@ -824,6 +824,40 @@ fn assert_fails_fast(out: &Finished, what: &str, needles: &[&str]) {
 }
 
 #[test]
+fn a_log_without_one_usable_sweep_fails_fast_instead_of_hanging() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    // poses, and ten clouds whose every point is NaN
+    let log = dir.path().join("nan.mcap");
+    let topics = occ_log::LogTopics::default();
+    let mut w = occ_log::LogWriter::create(&log, &topics).unwrap();
+    let t0 = 1_700_000_000_000_000_000i64;
+    for k in 0..10i64 {
+        let t = t0 + k * 100_000_000;
+        let pose = occ_geom::pose_from_xyz_yaw(0.0, k as f64, 1.84, 0.0);
+        w.write_transform(t, &topics.world_frame, &topics.sensor_frame, &pose)
+            .unwrap();
+        w.write_points(t, &topics.sensor_frame, &[[f32::NAN; 3]; 50], None)
+            .unwrap();
+    }
+    w.finish().unwrap();
+    let g = GraphFile::replay("nan", "lockstep", dir.path().join("nan_rec.mcap"));
+    let graph = g.write(dir.path(), "nan.toml");
+    let out = run_occ(
+        dir.path(),
+        "nan",
+        &[
+            "replay",
+            graph.to_str().unwrap(),
+            "--log",
+            log.to_str().unwrap(),
+        ],
+    );
+    assert_fails_fast(&out, "a log of NaN clouds", &["without one usable sweep"]);
+    assert_no_shm(&g.prefix);
+}
+
+#[test]
 fn a_bad_graph_file_is_reported_and_not_retried() {
     require_stage_binaries();
     let dir = tempfile::tempdir().unwrap();

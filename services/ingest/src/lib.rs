@@ -524,6 +524,16 @@ impl Stage for IngestStage {
                     return Err(StageError::runtime("reading the source", reason));
                 }
                 Err(RecvTimeoutError::Timeout) => return Ok(Step::Idle),
+                // A source that ends before its first sweep leaves nothing to flag as the
+                // end of the log: the others would wait for it forever.
+                Err(RecvTimeoutError::Disconnected) if self.sequence == 0 => {
+                    return Err(StageError::config(
+                        "--log",
+                        "the source ended without one usable sweep (every cloud empty, \
+                         without finite points, unreadable or without a pose: `occ inspect` \
+                         counts them); nothing to replay",
+                    ));
+                }
                 Err(RecvTimeoutError::Disconnected) => return Ok(Step::Done),
             }
         }
