@@ -57,6 +57,12 @@ inputs = [{ service = "sweep", message = "sweep" }]
     let out = occ(&["check", bad.to_str().unwrap()]);
     let (stdout, _) = text(&out);
     assert_clean_failure(&out, "error(s) in the graph file");
+    // sysexits' EX_CONFIG, as the stages exit on a configuration error
+    assert_eq!(out.status.code(), Some(78), "{stdout}");
+    // the same file given to a command that runs it
+    let run = occ(&["replay", bad.to_str().unwrap(), "--log", "any.mcap"]);
+    assert_clean_failure(&run, "error(s) in the graph file");
+    assert_eq!(run.status.code(), Some(78));
     assert!(stdout.contains("bad.toml:"), "{stdout}");
     assert!(
         stdout.contains("node 'ingest': field 'heartbeat_ms'"),

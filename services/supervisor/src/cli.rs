@@ -490,6 +490,10 @@ pub struct SimBenchArgs {
 }
 
 /// Parses a duration in seconds: `20`, `20s`, `1.5`, `1500ms`.
+/// The longest duration a command accepts, seconds (a year): longer ones overflow the
+/// clocks' nanoseconds.
+pub const MAX_DURATION_S: f64 = 365.0 * 24.0 * 3600.0;
+
 pub fn parse_duration_s(text: &str) -> Result<f64, String> {
     let t = text.trim();
     let (number, scale) = if let Some(ms) = t.strip_suffix("ms") {
@@ -508,7 +512,13 @@ pub fn parse_duration_s(text: &str) -> Result<f64, String> {
     if !(v.is_finite() && v > 0.0) {
         return Err(format!("duration {text:?} must be positive"));
     }
-    Ok(v * scale)
+    let seconds = v * scale;
+    if seconds > MAX_DURATION_S {
+        return Err(format!(
+            "duration {text:?} is longer than {MAX_DURATION_S} s (a year)"
+        ));
+    }
+    Ok(seconds)
 }
 
 #[cfg(test)]
@@ -524,6 +534,10 @@ mod tests {
         assert!(parse_duration_s("abc").is_err());
         assert!(parse_duration_s("-3").is_err());
         assert!(parse_duration_s("0").is_err());
+        // `occ replay --duration 1e20` once panicked after the graph had started
+        let err = parse_duration_s("1e20").unwrap_err();
+        assert!(err.contains("longer than"), "{err}");
+        assert_eq!(parse_duration_s("86400"), Ok(86400.0));
     }
 
     #[test]

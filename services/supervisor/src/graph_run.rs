@@ -20,21 +20,21 @@ const PLOT_SIZE_PX: (u32, u32) = (1000, 420);
 /// A graph file resolved for `mode` (its `[mode.<mode>]` overlay applied).
 pub fn resolve_graph(path: &Path, mode: Mode) -> anyhow::Result<Graph> {
     let base = occ_graph::load(path).map_err(|errors| {
-        anyhow::anyhow!(
+        crate::ConfigError(format!(
             "{}: {} error(s) in the graph file (run `occ check {}`):\n{errors}",
             path.display(),
             errors.len(),
             path.display()
-        )
+        ))
     })?;
     if base.overlay_modes().contains(&mode) || base.mode() != mode {
         base.apply_mode(mode).map_err(|errors| {
-            anyhow::anyhow!(
+            anyhow::Error::from(crate::ConfigError(format!(
                 "{}: in mode {}: {} error(s):\n{errors}",
                 path.display(),
                 mode.name(),
                 errors.len()
-            )
+            )))
         })
     } else {
         Ok(base)

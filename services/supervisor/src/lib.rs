@@ -31,9 +31,33 @@ pub fn main_entry() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             output::error(&e);
-            ExitCode::FAILURE
+            if is_config_error(&e) {
+                ExitCode::from(EXIT_CONFIG)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
+}
+
+/// The exit code of a configuration error (sysexits' EX_CONFIG), as the stages use it.
+pub const EXIT_CONFIG: u8 = 78;
+
+/// A graph file or a setting that is wrong: `occ` exits with [`EXIT_CONFIG`].
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct ConfigError(pub String);
+
+/// Whether `e` is, or was caused by, a configuration error: a [`ConfigError`], or a stage
+/// that exited with its configuration-error code.
+fn is_config_error(e: &anyhow::Error) -> bool {
+    e.chain().any(|cause| {
+        cause.downcast_ref::<ConfigError>().is_some()
+            || matches!(
+                cause.downcast_ref::<occ_supervise::SuperviseError>(),
+                Some(occ_supervise::SuperviseError::Config { .. })
+            )
+    })
 }
 
 /// The verbosity of `-v` flags, for the stages too.
@@ -70,11 +94,12 @@ fn check(args: &cli::CheckArgs) -> anyhow::Result<()> {
     let report = occ_graph::check(&args.graph);
     output::line(&report.to_string());
     if !report.is_ok() {
-        anyhow::bail!(
+        return Err(ConfigError(format!(
             "{}: {} error(s) in the graph file",
             args.graph.display(),
             report.errors.len()
-        );
+        ))
+        .into());
     }
     Ok(())
 }

@@ -399,7 +399,8 @@ impl Grid {
                 period_ms: config.sweep_period_ms,
             });
         }
-        let cells = width * length;
+        // saturating: a 2^32 x 2^32 grid must not wrap to a small one
+        let cells = width.saturating_mul(length);
         if cells > MAX_CELLS_PER_CHANNEL || height > 4096 {
             return Err(GridError::TooLarge {
                 cells,
@@ -529,6 +530,24 @@ impl Grid {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+
+    #[test]
+    fn a_grid_whose_cell_count_would_wrap_is_too_large() {
+        // 2^32 x 2^32 cells: width * length wraps to 0 in 64 bits
+        let side = 4_294_967_296.0;
+        let config = GridConfig {
+            x_min_m: 0.0,
+            x_max_m: side,
+            y_min_m: 0.0,
+            y_max_m: side,
+            cell_m: 1.0,
+            ..Profile::Cpu.config()
+        };
+        assert!(
+            matches!(Grid::new(config), Err(GridError::TooLarge { cells, .. }) if cells == usize::MAX),
+            "a 2^32 x 2^32 grid was accepted"
+        );
+    }
 
     #[test]
     fn reference_profile_matches_algorithms_md() {
