@@ -204,6 +204,16 @@ pub enum ErrorKind {
         /// The pace as written.
         pace: String,
     },
+    /// A `binary` other than the kind's own: a graph file cannot name a program to run.
+    #[error(
+        "binary = {binary:?} is not allowed: a graph file names a stage kind, not a program (this kind runs {default} from the install folder; `--bin-dir DIR` on the command line runs another build)"
+    )]
+    BinaryNotAllowed {
+        /// The binary as written.
+        binary: String,
+        /// The kind's own binary.
+        default: String,
+    },
     /// A sensor height outside what a vehicle can carry.
     #[error("sensor_height_m = {value} must be within [0.1, 5.0] m")]
     SensorHeight {

@@ -22,7 +22,7 @@
 //! [[node]]
 //! name = "ingest"           # unique
 //! kind = "ingest"           # ingest | voxelizer | forecaster | critic | scorer | recorder
-//! # binary = "occ-ingest"   # default occ-<kind>
+//! # binary = "occ-ingest"   # always occ-<kind>: no other program (--bin-dir picks a build)
 //! # args = []
 //! outputs = [{ service = "sweep", message = "sweep" }]
 //! heartbeat_ms = 100        # default 100, > 0

@@ -506,6 +506,20 @@ fn resolve_node(cx: &mut Ctx<'_>, i: usize, raw: &RawNode) -> Option<Node> {
                 name: binary.clone(),
             },
         );
+    } else if let (Some(written), Some(k)) = (&raw.binary, kind)
+        && *written != k.default_binary()
+    {
+        // A graph file names a stage kind, never a program to run: the stage binaries come
+        // from the install folder (`--bin-dir` on the command line picks another).
+        cx.node(
+            i,
+            Some(n),
+            "binary",
+            ErrorKind::BinaryNotAllowed {
+                binary: written.clone(),
+                default: k.default_binary(),
+            },
+        );
     }
 
     let inputs = resolve_edges(cx, i, n, "inputs", raw.inputs.as_deref().unwrap_or(&[]));

@@ -437,6 +437,30 @@ fn log_names_in_the_ingest_section_are_kept_and_an_empty_one_is_refused() {
 }
 
 #[test]
+fn a_graph_file_cannot_name_a_program_to_run() {
+    for bad in ["/bin/sh", "../../../bin/sh", "occ-forecaster", "my-ingest"] {
+        let text = BASE.replacen(
+            "kind = \"ingest\"",
+            &format!("kind = \"ingest\"\nbinary = \"{bad}\""),
+            1,
+        );
+        let errs = errors(&text);
+        let e = find(
+            &errs,
+            |k| matches!(k, ErrorKind::BinaryNotAllowed { binary, default } if binary == bad && default == "occ-ingest"),
+        );
+        assert_at(&e, "ingest", "binary", line_of(&text, "binary = "));
+    }
+    // its own binary, written out, is fine
+    let text = BASE.replacen(
+        "kind = \"ingest\"",
+        "kind = \"ingest\"\nbinary = \"occ-ingest\"",
+        1,
+    );
+    assert!(parse(Path::new(FILE), &text).is_ok());
+}
+
+#[test]
 fn malformed_pace() {
     for bad in ["x0", "2x", "x-1", "fast", "xinf", "x"] {
         let text = BASE.replace("pace = \"realtime\"", &format!("pace = \"{bad}\""));

@@ -198,7 +198,6 @@ outputs = [{ service = "bev", message = "bev_input" }]
 [[node]]
 name = "tool"
 kind = "recorder"
-binary = "my-recorder"
 inputs = [{ service = "bev", message = "bev_input" }]
 "#;
 
@@ -221,7 +220,12 @@ inputs = [{ service = "bev", message = "bev_input" }]
         let vox = stage_flags(&g, g.node("voxelizer").expect("voxelizer")).join(" ");
         assert!(vox.contains("--profile cpu"), "{vox}");
         assert!(vox.contains("--sweep sweep --bev-input bev"), "{vox}");
-        assert!(stage_flags(&g, g.node("tool").expect("tool")).is_empty());
+        // a node built by hand with another binary (a graph file cannot name one) gets
+        // only its own args
+        let mut tool = g.node("tool").expect("tool").clone();
+        assert!(!stage_flags(&g, &tool).is_empty());
+        tool.binary = "my-recorder".into();
+        assert!(stage_flags(&g, &tool).is_empty());
     }
 
     #[test]
