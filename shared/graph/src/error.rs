@@ -214,6 +214,11 @@ pub enum ErrorKind {
         /// The kind's own binary.
         default: String,
     },
+    /// An inline `[grid]` that no stage can run: the stages take a named profile.
+    #[error(
+        "an inline [grid] must be a named profile's (cpu, cpu_ahead or reference) with at most its ego_box changed: the stages take a profile name; use grid = \"...\" and [graph] ego_box"
+    )]
+    InlineGrid,
     /// A sensor height outside what a vehicle can carry.
     #[error("sensor_height_m = {value} must be within [0.1, 5.0] m")]
     SensorHeight {

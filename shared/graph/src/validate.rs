@@ -296,8 +296,21 @@ pub(crate) fn resolve(
                 None
             }
         },
-        (None, true) => doc.grid.clone().and_then(|c| match Grid::new(c) {
-            Ok(grid) => Some(grid),
+        (None, true) => doc.grid.clone().and_then(|c| match Grid::new(c.clone()) {
+            Ok(grid) => {
+                // The stages take a profile name (and an ego box): an inline grid runs when
+                // it is a named profile's, its ego box aside.
+                let named = Profile::ALL.into_iter().find(|p| {
+                    let mut own = p.config();
+                    own.ego_box = c.ego_box;
+                    own == c
+                });
+                match named {
+                    Some(p) => grid_profile = Some(p),
+                    None => cx.root("grid", ErrorKind::InlineGrid),
+                }
+                Some(grid)
+            }
             Err(e) => {
                 cx.root(&format!("grid.{}", grid_field(&e)), ErrorKind::Grid(e));
                 None

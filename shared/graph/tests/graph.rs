@@ -523,6 +523,26 @@ fn section_on_the_wrong_kind() {
 }
 
 #[test]
+fn an_inline_grid_runs_as_its_profile_or_is_refused() {
+    let inline = |grid: &occ_geom::GridConfig| {
+        BASE.replace("grid = \"cpu\"\n", "") + "\n[grid]\n" + &inline_grid(grid)
+    };
+    // the cpu profile's grid with another footprint: it runs as `cpu` (and its ego box)
+    let mut moved = occ_geom::GridConfig::cpu();
+    moved.ego_box.y_max_m = 2.6;
+    let g = parse(Path::new(FILE), &inline(&moved)).unwrap();
+    assert_eq!(g.grid_profile(), Some(occ_geom::Profile::Cpu));
+    assert_eq!(g.grid().config().ego_box.y_max_m, 2.6);
+    // a grid no profile has cannot reach the stages: refused
+    let mut wider = occ_geom::GridConfig::cpu();
+    wider.x_min_m = -40.0;
+    wider.x_max_m = 40.0;
+    let errs = errors(&inline(&wider));
+    let e = find(&errs, |k| matches!(k, ErrorKind::InlineGrid));
+    assert_eq!(e.field.as_deref(), Some("grid"));
+}
+
+#[test]
 fn invalid_grid_names_its_field() {
     let grid = inline_grid(&occ_geom::GridConfig::cpu()).replace("cell_m = 0.4", "cell_m = 0.3");
     let text = BASE.replace("grid = \"cpu\"\n", "") + "\n[grid]\n" + &grid;
