@@ -306,6 +306,22 @@ mod tests {
     }
 
     #[test]
+    fn a_sensor_height_round_trips_and_never_reads_as_a_loss() {
+        let mut f = FrameHeader::default();
+        assert_eq!(f.sensor_height_m(), None);
+        f.set_sensor_height_m(0.0);
+        f.set_sensor_height_m(f32::NAN);
+        assert_eq!(f.sensor_height_m(), None, "nothing set for a height that is not one");
+        f.set_sensor_height_m(1.84);
+        assert_eq!((f.sensor_height_m(), f.loss()), (Some(1.84), None));
+        // a gradient message made from this frame carries its loss, not the height
+        f.set_loss(0.5);
+        assert_eq!((f.sensor_height_m(), f.loss()), (None, Some(0.5)));
+        f.set_sensor_height_m(0.4);
+        assert_eq!((f.sensor_height_m(), f.loss()), (Some(0.4), None));
+    }
+
+    #[test]
     fn tensor_header_reports_shape_and_bytes() {
         let h = TensorHeader::new(
             FrameHeader::default(),
