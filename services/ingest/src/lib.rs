@@ -571,6 +571,13 @@ impl Stage for IngestStage {
                 "panicked".to_string(),
             ));
         }
+        if self.dropped_points_total > 0 {
+            tracing::warn!(
+                dropped_points = self.dropped_points_total,
+                max_points = self.max_points,
+                "points beyond max_points were dropped from the sweeps"
+            );
+        }
         tracing::info!(
             sweeps = self.sequence,
             dropped_points = self.dropped_points_total,
@@ -635,7 +642,17 @@ impl IngestStage {
         loan.send()?;
         ctx.set_lineage(&frame);
         if dropped > 0 {
-            tracing::debug!(sweep_id = self.sequence, dropped, "sweep truncated");
+            if self.dropped_points_total == dropped as u64 {
+                // the first truncation is said without -v; the total at the stop
+                tracing::warn!(
+                    sweep_id = self.sequence,
+                    dropped,
+                    max_points = self.max_points,
+                    "sweep truncated to max_points (raise graph.max_points; said once)"
+                );
+            } else {
+                tracing::debug!(sweep_id = self.sequence, dropped, "sweep truncated");
+            }
         }
         self.sequence += 1;
         Ok(())

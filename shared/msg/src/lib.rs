@@ -311,7 +311,11 @@ mod tests {
         assert_eq!(f.sensor_height_m(), None);
         f.set_sensor_height_m(0.0);
         f.set_sensor_height_m(f32::NAN);
-        assert_eq!(f.sensor_height_m(), None, "nothing set for a height that is not one");
+        assert_eq!(
+            f.sensor_height_m(),
+            None,
+            "nothing set for a height that is not one"
+        );
         f.set_sensor_height_m(1.84);
         assert_eq!((f.sensor_height_m(), f.loss()), (Some(1.84), None));
         // a gradient message made from this frame carries its loss, not the height
