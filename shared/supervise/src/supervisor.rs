@@ -549,6 +549,14 @@ impl Supervisor {
             source,
         })?;
         tracing::info!(node = %node, pid = child.id(), binary = %slot.binary.display(), "spawned");
+        #[cfg(target_os = "linux")]
+        if slot.node.cpu_priority == occ_graph::CpuPriority::Idle {
+            // SAFETY: sched_getscheduler reads nothing of ours.
+            let policy = unsafe { libc::sched_getscheduler(child.id() as libc::pid_t) };
+            if policy != libc::SCHED_IDLE {
+                tracing::warn!(node = %node, policy, "the node asked for SCHED_IDLE and runs in another class");
+            }
+        }
         let now = self.clock.now_ns();
         let slot = &mut self.slots[i];
         slot.watcher = Some(watcher);
@@ -589,10 +597,10 @@ impl Supervisor {
             if idle {
                 let param = libc::sched_param { sched_priority: 0 };
                 // SAFETY: sched_setscheduler reads `param` and touches no other memory; the
-                // policy holds for the process and every thread it starts after exec.
-                if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
+                // policy holds for the process and every thread it starts after exec. A
+                // priority hint: where it is refused the stage runs in the normal class
+                // (the supervisor checks and warns after the spawn).
+                let _ = unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) };
             }
             #[cfg(target_os = "linux")]
             {
