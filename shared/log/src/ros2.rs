@@ -227,14 +227,21 @@ pub fn point_cloud(cloud: &PointCloud2) -> Result<fg::PointCloud, String> {
             cloud.data.len()
         ));
     }
-    let rows = cloud.height.max(1) as usize;
-    let row_step = (cloud.row_step as usize).max(step * cloud.width as usize);
+    // n points fit the data, so rows and columns are bounded by its length
+    let (rows, cols) = if n == 0 {
+        (0, 0)
+    } else {
+        (cloud.height as usize, cloud.width as usize)
+    };
+    let row_step = (cloud.row_step as usize).max(step.saturating_mul(cols));
     let r = occ_from_ros();
-    let mut data = Vec::with_capacity(n * 16);
+    let mut data = Vec::with_capacity(n.saturating_mul(16));
     for row in 0..rows {
-        for col in 0..cloud.width as usize {
-            let start = row * row_step + col * step;
-            let Some(p) = cloud.data.get(start..start + step) else {
+        for col in 0..cols {
+            let start = row
+                .saturating_mul(row_step)
+                .saturating_add(col.saturating_mul(step));
+            let Some(p) = cloud.data.get(start..start.saturating_add(step)) else {
                 continue;
             };
             let v = |f: &PointField| read(p, f, cloud.is_bigendian).unwrap_or(f64::NAN);

@@ -316,6 +316,32 @@ fn a_cloud_without_z_or_with_an_integer_x_is_skipped_and_counted() {
 }
 
 #[test]
+fn empty_and_oversized_layouts_are_harmless() {
+    let good = cloud(
+        0,
+        &[AHEAD_LEFT],
+        Layout {
+            float64: false,
+            intensity: false,
+            big_endian: false,
+        },
+    );
+    // no rows: no points, however wide, and no loop over four billion rows either
+    let mut flat = good.clone();
+    flat.height = 0;
+    assert!(occ_log::ros2::point_cloud(&flat).unwrap().data.is_empty());
+    let mut tall = good.clone();
+    tall.width = 0;
+    tall.height = u32::MAX;
+    assert!(occ_log::ros2::point_cloud(&tall).unwrap().data.is_empty());
+    // more points than the data holds
+    let mut wide = good;
+    wide.width = u32::MAX;
+    wide.row_step = u32::MAX;
+    assert!(occ_log::ros2::point_cloud(&wide).is_err());
+}
+
+#[test]
 fn the_field_at_fault_is_named() {
     let good = cloud(
         0,
