@@ -480,8 +480,9 @@ pub enum CpuPriority {
     Normal,
     /// Linux's `SCHED_IDLE`: the node runs only on CPU time no normal process wants. For
     /// stages off the latency chains (the online critic, whose evaluation of a forecast
-    /// waits for the sweep 3 s later anyway), so that they never delay a plan. Not for a
-    /// stage the others wait on (the critic in lock-step training).
+    /// waits for the sweep 3 s later anyway), so that they never delay a plan. In a
+    /// lock-step graph (eval, train) every stage paces the replay, and the supervisor runs
+    /// idle nodes in the normal class.
     Idle,
 }
 

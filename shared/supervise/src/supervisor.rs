@@ -211,7 +211,7 @@ impl Supervisor {
         if let Some(root) = &graph.transport().root {
             config = config.with_root_path(root);
         }
-        let slots: Vec<Slot> = graph
+        let mut slots: Vec<Slot> = graph
             .topological_order()
             .into_iter()
             .map(|node| Slot {
@@ -230,6 +230,18 @@ impl Supervisor {
                 last_status: None,
             })
             .collect();
+        // In lock-step every stage paces the replay: nothing is real-time, and a stage
+        // starved of CPU would only stall the others. Idle nodes run in the normal class.
+        let lockstep = graph.nodes().iter().any(|n| {
+            n.ingest
+                .as_ref()
+                .is_some_and(|i| i.pace == occ_graph::Pace::Lockstep)
+        });
+        if lockstep {
+            for slot in &mut slots {
+                slot.node.cpu_priority = occ_graph::CpuPriority::Normal;
+            }
+        }
         let min_heartbeat = slots
             .iter()
             .map(|s| s.node.heartbeat_ms)
