@@ -284,21 +284,7 @@ fn an_eval_that_loses_forecasts_to_a_crash_says_so_and_fails() {
     .unwrap();
     use std::os::unix::fs::PermissionsExt as _;
     std::fs::set_permissions(&critic, std::fs::Permissions::from_mode(0o755)).unwrap();
-    let json = d.join("eval.json");
-    let f = occ(
-        d,
-        &[
-            "eval",
-            g.to_str().unwrap(),
-            "--model",
-            "persistence",
-            log.to_str().unwrap(),
-            "--json",
-            json.to_str().unwrap(),
-            "--bin-dir",
-            bins.to_str().unwrap(),
-        ],
-    );
+    let (f, report) = persistence_eval(d, &g, &log, &["--bin-dir", bins.to_str().unwrap()]);
     assert!(!f.ok, "a run that lost forecasts must fail:\n{}", f.stdout);
     assert!(
         f.stderr.contains("lost forecasts to stage restarts")
@@ -307,7 +293,7 @@ fn an_eval_that_loses_forecasts_to_a_crash_says_so_and_fails() {
         f.stderr
     );
     // the report is still written, and says what was lost and why
-    let r = read_json(&json);
+    let r = report.expect("a report");
     let run = &r["runs"][0];
     assert_eq!(run["forecasts_expected"], 30, "{r}");
     assert_eq!(run["restarts"], 1, "{r}");

@@ -13,7 +13,7 @@ use foxglove::messages as fg;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::convert::timestamp_from_ns;
+use crate::convert::{fg_pose, timestamp_from_ns};
 
 /// The schema names of a rosbag2 MCAP.
 pub const POINT_CLOUD2: &str = "sensor_msgs/msg/PointCloud2";
@@ -297,22 +297,13 @@ pub fn frame_transforms(message: &TfMessage, world_frame: &str) -> Vec<fg::Frame
             } else {
                 rot * ros * rot.inverse()
             };
-            let (v, q) = (occ.translation.vector, occ.rotation.coords);
+            let pose = fg_pose(&occ);
             fg::FrameTransform {
                 timestamp: timestamp_from_ns(stamp_ns(t.header.stamp)),
                 parent_frame_id: t.header.frame_id.clone(),
                 child_frame_id: t.child_frame_id.clone(),
-                translation: Some(fg::Vector3 {
-                    x: v.x,
-                    y: v.y,
-                    z: v.z,
-                }),
-                rotation: Some(fg::Quaternion {
-                    x: q.x,
-                    y: q.y,
-                    z: q.z,
-                    w: q.w,
-                }),
+                translation: pose.position,
+                rotation: pose.orientation,
             }
         })
         .collect()

@@ -60,6 +60,13 @@ struct Layout {
     big_endian: bool,
 }
 
+/// float32 xyz, no intensity, little-endian.
+const PLAIN: Layout = Layout {
+    float64: false,
+    intensity: false,
+    big_endian: false,
+};
+
 /// Points (ROS frame: x forward, y left) as a PointCloud2 with `layout`, 4 bytes of padding
 /// after each point.
 fn cloud(t_ns: u64, points: &[[f64; 3]], layout: Layout) -> PointCloud2 {
@@ -250,15 +257,7 @@ fn every_layout_reads_the_same_points_in_occs_frame() {
 
 #[test]
 fn poses_chain_tf_static_and_tf_and_keep_heights() {
-    let c = cloud(
-        0,
-        &[AHEAD_LEFT],
-        Layout {
-            float64: false,
-            intensity: false,
-            big_endian: false,
-        },
-    );
+    let c = cloud(0, &[AHEAD_LEFT], PLAIN);
     let (_dir, r) = open(&bag(&[c]));
     let s = r.sweeps().next().unwrap().unwrap();
     let world_from_sensor = s.world_from_sensor;
@@ -293,15 +292,7 @@ fn poses_chain_tf_static_and_tf_and_keep_heights() {
 
 #[test]
 fn a_cloud_without_z_or_with_an_integer_x_is_skipped_and_counted() {
-    let good = cloud(
-        0,
-        &[AHEAD_LEFT],
-        Layout {
-            float64: false,
-            intensity: false,
-            big_endian: false,
-        },
-    );
+    let good = cloud(0, &[AHEAD_LEFT], PLAIN);
     let mut no_z = good.clone();
     no_z.fields.retain(|f| f.name != "z");
     let mut int_x = good.clone();
@@ -317,15 +308,7 @@ fn a_cloud_without_z_or_with_an_integer_x_is_skipped_and_counted() {
 
 #[test]
 fn empty_and_oversized_layouts_are_harmless() {
-    let good = cloud(
-        0,
-        &[AHEAD_LEFT],
-        Layout {
-            float64: false,
-            intensity: false,
-            big_endian: false,
-        },
-    );
+    let good = cloud(0, &[AHEAD_LEFT], PLAIN);
     // no rows: no points, however wide, and no loop over four billion rows either
     let mut flat = good.clone();
     flat.height = 0;
@@ -343,15 +326,7 @@ fn empty_and_oversized_layouts_are_harmless() {
 
 #[test]
 fn the_field_at_fault_is_named() {
-    let good = cloud(
-        0,
-        &[AHEAD_LEFT],
-        Layout {
-            float64: false,
-            intensity: false,
-            big_endian: false,
-        },
-    );
+    let good = cloud(0, &[AHEAD_LEFT], PLAIN);
     let mut no_z = good.clone();
     no_z.fields.retain(|f| f.name != "z");
     let err = occ_log::ros2::point_cloud(&no_z).unwrap_err();
