@@ -11,30 +11,11 @@
 use occ_clock::Stopwatch;
 use occ_critic::{CriticConfig, OnlineCritic};
 use occ_geom::{Grid, Profile};
-use occ_msg::{DType, FrameHeader, SweepHeader, TensorHeader};
+use occ_msg::{DType, FrameHeader, TensorHeader};
 use occ_sim::{Scenario, SimConfig, SimSweep, World};
 
-fn wire_sweep(s: &SimSweep) -> (SweepHeader, Vec<f32>) {
-    let t = s.world_from_sensor.translation.vector;
-    let q = s.world_from_sensor.rotation.coords;
-    let header = SweepHeader {
-        frame: FrameHeader {
-            sweep_id: s.index,
-            sensor_time_ns: s.time_ns,
-            ..FrameHeader::default()
-        },
-        world_from_sensor_translation_m: [t.x, t.y, t.z],
-        world_from_sensor_rotation_xyzw: [q.x, q.y, q.z, q.w],
-        points: s.points_sensor.len() as u32,
-        ..SweepHeader::default()
-    };
-    let rows = s
-        .points_sensor
-        .iter()
-        .flat_map(|p| [p[0], p[1], p[2], 0.0])
-        .collect();
-    (header, rows)
-}
+mod common;
+use common::wire_sweep;
 
 fn persistence(grid: &Grid, s: &SimSweep) -> Vec<f32> {
     let [t, l, w] = grid.forecast_shape();

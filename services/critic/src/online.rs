@@ -62,8 +62,26 @@ use crate::loss::{FreespaceEvaluator, Gradient, LossVariant, freespace_bce};
 /// lead of the sweeps over the forecasts.
 pub const DEFAULT_MARGIN_SWEEPS: usize = 10;
 
-/// Values per row of a metrics message: bce, f1, ap, abs_rel (`occ_graph::METRICS_PER_HORIZON`).
-pub const METRICS_VALUES: usize = 4;
+/// Values per row of a metrics message: bce, f1, ap, abs_rel
+/// (`occ_graph::METRICS_PER_HORIZON`), then the F1 curve (`occ_metrics::F1_CURVE_OFFSETS_LOGIT`).
+pub const METRICS_VALUES: usize = occ_graph::METRICS_VALUES_PER_HORIZON;
+
+const _: () = assert!(occ_graph::METRICS_F1_CURVE_POINTS == occ_metrics::F1_CURVE_LEN);
+
+/// A metrics row from its parts: `bce, f1, ap, abs_rel`, then the F1 curve.
+fn row_of(
+    head: [f32; 4],
+    curve: Option<&[f64; occ_metrics::F1_CURVE_LEN]>,
+) -> [f32; METRICS_VALUES] {
+    let mut row = [f32::NAN; METRICS_VALUES];
+    row[..4].copy_from_slice(&head);
+    if let Some(curve) = curve {
+        for (slot, &v) in row[4..].iter_mut().zip(curve) {
+            *slot = v as f32;
+        }
+    }
+    row
+}
 
 /// How the core is set up.
 #[derive(Debug, Clone, PartialEq)]
@@ -361,16 +379,19 @@ impl Evaluation {
 }
 
 /// A metrics row of one sample: BCE, F1 and AP over the traversed cells (the paper's
-/// variant, ALGORITHMS.md §5) and abs-rel over the contour rays (NaN when no ray ends on
-/// the contour).
+/// variant, ALGORITHMS.md §5), abs-rel over the contour rays (NaN when no ray ends on
+/// the contour), then the traversed cells' F1 curve.
 pub fn metrics_row(sample: &SampleMetrics) -> [f32; METRICS_VALUES] {
     let t = &sample.traversed;
-    [
-        t.bce as f32,
-        t.f1 as f32,
-        t.ap as f32,
-        sample.abs_rel.mean.map_or(f32::NAN, |v| v as f32),
-    ]
+    row_of(
+        [
+            t.bce as f32,
+            t.f1 as f32,
+            t.ap as f32,
+            sample.abs_rel.mean.map_or(f32::NAN, |v| v as f32),
+        ],
+        Some(&t.f1_curve),
+    )
 }
 
 /// A metrics row of a horizon's run-wide means; NaN where the horizon has no sample
@@ -381,7 +402,10 @@ pub fn report_row(horizon: &HorizonReport) -> [f32; METRICS_VALUES] {
         .map_or((f32::NAN, f32::NAN, f32::NAN), |t| {
             (t.bce as f32, t.f1 as f32, t.ap as f32)
         });
-    [bce, f1, ap, horizon.abs_rel.map_or(f32::NAN, |v| v as f32)]
+    row_of(
+        [bce, f1, ap, horizon.abs_rel.map_or(f32::NAN, |v| v as f32)],
+        horizon.traversed.as_ref().map(|t| &t.f1_curve),
+    )
 }
 
 /// The whole run: mean metrics per horizon and the counters.
@@ -414,7 +438,7 @@ impl CriticSummary {
             .zip(&self.horizons_ms)
             .enumerate()
         {
-            let [bce, f1, ap, abs_rel] = report_row(h);
+            let [bce, f1, ap, abs_rel, ..] = report_row(h);
             tracing::info!(
                 horizon,
                 horizon_ms = ms,

@@ -9,7 +9,7 @@
 
 use std::sync::OnceLock;
 
-use occ_critic::{CriticConfig, CriticError, Evaluation, OnlineCritic};
+use occ_critic::{CriticConfig, CriticError, Evaluation, METRICS_VALUES, OnlineCritic};
 use occ_geom::{Grid, GridConfig};
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
 use occ_raycast::{FREE, OCCUPIED};
@@ -117,7 +117,7 @@ fn push_forecast(critic: &mut OnlineCritic, sweep_id: u64, logits: &[f32]) {
     critic.push_forecast(&h, &p).unwrap();
 }
 
-fn rows_bits(e: &Evaluation) -> Vec<[u32; 4]> {
+fn rows_bits(e: &Evaluation) -> Vec<[u32; METRICS_VALUES]> {
     e.metrics_rows()
         .iter()
         .map(|r| r.map(f32::to_bits))
@@ -161,7 +161,10 @@ fn a_forecast_is_evaluated_only_once_its_last_horizon_sweep_has_arrived() {
 /// Runs forecasts for sweeps 0..4 over sweeps 0..9 in an arrival order given by `events`
 /// (Some(k): sweep k; None: the next forecast), evaluating after every event when
 /// `eager`. Returns the evaluations and the summary rows.
-fn run_order(events: &[Option<usize>], eager: bool) -> (Vec<Evaluation>, Vec<[u32; 4]>) {
+fn run_order(
+    events: &[Option<usize>],
+    eager: bool,
+) -> (Vec<Evaluation>, Vec<[u32; METRICS_VALUES]>) {
     let mut c = critic();
     let mut out = Vec::new();
     let mut next_forecast = 0;

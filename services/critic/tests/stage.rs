@@ -11,7 +11,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use occ_clock::Stopwatch;
-use occ_critic::{CriticArgs, CriticStage};
+use occ_critic::{CriticArgs, CriticStage, METRICS_VALUES};
 use occ_geom::{Grid, Profile};
 use occ_graph::MessageType;
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
@@ -258,11 +258,14 @@ fn stage_publishes_freespace_and_metrics_with_lineage_and_ends_with_a_summary() 
         assert_eq!(h.frame.ingest_mono_ns, fh.frame.ingest_mono_ns);
         assert_eq!(h.frame.flags & FrameFlags::END_OF_LOG, 0);
         assert_eq!(h.dtype(), Some(DType::F32));
-        assert_eq!(h.dims(), &[t as u64, 4]);
-        assert_eq!(values.len(), horizons * 4);
-        for row in values.chunks_exact(4) {
+        assert_eq!(h.dims(), &[t as u64, METRICS_VALUES as u64]);
+        assert_eq!(values.len(), horizons * METRICS_VALUES);
+        for row in values.chunks_exact(METRICS_VALUES) {
             assert!(row[..3].iter().all(|v| v.is_finite()), "{row:?}");
             assert!((0.0..=1.0).contains(&row[1]) && (0.0..=1.0).contains(&row[2]));
+            // the F1 curve: F1 values, offset 0's equal to the row's F1
+            assert!(row[4..].iter().all(|v| (0.0..=1.0).contains(v)), "{row:?}");
+            assert_eq!(row[4 + 8], row[1]);
         }
     }
     let (h, values) = &summary[0];
@@ -270,12 +273,12 @@ fn stage_publishes_freespace_and_metrics_with_lineage_and_ends_with_a_summary() 
     assert_eq!(h.frame.sweep_id, last.sweep_id);
     assert_eq!(h.frame.ingest_mono_ns, last.ingest_mono_ns);
     assert_ne!(h.frame.flags & FrameFlags::END_OF_LOG, 0);
-    assert_eq!(h.dims(), &[t as u64, 4]);
+    assert_eq!(h.dims(), &[t as u64, METRICS_VALUES as u64]);
     // the summary is the mean of the three evaluations, per horizon and metric
     for (i, &mean) in values.iter().enumerate() {
-        let col = i % 4;
+        let col = i % METRICS_VALUES;
         let samples: Vec<f32> = rows.iter().map(|(_, v)| v[i]).collect();
-        if col < 3 {
+        if col != 3 {
             let expected = samples.iter().sum::<f32>() / 3.0;
             assert!((mean - expected).abs() < 1e-4, "{i}: {mean} vs {expected}");
         } else if samples.iter().all(|v| v.is_nan()) {

@@ -41,6 +41,9 @@ pub struct HorizonMetrics {
     /// Relative error of the expected distance.
     #[prost(float, tag = "5")]
     pub abs_rel: f32,
+    /// F1 with each occupancy-logit offset -2, -1.75 ... +2 added (empty when not computed).
+    #[prost(float, repeated, tag = "6")]
+    pub f1_curve: Vec<f32>,
 }
 
 /// `occ.ForecastMetrics`: one evaluated forecast, or the run summary.
@@ -109,6 +112,13 @@ pub const HORIZON_METRICS_FIELDS: &[FieldDef] = &[
     scalar("f1", 3, Type::Float),
     scalar("ap", 4, Type::Float),
     scalar("abs_rel", 5, Type::Float),
+    FieldDef {
+        name: "f1_curve",
+        number: 6,
+        ty: Type::Float,
+        repeated: true,
+        message: None,
+    },
 ];
 
 /// `occ.ForecastMetrics` fields.
@@ -416,6 +426,7 @@ mod tests {
                 f1: 0.5,
                 ap: 0.75,
                 abs_rel: 0.125,
+                f1_curve: vec![0.25, 0.5],
             }],
         };
         let bytes = m.encode_to_vec();

@@ -11,7 +11,7 @@ use foxglove::Encode;
 use foxglove::messages as fg;
 use foxglove::messages::packed_element_field::NumericType;
 use occ_geom::{Grid, Profile};
-use occ_graph::{METRICS_PER_HORIZON, PLAN_WAYPOINT_VALUES};
+use occ_graph::{METRICS_PER_HORIZON, METRICS_VALUES_PER_HORIZON, PLAN_WAYPOINT_VALUES};
 use occ_msg::{FrameFlags, TensorHeader};
 use prost::bytes::Bytes;
 
@@ -753,7 +753,8 @@ impl RecordingWriter {
         Ok(())
     }
 
-    /// Critic metrics (`TensorHeader` + f32 `[T_out, 4]`, columns bce, f1, ap, abs_rel) on
+    /// Critic metrics (`TensorHeader` + f32 `[T_out, 21]`, columns bce, f1, ap, abs_rel,
+    /// then the 17 points of the F1 curve) on
     /// [`TOPIC_METRICS`]. A sample flagged `END_OF_LOG` is the run summary: `summary = true`,
     /// and its values also go into the [`METRICS_SUMMARY_METADATA`] record (keys `sweep_id`,
     /// `horizons_ms`, `bce`, `f1`, `ap`, `abs_rel`; comma-separated per horizon).
@@ -763,7 +764,7 @@ impl RecordingWriter {
         values: &[f32],
     ) -> Result<(), RecorderError> {
         let t_out = self.labels.len();
-        let cols = METRICS_PER_HORIZON.len();
+        let cols = METRICS_VALUES_PER_HORIZON;
         let numel = self.check(TOPIC_METRICS, header, &[t_out, cols], values.len())?;
         let summary = header.frame.flags & FrameFlags::END_OF_LOG != 0;
         let horizons: Vec<HorizonMetrics> = self
@@ -778,6 +779,7 @@ impl RecordingWriter {
                 f1: row[1],
                 ap: row[2],
                 abs_rel: row[3],
+                f1_curve: row[METRICS_PER_HORIZON.len()..].to_vec(),
             })
             .collect();
         let message = ForecastMetrics {

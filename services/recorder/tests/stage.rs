@@ -136,8 +136,16 @@ impl Feeder {
                 &[t, l, w],
                 &fs,
             );
-            let m = f32_bytes((0..t * 4).map(|i| i as f32 * 0.01 + sweep as f32));
-            publish(&self.metrics, g, frame(sweep, 0), DType::F32, &[t, 4], &m);
+            let cols = occ_graph::METRICS_VALUES_PER_HORIZON;
+            let m = f32_bytes((0..t * cols).map(|i| i as f32 * 0.01 + sweep as f32));
+            publish(
+                &self.metrics,
+                g,
+                frame(sweep, 0),
+                DType::F32,
+                &[t, cols],
+                &m,
+            );
         }
         let n = 2 * t * l * w;
         let values = f32_bytes((0..n).map(|i| ((i % 17) as f32 - 8.0) * 0.5 + sweep as f32));
@@ -166,13 +174,14 @@ impl Feeder {
 
     fn summary(&self, sweep: u64) {
         let t = self.grid.horizons();
-        let m = f32_bytes((0..t * 4).map(|i| 0.5 + i as f32 * 0.001));
+        let cols = occ_graph::METRICS_VALUES_PER_HORIZON;
+        let m = f32_bytes((0..t * cols).map(|i| 0.5 + i as f32 * 0.001));
         publish(
             &self.metrics,
             &self.grid,
             frame(sweep, FrameFlags::END_OF_LOG),
             DType::F32,
-            &[t, 4],
+            &[t, cols],
             &m,
         );
     }
@@ -320,6 +329,13 @@ fn the_recorder_stage_records_its_inputs_and_finishes_at_end_of_log() {
         .collect();
     assert!(metrics.last().unwrap().summary);
     assert_eq!(metrics.iter().filter(|m| m.summary).count(), 1);
+    // every horizon carries its F1 curve, after the four metrics of its row
+    let first = &metrics[0].horizons[0];
+    assert_eq!(first.f1_curve.len(), occ_graph::METRICS_F1_CURVE_POINTS);
+    assert!(
+        (first.f1_curve[0] - (first.bce + 0.04)).abs() < 1e-6,
+        "{first:?}"
+    );
     // each plan met its forecast: both latencies known (40 ms by construction)
     for m in &per_topic[TOPIC_LATENCY] {
         let l = PlanLatency::decode(m.1.as_slice()).unwrap();

@@ -97,7 +97,10 @@ fn metrics(grid: &Grid, sweep: u64) -> Vec<f32> {
     (0..grid.horizons())
         .flat_map(|t| {
             let b = sweep as f32 + t as f32;
+            let curve = (0..occ_graph::METRICS_F1_CURVE_POINTS).map(move |k| 0.01 * k as f32);
             [0.1 * b, 0.2 * b, 0.3 * b, 0.4 * b]
+                .into_iter()
+                .chain(curve)
         })
         .collect()
 }
@@ -125,11 +128,23 @@ fn write_recording(path: &Path, with_latency: bool) {
         if s < 2 {
             let h = header(&grid, s, 0, DType::I8, &[t_out, l, w]);
             rec.write_freespace(&h, &freespace(&grid, s)).unwrap();
-            let h = header(&grid, s, 0, DType::F32, &[t_out, 4]);
+            let h = header(
+                &grid,
+                s,
+                0,
+                DType::F32,
+                &[t_out, occ_graph::METRICS_VALUES_PER_HORIZON],
+            );
             rec.write_metrics(&h, &metrics(&grid, s)).unwrap();
         }
     }
-    let h = header(&grid, 2, FrameFlags::END_OF_LOG, DType::F32, &[t_out, 4]);
+    let h = header(
+        &grid,
+        2,
+        FrameFlags::END_OF_LOG,
+        DType::F32,
+        &[t_out, occ_graph::METRICS_VALUES_PER_HORIZON],
+    );
     rec.write_metrics(&h, &metrics(&grid, 9)).unwrap();
     let counts = rec.finish().unwrap();
     assert_eq!(counts.forecasts, 3);
@@ -430,7 +445,13 @@ fn grids_are_kept_every_n_sweeps_by_sweep_id() {
             rec.write_freespace(&h, &freespace(&grid, s)).unwrap();
             let h = header(&grid, s, 0, DType::F32, &[t_out, 3]);
             rec.write_plan(&h, &plan(&grid)).unwrap();
-            let h = header(&grid, s, 0, DType::F32, &[t_out, 4]);
+            let h = header(
+                &grid,
+                s,
+                0,
+                DType::F32,
+                &[t_out, occ_graph::METRICS_VALUES_PER_HORIZON],
+            );
             rec.write_metrics(&h, &metrics(&grid, s)).unwrap();
         }
         // a bad forecast is still refused on a sweep whose grids are not kept

@@ -42,6 +42,9 @@ pub enum Command {
     Eval(EvalArgs),
     /// Write a checkpoint (or the seeded initial network) as an ONNX model.
     Export(ExportArgs),
+    /// Calibrate a model's decision threshold per horizon from an `occ eval` report on
+    /// validation logs: the F1-best occupancy-logit offsets, written into a copy of the model.
+    Calibrate(CalibrateArgs),
     /// Build the data-driven candidate bank from the expert trajectories of logs.
     Bank(BankArgs),
     /// Draw F1 and AP per horizon of `occ eval` reports side by side (PNG or SVG).
@@ -207,6 +210,24 @@ pub struct ExportArgs {
     /// Output ONNX file.
     #[arg(long)]
     pub out: PathBuf,
+}
+
+/// `occ calibrate`.
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// The ONNX model to calibrate.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// `occ eval --json` report of that model on validation logs (never the test logs).
+    #[arg(long)]
+    pub eval: PathBuf,
+    /// The calibrated model to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// A horizon's offset leaves 0 only when it gains at least this much mean F1 on the
+    /// report's logs (F1 points / 100), so noise does not move a threshold.
+    #[arg(long, default_value_t = 0.001)]
+    pub min_gain: f64,
 }
 
 /// `occ check`.

@@ -49,6 +49,7 @@ fn mean_rows(evaluations: &[&ForecastMetrics]) -> Vec<HorizonMetrics> {
                 f1: column(|m| m.f1),
                 ap: column(|m| m.ap),
                 abs_rel: column(|m| m.abs_rel),
+                f1_curve: Vec::new(),
             }
         })
         .collect()

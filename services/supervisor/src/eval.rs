@@ -30,10 +30,11 @@ use occ_clock::{Clock, SystemMonotonicClock};
 use occ_geom::{Grid, yaw_of};
 use occ_graph::{Backend, Mode, NodeKind, Pace, Variant};
 use occ_log::LogReader;
+use occ_metrics::{F1_CURVE_LEN, F1_CURVE_OFFSETS_LOGIT};
 use occ_plan::{PlanningReport, Waypoint, boxes_in_reference, expert_trajectory};
 use occ_recorder::{ForecastMetrics, TOPIC_FREESPACE, TOPIC_METRICS, TOPIC_OCCUPANCY, TOPIC_PLAN};
 use prost::Message as _;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::cli::EvalArgs;
 use crate::output;
@@ -252,6 +253,51 @@ struct ForecastTable {
     horizons_ms: Vec<u32>,
     sums: [Vec<f64>; 4],
     counts: [Vec<u64>; 4],
+    /// Per horizon: the sums of the F1 curve's points and the forecasts that had a curve.
+    curve_sums: Vec<[f64; F1_CURVE_LEN]>,
+    curve_counts: Vec<u64>,
+}
+
+/// F1 per horizon with each occupancy-logit offset added to the forecast
+/// (occ-metrics' `F1_CURVE_OFFSETS_LOGIT`): the curve `occ calibrate` picks a decision
+/// threshold from. Offset 0 is Table 1's F1.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct F1Curve {
+    /// The offsets, in the order of each horizon's row.
+    pub offsets_logit: Vec<f32>,
+    /// `[horizon][offset]`: mean F1 over the forecasts (`null` without any).
+    pub f1: Vec<Vec<Option<f64>>>,
+    /// Per horizon: the offset with the highest mean F1 (ties to the one nearest 0, then
+    /// to the lower).
+    pub best_offset_logit: Vec<Option<f32>>,
+    /// Per horizon: that F1.
+    pub best_f1: Vec<Option<f64>>,
+}
+
+impl F1Curve {
+    pub(crate) fn new(f1: Vec<Vec<Option<f64>>>) -> Self {
+        let offsets = F1_CURVE_OFFSETS_LOGIT.to_vec();
+        let best: Vec<Option<(f32, f64)>> = f1
+            .iter()
+            .map(|row| {
+                row.iter()
+                    .zip(&offsets)
+                    .filter_map(|(v, &o)| v.map(|v| (o, v)))
+                    .fold(None, |best: Option<(f32, f64)>, (o, v)| match best {
+                        Some((bo, bv)) if bv > v || (bv == v && bo.abs() <= o.abs()) => {
+                            Some((bo, bv))
+                        }
+                        _ => Some((o, v)),
+                    })
+            })
+            .collect();
+        Self {
+            offsets_logit: offsets,
+            f1,
+            best_offset_logit: best.iter().map(|b| b.map(|b| b.0)).collect(),
+            best_f1: best.iter().map(|b| b.map(|b| b.1)).collect(),
+        }
+    }
 }
 
 /// The metric names, in the critic's column order.
@@ -264,6 +310,8 @@ impl ForecastTable {
             horizons_ms,
             sums: std::array::from_fn(|_| vec![0.0; n]),
             counts: std::array::from_fn(|_| vec![0; n]),
+            curve_sums: vec![[0.0; F1_CURVE_LEN]; n],
+            curve_counts: vec![0; n],
         }
     }
 
@@ -278,7 +326,28 @@ impl ForecastTable {
                     self.counts[k][h] += 1;
                 }
             }
+            if row.f1_curve.len() == F1_CURVE_LEN && row.f1_curve.iter().all(|v| v.is_finite()) {
+                for (s, &v) in self.curve_sums[h].iter_mut().zip(&row.f1_curve) {
+                    *s += f64::from(v);
+                }
+                self.curve_counts[h] += 1;
+            }
         }
+    }
+
+    /// The mean F1 curve per horizon.
+    fn curve(&self) -> F1Curve {
+        F1Curve::new(
+            self.curve_sums
+                .iter()
+                .zip(&self.curve_counts)
+                .map(|(sums, &n)| {
+                    sums.iter()
+                        .map(|&s| (n > 0).then(|| s / n as f64))
+                        .collect()
+                })
+                .collect(),
+        )
     }
 
     /// Per metric: the per-horizon means (`None` without a finite value).
@@ -378,6 +447,8 @@ pub struct EvalReport {
     pub bce: Vec<Option<f64>>,
     /// Relative distance error per horizon.
     pub abs_rel: Vec<Option<f64>>,
+    /// F1 per horizon at each occupancy-logit offset, and the best offset.
+    pub f1_curve: F1Curve,
     /// Means over the horizons, and the planning means.
     pub mean: BTreeMap<String, Option<f64>>,
     /// Planning metric horizons, seconds (1, 2, 3).
@@ -652,6 +723,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         f1: per[1].clone(),
         ap: per[2].clone(),
         abs_rel: per[3].clone(),
+        f1_curve: table.curve(),
         mean,
         planning_horizons_s: plan.horizons_s.clone(),
         l2_m: plan.l2_m.clone(),
@@ -779,6 +851,19 @@ fn draw_figures(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn f1_curve_best_prefers_the_offset_nearest_zero_on_ties() {
+        let n = F1_CURVE_LEN;
+        let flat = vec![Some(0.5); n];
+        let mut peaked = vec![Some(0.5); n];
+        peaked[2] = Some(0.6);
+        peaked[14] = Some(0.6);
+        let c = F1Curve::new(vec![flat, peaked, vec![None; n]]);
+        assert_eq!(c.best_offset_logit, vec![Some(0.0), Some(-1.5), None]);
+        assert_eq!(c.best_f1, vec![Some(0.5), Some(0.6), None]);
+        assert_eq!(c.offsets_logit.len(), n);
+    }
+
     use super::*;
 
     #[test]
@@ -900,6 +985,7 @@ mod tests {
             f1,
             ap: 0.7,
             abs_rel: f32::NAN,
+            f1_curve: Vec::new(),
         };
         let mut t = ForecastTable::new(vec![0, 500]);
         for f1 in [0.2, 0.4] {

@@ -4,6 +4,7 @@
 
 mod bank;
 mod bench;
+mod calibrate;
 mod chart;
 mod cli;
 mod critic_table;
@@ -117,6 +118,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(args) => train::run_train(&args),
         Command::Eval(args) => eval::run_eval(&args),
         Command::Export(args) => export::run(&args),
+        Command::Calibrate(args) => calibrate::run(&args),
         Command::Bank(args) => bank::run(&args),
         Command::Chart(args) => chart::run(&args),
         Command::Bench(args) => bench::run(&args),

@@ -69,7 +69,7 @@
 //! Message types and their payloads on a grid of `L x W` cells, `H` height bins, `T_in`
 //! history sweeps and `T_out` horizons: `sweep` `[max_points, 4]` f32, `bev_input`
 //! `[T_in*H, L, W]` u8, `forecast` `[2, T_out, L, W]` f32 (occupancy logits, residual cost),
-//! `freespace` `[T_out, L, W]` i8, `plan` `[T_out, 3]` f32, `metrics` `[T_out, 4]` f32,
+//! `freespace` `[T_out, L, W]` i8, `plan` `[T_out, 3]` f32, `metrics` `[T_out, 21]` f32,
 //! `grad_occ` and `grad_cost` `[T_out, L, W]` f32. The gradients are feedback edges: they may
 //! close a loop, stay out of the start order, and exist only in train mode.
 //!
@@ -90,8 +90,9 @@ pub use error::{ErrorKind, GraphError, GraphErrors, Location};
 pub use graph::{GRAPH_HASH_VERSION, Graph};
 pub use model::{
     Backend, Chain, CpuPriority, Edge, ForecasterConfig, IngestConfig, LogNames,
-    METRICS_PER_HORIZON, MessageType, Mode, Node, NodeKind, PLAN_WAYPOINT_VALUES, Pace, Restart,
-    RestartPolicy, SWEEP_POINT_VALUES, Service, Source, TensorSpec, TransportConfig, Variant,
+    METRICS_F1_CURVE_POINTS, METRICS_PER_HORIZON, METRICS_VALUES_PER_HORIZON, MessageType, Mode,
+    Node, NodeKind, PLAN_WAYPOINT_VALUES, Pace, Restart, RestartPolicy, SWEEP_POINT_VALUES,
+    Service, Source, TensorSpec, TransportConfig, Variant,
 };
 pub use validate::{
     DEFAULT_BACKOFF_MAX_MS, DEFAULT_BACKOFF_MS, DEFAULT_HEARTBEAT_MS,

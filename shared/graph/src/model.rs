@@ -114,6 +114,14 @@ impl fmt::Display for NodeKind {
 /// Metrics per horizon in a `metrics` message, in column order.
 pub const METRICS_PER_HORIZON: [&str; 4] = ["bce", "f1", "ap", "abs_rel"];
 
+/// Points of the F1 curve that follow [`METRICS_PER_HORIZON`] in each row of a `metrics`
+/// message: F1 at occupancy-logit offsets -2, -1.75 ... +2 (occ-metrics'
+/// `F1_CURVE_OFFSETS_LOGIT`).
+pub const METRICS_F1_CURVE_POINTS: usize = 17;
+
+/// Values per horizon in a `metrics` message: [`METRICS_PER_HORIZON`], then the F1 curve.
+pub const METRICS_VALUES_PER_HORIZON: usize = METRICS_PER_HORIZON.len() + METRICS_F1_CURVE_POINTS;
+
 /// Values per plan waypoint: `x_m`, `y_m`, `heading_rad` (occ-plan's `Waypoint`).
 pub const PLAN_WAYPOINT_VALUES: usize = 3;
 
@@ -134,7 +142,7 @@ pub enum MessageType {
     Freespace,
     /// The best trajectory, one waypoint per horizon, `[T_out, 3]` f32 (x_m, y_m, heading_rad).
     Plan,
-    /// Critic metrics per horizon, `[T_out, 4]` f32 (bce, f1, ap, abs_rel).
+    /// Critic metrics per horizon, `[T_out, 21]` f32 (bce, f1, ap, abs_rel, then the F1 curve).
     Metrics,
     /// Gradient of the critic's loss w.r.t. the occupancy logits, `[T_out, L, W]` f32 (feedback).
     GradOcc,
@@ -202,7 +210,7 @@ impl MessageType {
             MessageType::Forecast => (DType::F32, vec![2, t_out, l, w]),
             MessageType::Freespace => (DType::I8, vec![t_out, l, w]),
             MessageType::Plan => (DType::F32, vec![t_out, PLAN_WAYPOINT_VALUES]),
-            MessageType::Metrics => (DType::F32, vec![t_out, METRICS_PER_HORIZON.len()]),
+            MessageType::Metrics => (DType::F32, vec![t_out, METRICS_VALUES_PER_HORIZON]),
             MessageType::GradOcc | MessageType::GradCost => (DType::F32, vec![t_out, l, w]),
         };
         TensorSpec::new(dtype, shape)

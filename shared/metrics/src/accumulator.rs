@@ -3,9 +3,12 @@
 use serde::Serialize;
 
 use crate::{
-    AbsRelDistance, ClassificationMetrics, MetricsError, Scratch, abs_rel_distance,
+    AbsRelDistance, ClassificationMetrics, F1_CURVE_LEN, MetricsError, Scratch, abs_rel_distance,
     classification_metrics,
 };
+
+/// The averaged values of one [`ClassificationMetrics`]: bce, f1, ap, then the F1 curve.
+const SLOTS: usize = 3 + F1_CURVE_LEN;
 
 /// One sample at one forecast time. The cell slices have one entry per BEV cell.
 #[derive(Debug, Clone, Copy)]
@@ -37,8 +40,8 @@ pub struct SampleMetrics {
 #[derive(Debug, Clone, Copy, Default)]
 struct Sums {
     samples: usize,
-    traversed: [f64; 3],
-    all_cells: [f64; 3],
+    traversed: [f64; SLOTS],
+    all_cells: [f64; SLOTS],
     abs_rel_samples: usize,
     abs_rel: f64,
     rays_skipped: u64,
@@ -92,19 +95,25 @@ pub struct MetricsAccumulator {
     scratch: Scratch,
 }
 
-fn as_array(m: &ClassificationMetrics) -> [f64; 3] {
-    [m.bce, m.f1, m.ap]
+fn as_array(m: &ClassificationMetrics) -> [f64; SLOTS] {
+    let mut a = [0.0; SLOTS];
+    a[..3].copy_from_slice(&[m.bce, m.f1, m.ap]);
+    a[3..].copy_from_slice(&m.f1_curve);
+    a
 }
 
-fn from_array(a: [f64; 3]) -> ClassificationMetrics {
+fn from_array(a: [f64; SLOTS]) -> ClassificationMetrics {
+    let mut f1_curve = [0.0; F1_CURVE_LEN];
+    f1_curve.copy_from_slice(&a[3..]);
     ClassificationMetrics {
         bce: a[0],
         f1: a[1],
         ap: a[2],
+        f1_curve,
     }
 }
 
-fn mean3(sum: [f64; 3], n: usize) -> Option<ClassificationMetrics> {
+fn mean3(sum: [f64; SLOTS], n: usize) -> Option<ClassificationMetrics> {
     (n > 0).then(|| from_array(sum.map(|s| s / n as f64)))
 }
 
@@ -198,7 +207,7 @@ impl MetricsAccumulator {
                 rays_skipped: s.rays_skipped,
             })
             .collect();
-        let (mut traversed, mut all_cells, mut horizons) = ([0.0; 3], [0.0; 3], 0);
+        let (mut traversed, mut all_cells, mut horizons) = ([0.0; SLOTS], [0.0; SLOTS], 0);
         let (mut abs_rel, mut abs_rel_horizons) = (0.0, 0);
         for h in &per_horizon {
             if let (Some(t), Some(a)) = (h.traversed, h.all_cells) {

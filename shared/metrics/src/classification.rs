@@ -10,6 +10,26 @@ pub const BCE_CLIP_EPS: f32 = f32::EPSILON;
 /// [`f1_score`] predicts a cell free when its score is strictly above this.
 pub const F1_THRESHOLD: f32 = 0.5;
 
+/// Points of the F1 curve: [`F1_CURVE_OFFSETS_LOGIT`]'s length.
+pub const F1_CURVE_LEN: usize = 17;
+
+/// The occupancy-logit offsets at which [`classification_metrics`] also reports F1, from
+/// -2 to +2 in steps of 0.25 (the middle one, 0, is [`f1_score`]). F1 at offset `b` is the
+/// F1 the forecast would have if `b` were added to every occupancy logit: since the
+/// raymax is a running maximum, that shifts every cell's freespace logit by `-b`, so a
+/// cell is predicted free when its score is strictly above `sigmoid(b)`. The curve is what
+/// a decision threshold is calibrated on (`occ calibrate`).
+pub const F1_CURVE_OFFSETS_LOGIT: [f32; F1_CURVE_LEN] = [
+    -2.0, -1.75, -1.5, -1.25, -1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75,
+    2.0,
+];
+
+/// The score threshold of F1 at occupancy-logit offset `offset` ([`F1_CURVE_OFFSETS_LOGIT`]):
+/// `sigmoid(offset)`, exactly [`F1_THRESHOLD`] at 0.
+pub fn f1_threshold_at_offset(offset: f32) -> f32 {
+    1.0 / (1.0 + (-offset).exp())
+}
+
 /// BCE, F1 and AP of one selection of cells.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct ClassificationMetrics {
@@ -19,6 +39,8 @@ pub struct ClassificationMetrics {
     pub f1: f64,
     /// [`average_precision`].
     pub ap: f64,
+    /// F1 at each of [`F1_CURVE_OFFSETS_LOGIT`] (entry 8, offset 0, equals `f1`).
+    pub f1_curve: [f64; F1_CURVE_LEN],
 }
 
 /// Reusable buffer of [`average_precision_in`] and [`classification_metrics`]; after the
@@ -210,6 +232,29 @@ fn ap_of_pairs(pairs: &mut [(f32, bool)]) -> Result<f64, MetricsError> {
     Ok(ap.max(0.0))
 }
 
+/// F1 at each of [`F1_CURVE_OFFSETS_LOGIT`] from `pairs` sorted by descending score (as
+/// [`ap_of_pairs`] leaves them when there is a positive); all 0 without a positive.
+fn f1_curve_of_sorted(pairs: &[(f32, bool)]) -> [f64; F1_CURVE_LEN] {
+    let positives = pairs.iter().filter(|p| p.1).count() as u64;
+    let mut curve = [0.0; F1_CURVE_LEN];
+    if positives == 0 {
+        return curve;
+    }
+    let (mut tp, mut seen, mut k) = (0u64, 0u64, 0usize);
+    // The largest offset has the highest threshold: walk the thresholds downwards.
+    for (slot, &offset) in curve.iter_mut().zip(&F1_CURVE_OFFSETS_LOGIT).rev() {
+        let threshold = f1_threshold_at_offset(offset);
+        while k < pairs.len() && pairs[k].0 > threshold {
+            tp += u64::from(pairs[k].1);
+            seen += 1;
+            k += 1;
+        }
+        // 2 tp / (2 tp + fp + fn), with fp = seen - tp and fn = positives - tp.
+        *slot = (2 * tp) as f64 / (seen + positives) as f64;
+    }
+    curve
+}
+
 /// BCE, F1 and AP in one pass over the selected cells plus one sort.
 pub fn classification_metrics(
     scratch: &mut Scratch,
@@ -232,16 +277,40 @@ pub fn classification_metrics(
             what: "BCE, F1 and AP",
         });
     }
+    let ap = ap_of_pairs(&mut scratch.pairs)?;
     Ok(ClassificationMetrics {
         bce: bce_sum / n as f64,
         f1: counts.f1(),
-        ap: ap_of_pairs(&mut scratch.pairs)?,
+        ap,
+        f1_curve: f1_curve_of_sorted(&scratch.pairs),
     })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn f1_curve_by_hand() {
+        let labels = [true, false, true, false, true];
+        let scores = [0.9, 0.8, 0.6, 0.3, 0.1];
+        let m = classification_metrics(&mut Scratch::default(), &labels, &scores, None).unwrap();
+        assert_eq!(m.f1_curve[8], m.f1);
+        for (k, &offset) in F1_CURVE_OFFSETS_LOGIT.iter().enumerate() {
+            let t = f1_threshold_at_offset(offset);
+            let predicted: Vec<f32> = scores
+                .iter()
+                .map(|&s| if s > t { 1.0 } else { 0.0 })
+                .collect();
+            let want = f1_score(&labels, &predicted, None).unwrap();
+            assert!((m.f1_curve[k] - want).abs() < 1e-12, "offset {offset}");
+        }
+        // sigmoid(-2) = 0.119: four cells free, tp 2 fp 2 fn 1; sigmoid(2) = 0.881: one, tp 1.
+        assert!((m.f1_curve[0] - 4.0 / 7.0).abs() < 1e-12);
+        assert!((m.f1_curve[16] - 0.5).abs() < 1e-12);
+        let none = classification_metrics(&mut Scratch::default(), &[false; 3], &scores[..3], None);
+        assert_eq!(none.unwrap().f1_curve, [0.0; F1_CURVE_LEN]);
+    }
 
     #[test]
     fn ap_by_hand() {

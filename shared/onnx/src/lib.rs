@@ -8,6 +8,7 @@
 //! - [`reference::forward`]: the oracle; [`reference::max_relative_error`]: the tolerance.
 //! - [`synthetic`]: the network topology of ALGORITHMS.md §8 with random weights.
 
+pub mod calibrate;
 mod check;
 pub mod error;
 pub mod export;

@@ -632,3 +632,57 @@ fn forecaster_loads_the_export_for_the_reference_grid() {
 fn forecaster_matches_reference_on_the_reference_grid() {
     forecaster_matches_reference(Profile::Reference, false, reference_grid_topology);
 }
+
+#[test]
+fn logit_offsets_shift_the_first_output_per_channel_and_nothing_else() {
+    use occ_onnx::calibrate::{OFFSETS_METADATA, apply_logit_offsets, recorded_offsets};
+    let topo = Topology::tiny(3, 16, 8, 3);
+    let mut s = synthetic::network(&topo, 21);
+    s.metadata = vec![("occ.variant".to_string(), "ours".to_string())];
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("net.onnx");
+    write_onnx(&s, &path).unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    let offsets = [-0.5f32, 0.25, 1.0];
+    let shifted = apply_logit_offsets(&bytes, &offsets, false).unwrap();
+    // twice, and the metadata keeps the sum
+    let twice = apply_logit_offsets(&shifted, &offsets, false).unwrap();
+    let cal = dir.path().join("cal.onnx");
+    std::fs::write(&cal, &twice).unwrap();
+    let meta = occ_onnx::read_metadata(&cal).unwrap();
+    assert_eq!(recorded_offsets(&meta).unwrap(), vec![-1.0, 0.5, 2.0]);
+    for kv in &s.metadata {
+        assert!(meta.contains(kv), "metadata {kv:?} kept");
+    }
+    assert_eq!(
+        meta.iter().filter(|(k, _)| k == OFFSETS_METADATA).count(),
+        1
+    );
+
+    let input = random_input(&s, 5);
+    let base = run_tract(&path, &s, &input).unwrap();
+    let got = run_tract(&cal, &s, &input).unwrap();
+    let plane = topo.height * topo.width;
+    for (c, chunk) in got[0].1.chunks_exact(plane).enumerate() {
+        for (g, b) in chunk.iter().zip(&base[0].1[c * plane..]) {
+            assert!(
+                (g - b - 2.0 * offsets[c]).abs() < 1e-4,
+                "channel {c}: {g} vs {b}"
+            );
+        }
+    }
+    assert_eq!(got[1].1, base[1].1, "the cost output must not move");
+    // a freespace head moves the other way
+    let ff = apply_logit_offsets(&bytes, &offsets, true).unwrap();
+    std::fs::write(&cal, &ff).unwrap();
+    let got = run_tract(&cal, &s, &input).unwrap();
+    assert!((got[0].1[0] - base[0].1[0] + offsets[0]).abs() < 1e-4);
+    // refusals: the wrong count, a non-finite offset, not a model
+    let e = apply_logit_offsets(&bytes, &[0.0; 2], false).unwrap_err();
+    assert!(
+        e.to_string().contains("2 offsets for a head of 3 horizons"),
+        "{e}"
+    );
+    assert!(apply_logit_offsets(&bytes, &[f32::NAN, 0.0, 0.0], false).is_err());
+    assert!(apply_logit_offsets(b"not onnx", &offsets, false).is_err());
+}
