@@ -9,7 +9,7 @@ import json
 import sys
 from pathlib import Path
 
-MODELS = ["prior", "ours", "ff", "il", "persistence"]
+MODELS = ["prior", "prior_cal", "ours", "ours_cal", "ff", "ff_cal", "il", "il_cal", "persistence"]
 
 
 def fmt(v, digits=3):

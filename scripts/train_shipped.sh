@@ -6,11 +6,14 @@
 #   2. `occ train` of the three variants (ours, ff, il) through the train graph, the
 #      same recipe for each (deploy/train.toml: lr, batch, loss weights);
 #   3. `occ eval` of each trained model and of the persistence baseline on the
-#      validation and on the test logs (tables, figures, the per-horizon chart).
+#      validation and on the test logs (tables, figures, the per-horizon chart);
+#   4. `occ calibrate` of each model's decision thresholds on its validation report,
+#      and `occ eval` of the calibrated model (`VARIANT_cal`) on both splits.
 # Usage: scripts/train_shipped.sh OUT_DIR [EPOCHS] [LOG_SECONDS] [TRAIN_LOGS_PER_SCENARIO] [VARIANTS]
 # Needs the release binaries (`cargo build --release`; OCC_BIN overrides target/release).
-# The models committed as deploy/models/{cpu,prior,ff,il}.onnx are
-# OUT_DIR/{ours,prior,ff,il}/model.onnx.
+# The models committed in deploy/models/ are: cpu.onnx = OUT_DIR/prior/model.onnx, and
+# ours.onnx, ff.onnx, il.onnx = OUT_DIR/{ours,ff,il}/model.onnx; cpu_cal.onnx and
+# ours_cal.onnx are OUT_DIR/{prior,ours}/model_cal.onnx.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:?usage: scripts/train_shipped.sh OUT_DIR [EPOCHS] [LOG_SECONDS] [TRAIN_LOGS_PER_SCENARIO] [VARIANTS]}
@@ -64,5 +67,19 @@ for split in val test; do
         [ -f "$out/eval_${split}_$model.json" ] && continue
         "$occ" eval deploy/replay.toml --model "$path" "${logs[@]}" \
             --json "$out/eval_${split}_$model.json" --figures "$out/figures_${split}_$model"
+    done
+done
+
+# Decision thresholds per horizon, chosen on the validation report only (occ calibrate),
+# then the calibrated models on both splits.
+for variant in $variants; do
+    cal="$out/$variant/model_cal.onnx"
+    [ -f "$cal" ] || "$occ" calibrate --model "$out/$variant/model.onnx" \
+        --eval "$out/eval_val_$variant.json" --out "$cal" | tee "$out/$variant.calibrate.txt"
+    for split in val test; do
+        if [ "$split" = val ]; then logs=("${val_logs[@]}"); else logs=("${test_logs[@]}"); fi
+        [ -f "$out/eval_${split}_${variant}_cal.json" ] && continue
+        "$occ" eval deploy/replay.toml --model "$cal" "${logs[@]}" \
+            --json "$out/eval_${split}_${variant}_cal.json" --figures "$out/figures_${split}_${variant}_cal"
     done
 done

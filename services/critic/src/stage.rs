@@ -5,7 +5,7 @@
 //! Inputs: `--forecast` (the primary input, registered first: the runtime's lineage
 //! stamps, and so lock-step credits, follow it), `TensorHeader` + f32 `[2, T, L, W]`; and
 //! `--sweep`, `SweepHeader` + `[max_points, 4]` f32. Outputs: `--freespace`, i8
-//! `[T, L, W]` (-1 free, 0 unknown, 1 occupied), and `--metrics`, f32 `[T, 21]` (per
+//! `[T, L, W]` (-1 free, 0 unknown, 1 occupied), and `--metrics`, f32 `[T, 29]` (per
 //! horizon: BCE, F1 and AP over the traversed cells, abs-rel over the contour rays, the F1 curve; NaN
 //! where undefined); in train mode `--grad-occ`, f32 `[T, L, W]`. Every service is
 //! `--queue-depth` deep (default 2; the supervisor passes `lead + 2` in train mode).

@@ -265,7 +265,7 @@ fn stage_publishes_freespace_and_metrics_with_lineage_and_ends_with_a_summary() 
             assert!((0.0..=1.0).contains(&row[1]) && (0.0..=1.0).contains(&row[2]));
             // the F1 curve: F1 values, offset 0's equal to the row's F1
             assert!(row[4..].iter().all(|v| (0.0..=1.0).contains(v)), "{row:?}");
-            assert_eq!(row[4 + 8], row[1]);
+            assert_eq!(row[4 + occ_metrics::F1_CURVE_ZERO], row[1]);
         }
     }
     let (h, values) = &summary[0];

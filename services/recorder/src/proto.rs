@@ -41,7 +41,7 @@ pub struct HorizonMetrics {
     /// Relative error of the expected distance.
     #[prost(float, tag = "5")]
     pub abs_rel: f32,
-    /// F1 with each occupancy-logit offset -2, -1.75 ... +2 added (empty when not computed).
+    /// F1 with each occupancy-logit offset -4 ... +4 (steps of 0.25 within ±2, of 0.5 beyond) added (empty when not computed).
     #[prost(float, repeated, tag = "6")]
     pub f1_curve: Vec<f32>,
 }

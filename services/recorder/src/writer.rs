@@ -753,8 +753,8 @@ impl RecordingWriter {
         Ok(())
     }
 
-    /// Critic metrics (`TensorHeader` + f32 `[T_out, 21]`, columns bce, f1, ap, abs_rel,
-    /// then the 17 points of the F1 curve) on
+    /// Critic metrics (`TensorHeader` + f32 `[T_out, 29]`, columns bce, f1, ap, abs_rel,
+    /// then the 25 points of the F1 curve) on
     /// [`TOPIC_METRICS`]. A sample flagged `END_OF_LOG` is the run summary: `summary = true`,
     /// and its values also go into the [`METRICS_SUMMARY_METADATA`] record (keys `sweep_id`,
     /// `horizons_ms`, `bce`, `f1`, `ap`, `abs_rel`; comma-separated per horizon).

@@ -2,7 +2,7 @@
 //! written into a copy of the model (ARCHITECTURE.md, "The decision threshold").
 //!
 //! `occ eval --json` reports, per horizon, the mean F1 the forecast would have with each
-//! occupancy-logit offset from -2 to +2 added (occ-metrics' F1 curve). This command takes
+//! occupancy-logit offset from -4 to +4 added (occ-metrics' F1 curve). This command takes
 //! the best offset of each horizon from such a report and adds it to the bias of the
 //! model's occupancy read-out (`occ_onnx::calibrate`), so the calibrated model thresholded
 //! at 0.5 is the original thresholded at `sigmoid(offset)`. Its AP is unchanged.
@@ -167,9 +167,9 @@ mod tests {
         let model = dir.path().join("m.onnx");
         occ_onnx::write_onnx(&spec, &model).unwrap();
         let n = occ_metrics::F1_CURVE_LEN;
-        // horizon 0: best at -1.0 (index 4) by 0.01; horizon 1: best at +0.5 by 0.0005
+        // horizon 0: best at -1.0 (index 8) by 0.01; horizon 1: best at -0.5 by 0.0005
         let mut r0 = vec![Some(0.70); n];
-        r0[4] = Some(0.71);
+        r0[8] = Some(0.71);
         let mut r1 = vec![Some(0.60); n];
         r1[10] = Some(0.6005);
         let eval = dir.path().join("val.json");

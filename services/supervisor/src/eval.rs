@@ -856,8 +856,8 @@ mod tests {
         let n = F1_CURVE_LEN;
         let flat = vec![Some(0.5); n];
         let mut peaked = vec![Some(0.5); n];
-        peaked[2] = Some(0.6);
-        peaked[14] = Some(0.6);
+        peaked[6] = Some(0.6);
+        peaked[18] = Some(0.6);
         let c = F1Curve::new(vec![flat, peaked, vec![None; n]]);
         assert_eq!(c.best_offset_logit, vec![Some(0.0), Some(-1.5), None]);
         assert_eq!(c.best_f1, vec![Some(0.5), Some(0.6), None]);

@@ -69,7 +69,7 @@
 //! Message types and their payloads on a grid of `L x W` cells, `H` height bins, `T_in`
 //! history sweeps and `T_out` horizons: `sweep` `[max_points, 4]` f32, `bev_input`
 //! `[T_in*H, L, W]` u8, `forecast` `[2, T_out, L, W]` f32 (occupancy logits, residual cost),
-//! `freespace` `[T_out, L, W]` i8, `plan` `[T_out, 3]` f32, `metrics` `[T_out, 21]` f32,
+//! `freespace` `[T_out, L, W]` i8, `plan` `[T_out, 3]` f32, `metrics` `[T_out, 29]` f32,
 //! `grad_occ` and `grad_cost` `[T_out, L, W]` f32. The gradients are feedback edges: they may
 //! close a loop, stay out of the start order, and exist only in train mode.
 //!

@@ -115,9 +115,9 @@ impl fmt::Display for NodeKind {
 pub const METRICS_PER_HORIZON: [&str; 4] = ["bce", "f1", "ap", "abs_rel"];
 
 /// Points of the F1 curve that follow [`METRICS_PER_HORIZON`] in each row of a `metrics`
-/// message: F1 at occupancy-logit offsets -2, -1.75 ... +2 (occ-metrics'
+/// message: F1 at occupancy-logit offsets -4 ... +4 (steps of 0.25 within ±2, of 0.5 beyond) (occ-metrics'
 /// `F1_CURVE_OFFSETS_LOGIT`).
-pub const METRICS_F1_CURVE_POINTS: usize = 17;
+pub const METRICS_F1_CURVE_POINTS: usize = 25;
 
 /// Values per horizon in a `metrics` message: [`METRICS_PER_HORIZON`], then the F1 curve.
 pub const METRICS_VALUES_PER_HORIZON: usize = METRICS_PER_HORIZON.len() + METRICS_F1_CURVE_POINTS;
@@ -142,7 +142,7 @@ pub enum MessageType {
     Freespace,
     /// The best trajectory, one waypoint per horizon, `[T_out, 3]` f32 (x_m, y_m, heading_rad).
     Plan,
-    /// Critic metrics per horizon, `[T_out, 21]` f32 (bce, f1, ap, abs_rel, then the F1 curve).
+    /// Critic metrics per horizon, `[T_out, 29]` f32 (bce, f1, ap, abs_rel, then the F1 curve).
     Metrics,
     /// Gradient of the critic's loss w.r.t. the occupancy logits, `[T_out, L, W]` f32 (feedback).
     GradOcc,

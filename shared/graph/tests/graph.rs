@@ -691,7 +691,7 @@ fn edge_shapes_follow_the_grid() {
     assert_eq!(spec(MessageType::Freespace).dtype, DType::I8);
     assert_eq!(spec(MessageType::Freespace).shape, [7, 256, 160]);
     assert_eq!(spec(MessageType::Plan).shape, [7, 3]);
-    assert_eq!(spec(MessageType::Metrics).shape, [7, 4 + 17]);
+    assert_eq!(spec(MessageType::Metrics).shape, [7, 4 + 25]);
     assert_eq!(spec(MessageType::GradOcc).shape, [7, 256, 160]);
     let services = g.services();
     let names: Vec<&str> = services.iter().map(|s| s.name.as_str()).collect();

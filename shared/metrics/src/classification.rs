@@ -11,18 +11,22 @@ pub const BCE_CLIP_EPS: f32 = f32::EPSILON;
 pub const F1_THRESHOLD: f32 = 0.5;
 
 /// Points of the F1 curve: [`F1_CURVE_OFFSETS_LOGIT`]'s length.
-pub const F1_CURVE_LEN: usize = 17;
+pub const F1_CURVE_LEN: usize = 25;
 
 /// The occupancy-logit offsets at which [`classification_metrics`] also reports F1, from
-/// -2 to +2 in steps of 0.25 (the middle one, 0, is [`f1_score`]). F1 at offset `b` is the
+/// -4 to +4, in steps of 0.25 within ±2 and of 0.5 beyond (entry [`F1_CURVE_ZERO`], offset 0,
+/// is [`f1_score`]). F1 at offset `b` is the
 /// F1 the forecast would have if `b` were added to every occupancy logit: since the
 /// raymax is a running maximum, that shifts every cell's freespace logit by `-b`, so a
 /// cell is predicted free when its score is strictly above `sigmoid(b)`. The curve is what
 /// a decision threshold is calibrated on (`occ calibrate`).
 pub const F1_CURVE_OFFSETS_LOGIT: [f32; F1_CURVE_LEN] = [
-    -2.0, -1.75, -1.5, -1.25, -1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 1.75,
-    2.0,
+    -4.0, -3.5, -3.0, -2.5, -2.0, -1.75, -1.5, -1.25, -1.0, -0.75, -0.5, -0.25, 0.0, 0.25, 0.5,
+    0.75, 1.0, 1.25, 1.5, 1.75, 2.0, 2.5, 3.0, 3.5, 4.0,
 ];
+
+/// The index of offset 0 in [`F1_CURVE_OFFSETS_LOGIT`].
+pub const F1_CURVE_ZERO: usize = 12;
 
 /// The score threshold of F1 at occupancy-logit offset `offset` ([`F1_CURVE_OFFSETS_LOGIT`]):
 /// `sigmoid(offset)`, exactly [`F1_THRESHOLD`] at 0.
@@ -39,7 +43,7 @@ pub struct ClassificationMetrics {
     pub f1: f64,
     /// [`average_precision`].
     pub ap: f64,
-    /// F1 at each of [`F1_CURVE_OFFSETS_LOGIT`] (entry 8, offset 0, equals `f1`).
+    /// F1 at each of [`F1_CURVE_OFFSETS_LOGIT`] (entry [`F1_CURVE_ZERO`] equals `f1`).
     pub f1_curve: [f64; F1_CURVE_LEN],
 }
 
@@ -291,11 +295,17 @@ mod tests {
     use super::*;
 
     #[test]
+    fn f1_curve_offsets_are_sorted_with_zero_in_place() {
+        assert_eq!(F1_CURVE_OFFSETS_LOGIT[F1_CURVE_ZERO], 0.0);
+        assert!(F1_CURVE_OFFSETS_LOGIT.windows(2).all(|w| w[0] < w[1]));
+    }
+
+    #[test]
     fn f1_curve_by_hand() {
         let labels = [true, false, true, false, true];
         let scores = [0.9, 0.8, 0.6, 0.3, 0.1];
         let m = classification_metrics(&mut Scratch::default(), &labels, &scores, None).unwrap();
-        assert_eq!(m.f1_curve[8], m.f1);
+        assert_eq!(m.f1_curve[F1_CURVE_ZERO], m.f1);
         for (k, &offset) in F1_CURVE_OFFSETS_LOGIT.iter().enumerate() {
             let t = f1_threshold_at_offset(offset);
             let predicted: Vec<f32> = scores
@@ -306,8 +316,8 @@ mod tests {
             assert!((m.f1_curve[k] - want).abs() < 1e-12, "offset {offset}");
         }
         // sigmoid(-2) = 0.119: four cells free, tp 2 fp 2 fn 1; sigmoid(2) = 0.881: one, tp 1.
-        assert!((m.f1_curve[0] - 4.0 / 7.0).abs() < 1e-12);
-        assert!((m.f1_curve[16] - 0.5).abs() < 1e-12);
+        assert!((m.f1_curve[4] - 4.0 / 7.0).abs() < 1e-12);
+        assert!((m.f1_curve[20] - 0.5).abs() < 1e-12);
         let none = classification_metrics(&mut Scratch::default(), &[false; 3], &scores[..3], None);
         assert_eq!(none.unwrap().f1_curve, [0.0; F1_CURVE_LEN]);
     }
