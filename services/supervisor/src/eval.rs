@@ -119,13 +119,21 @@ pub(crate) fn for_each_message(
     path: &Path,
     mut f: impl FnMut(usize, &str, u64, &[u8]) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
-    let stream = mcap::MessageStream::new(bytes)
-        .with_context(|| format!("{}: not an MCAP file", path.display()))?;
-    for (i, m) in stream.enumerate() {
-        let m = m.with_context(|| format!("{}: record after message {i}", path.display()))?;
-        f(i, &m.channel.topic, m.log_time, &m.data)?;
+    if bytes.len() >= 16 && bytes.starts_with(mcap::MAGIC) && bytes.ends_with(mcap::MAGIC) {
+        occ_log::scan::check_framing(bytes).map_err(|e| {
+            anyhow::anyhow!("{}: damaged at {}: {}", path.display(), e.where_, e.reason)
+        })?;
     }
-    Ok(())
+    occ_log::scan::no_panic(|| -> anyhow::Result<()> {
+        let stream = mcap::MessageStream::new(bytes)
+            .with_context(|| format!("{}: not an MCAP file", path.display()))?;
+        for (i, m) in stream.enumerate() {
+            let m = m.with_context(|| format!("{}: record after message {i}", path.display()))?;
+            f(i, &m.channel.topic, m.log_time, &m.data)?;
+        }
+        Ok(())
+    })
+    .map_err(|reason| anyhow::anyhow!("{}: {reason}", path.display()))?
 }
 
 /// A plan decoded from its `foxglove.SceneUpdate`: the line strip's points and the arrows'

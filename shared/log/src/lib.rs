@@ -13,6 +13,7 @@ mod error;
 mod inspect;
 mod reader;
 pub mod ros2;
+pub mod scan;
 mod tf;
 mod writer;
 

@@ -428,7 +428,10 @@ impl LogReader {
                 ),
             ));
         }
-        let summary = mcap::Summary::read(buf).map_err(|e| corrupt("summary", e.to_string()))?;
+        crate::scan::check_framing(buf).map_err(|e| corrupt(&e.where_, e.reason))?;
+        let summary = crate::scan::no_panic(|| mcap::Summary::read(buf))
+            .map_err(|reason| corrupt("summary", reason))?
+            .map_err(|e| corrupt("summary", e.to_string()))?;
 
         let mut collector = Collector {
             topics,
@@ -445,149 +448,158 @@ impl LogReader {
         let mut issue = None;
 
         let indexed = summary.as_ref().filter(|s| !s.chunk_indexes.is_empty());
-        match indexed {
-            Some(summary) => {
-                for (id, ch) in &summary.channels {
-                    channel_infos.insert(*id, topic_info(ch, 0));
-                }
-                if let Some(stats) = &summary.stats {
-                    for (id, n) in &stats.channel_message_counts {
-                        if let Some(info) = channel_infos.get_mut(id) {
-                            info.message_count = *n;
-                        }
+        let scanned = crate::scan::no_panic(|| -> Result<(), LogError> {
+            match indexed {
+                Some(summary) => {
+                    for (id, ch) in &summary.channels {
+                        channel_infos.insert(*id, topic_info(ch, 0));
                     }
-                    if stats.message_count > 0 {
-                        time_range_ns =
-                            Some((ns(stats.message_start_time), ns(stats.message_end_time)));
-                    }
-                }
-                let kinds = classify(&channel_infos, topics, &mut issue);
-                cloud_channels = kinds.clouds.clone();
-                ros_clouds = kinds.ros_clouds;
-                // Chunks in time order, so that equal log times keep file order.
-                let mut order: Vec<usize> = (0..summary.chunk_indexes.len()).collect();
-                order.sort_by_key(|&i| {
-                    summary
-                        .chunk_indexes
-                        .get(i)
-                        .map(|c| (c.message_start_time, c.chunk_start_offset))
-                });
-                let mut counted: BTreeMap<u16, u64> = BTreeMap::new();
-                for &ci in &order {
-                    let Some(index) = summary.chunk_indexes.get(ci) else {
-                        continue;
-                    };
-                    let where_ = || {
-                        format!(
-                            "chunk at byte {} (log times {}..{} ns)",
-                            index.chunk_start_offset,
-                            index.message_start_time,
-                            index.message_end_time
-                        )
-                    };
-                    let chans: BTreeSet<u16> =
-                        index.message_index_offsets.keys().copied().collect();
-                    let needs_stream = chans.is_empty()
-                        || chans
-                            .iter()
-                            .any(|c| kinds.tf.contains_key(c) || kinds.boxes.contains(c));
-                    if needs_stream {
-                        let stream = summary
-                            .stream_chunk(buf, index)
-                            .map_err(|e| corrupt(&where_(), e.to_string()))?;
-                        let mut ordinal = 0usize;
-                        for m in stream {
-                            let m = m.map_err(|e| corrupt(&where_(), e.to_string()))?;
-                            let t = ns(m.log_time);
-                            *counted.entry(m.channel.id).or_default() += 1;
-                            if cloud_channels.contains(&m.channel.id) {
-                                clouds.push(CloudEntry {
-                                    log_time_ns: t,
-                                    loc: Loc::Chunk { chunk: ci, ordinal },
-                                });
-                                ordinal += 1;
-                            } else if let Some(schema) = kinds.tf.get(&m.channel.id) {
-                                collector.take_tf(schema, t, &m.data);
-                            } else if kinds.boxes.contains(&m.channel.id) {
-                                collector.take_boxes(t, &m.data);
+                    if let Some(stats) = &summary.stats {
+                        for (id, n) in &stats.channel_message_counts {
+                            if let Some(info) = channel_infos.get_mut(id) {
+                                info.message_count = *n;
                             }
                         }
-                    } else if chans.iter().any(|c| cloud_channels.contains(c)) {
-                        let indexes = summary
-                            .read_message_indexes(buf, index)
-                            .map_err(|e| corrupt(&where_(), e.to_string()))?;
-                        let mut entries: Vec<(u64, u64)> = indexes
+                        if stats.message_count > 0 {
+                            time_range_ns =
+                                Some((ns(stats.message_start_time), ns(stats.message_end_time)));
+                        }
+                    }
+                    let kinds = classify(&channel_infos, topics, &mut issue);
+                    cloud_channels = kinds.clouds.clone();
+                    ros_clouds = kinds.ros_clouds;
+                    // Chunks in time order, so that equal log times keep file order.
+                    let mut order: Vec<usize> = (0..summary.chunk_indexes.len()).collect();
+                    order.sort_by_key(|&i| {
+                        summary
+                            .chunk_indexes
+                            .get(i)
+                            .map(|c| (c.message_start_time, c.chunk_start_offset))
+                    });
+                    let mut counted: BTreeMap<u16, u64> = BTreeMap::new();
+                    for &ci in &order {
+                        let Some(index) = summary.chunk_indexes.get(ci) else {
+                            continue;
+                        };
+                        let where_ = || {
+                            format!(
+                                "chunk at byte {} (log times {}..{} ns)",
+                                index.chunk_start_offset,
+                                index.message_start_time,
+                                index.message_end_time
+                            )
+                        };
+                        let chans: BTreeSet<u16> =
+                            index.message_index_offsets.keys().copied().collect();
+                        let needs_stream = chans.is_empty()
+                            || chans
+                                .iter()
+                                .any(|c| kinds.tf.contains_key(c) || kinds.boxes.contains(c));
+                        if needs_stream {
+                            let chunk = crate::scan::chunk_messages(
+                                buf,
+                                index.chunk_start_offset,
+                                index.chunk_length,
+                            )
+                            .map_err(|reason| corrupt(&where_(), reason))?;
+                            let mut ordinal = 0usize;
+                            for m in &chunk.messages {
+                                let id = known_channel(summary, m.channel_id)
+                                    .map_err(|reason| corrupt(&where_(), reason))?;
+                                let t = ns(m.log_time);
+                                *counted.entry(id).or_default() += 1;
+                                if cloud_channels.contains(&id) {
+                                    clouds.push(CloudEntry {
+                                        log_time_ns: t,
+                                        loc: Loc::Chunk { chunk: ci, ordinal },
+                                    });
+                                    ordinal += 1;
+                                } else if let Some(schema) = kinds.tf.get(&id) {
+                                    collector.take_tf(schema, t, chunk.data(m));
+                                } else if kinds.boxes.contains(&id) {
+                                    collector.take_boxes(t, chunk.data(m));
+                                }
+                            }
+                        } else if chans.iter().any(|c| cloud_channels.contains(c)) {
+                            let indexes = summary
+                                .read_message_indexes(buf, index)
+                                .map_err(|e| corrupt(&where_(), e.to_string()))?;
+                            let mut entries: Vec<(u64, u64)> = indexes
+                                .iter()
+                                .filter(|(ch, _)| cloud_channels.contains(&ch.id))
+                                .flat_map(|(_, es)| es.iter().map(|e| (e.offset, e.log_time)))
+                                .collect();
+                            entries.sort_unstable();
+                            for (ordinal, (_, log_time)) in entries.into_iter().enumerate() {
+                                clouds.push(CloudEntry {
+                                    log_time_ns: ns(log_time),
+                                    loc: Loc::Chunk { chunk: ci, ordinal },
+                                });
+                            }
+                        }
+                    }
+                    if summary.stats.is_none() {
+                        for (id, n) in counted {
+                            if let Some(info) = channel_infos.get_mut(&id) {
+                                info.message_count = n;
+                            }
+                        }
+                        time_range_ns = order
                             .iter()
-                            .filter(|(ch, _)| cloud_channels.contains(&ch.id))
-                            .flat_map(|(_, es)| es.iter().map(|e| (e.offset, e.log_time)))
-                            .collect();
-                        entries.sort_unstable();
-                        for (ordinal, (_, log_time)) in entries.into_iter().enumerate() {
+                            .filter_map(|&i| summary.chunk_indexes.get(i))
+                            .map(|c| (ns(c.message_start_time), ns(c.message_end_time)))
+                            .reduce(|a, b| (a.0.min(b.0), a.1.max(b.1)));
+                    }
+                }
+                None => {
+                    // No chunk index: read every message in file order.
+                    let stream = mcap::MessageStream::new(buf)
+                        .map_err(|e| corrupt("start of data", e.to_string()))?;
+                    let mut kinds: Option<Kinds> = None;
+                    let mut last_time = 0i64;
+                    for (n_read, m) in stream.enumerate() {
+                        let m = m.map_err(|e| {
+                            corrupt(
+                                &format!("after message {n_read} (log time {last_time} ns)"),
+                                e.to_string(),
+                            )
+                        })?;
+                        let t = ns(m.log_time);
+                        last_time = t;
+                        time_range_ns = Some(
+                            time_range_ns.map_or((t, t), |(a, b): (i64, i64)| (a.min(t), b.max(t))),
+                        );
+                        if let std::collections::btree_map::Entry::Vacant(v) =
+                            channel_infos.entry(m.channel.id)
+                        {
+                            v.insert(topic_info(&m.channel, 0));
+                            issue = None;
+                            kinds = Some(classify(&channel_infos, topics, &mut issue));
+                        }
+                        if let Some(info) = channel_infos.get_mut(&m.channel.id) {
+                            info.message_count += 1;
+                        }
+                        let Some(k) = kinds.as_ref() else { continue };
+                        if k.clouds.contains(&m.channel.id) {
+                            cloud_channels.insert(m.channel.id);
+                            ros_clouds = k.ros_clouds;
                             clouds.push(CloudEntry {
-                                log_time_ns: ns(log_time),
-                                loc: Loc::Chunk { chunk: ci, ordinal },
+                                log_time_ns: t,
+                                loc: Loc::Owned(owned_clouds.len()),
                             });
+                            owned_clouds.push(m.data.into_owned());
+                        } else if let Some(schema) = k.tf.get(&m.channel.id) {
+                            collector.take_tf(schema, t, &m.data);
+                        } else if k.boxes.contains(&m.channel.id) {
+                            collector.take_boxes(t, &m.data);
                         }
                     }
                 }
-                if summary.stats.is_none() {
-                    for (id, n) in counted {
-                        if let Some(info) = channel_infos.get_mut(&id) {
-                            info.message_count = n;
-                        }
-                    }
-                    time_range_ns = order
-                        .iter()
-                        .filter_map(|&i| summary.chunk_indexes.get(i))
-                        .map(|c| (ns(c.message_start_time), ns(c.message_end_time)))
-                        .reduce(|a, b| (a.0.min(b.0), a.1.max(b.1)));
-                }
             }
-            None => {
-                // No chunk index: read every message in file order.
-                let stream = mcap::MessageStream::new(buf)
-                    .map_err(|e| corrupt("start of data", e.to_string()))?;
-                let mut kinds: Option<Kinds> = None;
-                let mut last_time = 0i64;
-                for (n_read, m) in stream.enumerate() {
-                    let m = m.map_err(|e| {
-                        corrupt(
-                            &format!("after message {n_read} (log time {last_time} ns)"),
-                            e.to_string(),
-                        )
-                    })?;
-                    let t = ns(m.log_time);
-                    last_time = t;
-                    time_range_ns = Some(
-                        time_range_ns.map_or((t, t), |(a, b): (i64, i64)| (a.min(t), b.max(t))),
-                    );
-                    if let std::collections::btree_map::Entry::Vacant(v) =
-                        channel_infos.entry(m.channel.id)
-                    {
-                        v.insert(topic_info(&m.channel, 0));
-                        issue = None;
-                        kinds = Some(classify(&channel_infos, topics, &mut issue));
-                    }
-                    if let Some(info) = channel_infos.get_mut(&m.channel.id) {
-                        info.message_count += 1;
-                    }
-                    let Some(k) = kinds.as_ref() else { continue };
-                    if k.clouds.contains(&m.channel.id) {
-                        cloud_channels.insert(m.channel.id);
-                        ros_clouds = k.ros_clouds;
-                        clouds.push(CloudEntry {
-                            log_time_ns: t,
-                            loc: Loc::Owned(owned_clouds.len()),
-                        });
-                        owned_clouds.push(m.data.into_owned());
-                    } else if let Some(schema) = k.tf.get(&m.channel.id) {
-                        collector.take_tf(schema, t, &m.data);
-                    } else if k.boxes.contains(&m.channel.id) {
-                        collector.take_boxes(t, &m.data);
-                    }
-                }
-            }
-        }
+            Ok(())
+        })
+        .map_err(|reason| corrupt("data", reason));
+        scanned??;
         // Log-time order; the sort is stable, so equal times keep file order.
         clouds.sort_by_key(|c| c.log_time_ns);
         let Collector {
@@ -787,6 +799,14 @@ impl LogReader {
 
     /// Metadata records of the log, by name, in file order.
     pub fn metadata(&self) -> Result<Vec<MetadataRecord>, LogError> {
+        crate::scan::no_panic(|| self.read_metadata()).map_err(|reason| LogError::Corrupt {
+            path: self.path.clone(),
+            where_: "metadata".into(),
+            reason,
+        })?
+    }
+
+    fn read_metadata(&self) -> Result<Vec<MetadataRecord>, LogError> {
         let buf = self.bytes.as_slice();
         match &self.summary {
             Some(s) if !s.metadata_indexes.is_empty() => s
@@ -854,6 +874,17 @@ fn lock(m: &Mutex<SkipCounts>) -> std::sync::MutexGuard<'_, SkipCounts> {
 
 fn or_none(s: &str) -> &str {
     if s.is_empty() { "no schema" } else { s }
+}
+
+/// `id` if the summary defines that channel (a message on another is damage).
+fn known_channel(summary: &mcap::Summary, id: u16) -> Result<u16, String> {
+    if summary.channels.contains_key(&id) {
+        Ok(id)
+    } else {
+        Err(format!(
+            "a message on channel {id}, which the summary does not define"
+        ))
+    }
 }
 
 fn topic_info(ch: &mcap::Channel<'_>, count: u64) -> TopicInfo {
@@ -1049,19 +1080,22 @@ impl Sweeps<'_> {
                 "chunk at byte {} holding {} message {i} (log time {} ns)",
                 index.chunk_start_offset, r.topics.points, entry.log_time_ns
             );
-            let corrupt = |e: mcap::McapError| LogError::Corrupt {
+            let corrupt = |reason: String| LogError::Corrupt {
                 path: r.path.clone(),
                 where_: where_.clone(),
-                reason: e.to_string(),
+                reason,
             };
+            let decoded = crate::scan::chunk_messages(
+                r.bytes.as_slice(),
+                index.chunk_start_offset,
+                index.chunk_length,
+            )
+            .map_err(corrupt)?;
             let mut messages = Vec::new();
-            for m in summary
-                .stream_chunk(r.bytes.as_slice(), index)
-                .map_err(corrupt)?
-            {
-                let m = m.map_err(corrupt)?;
-                if r.cloud_channels.contains(&m.channel.id) {
-                    messages.push(Arc::new(m.data.into_owned()));
+            for m in &decoded.messages {
+                let id = known_channel(summary, m.channel_id).map_err(corrupt)?;
+                if r.cloud_channels.contains(&id) {
+                    messages.push(Arc::new(decoded.data(m).to_vec()));
                 }
             }
             debug!(chunk, clouds = messages.len(), "decompressed chunk");

@@ -42,9 +42,9 @@ pub use accumulator::{
     HorizonReport, MeanReport, MetricsAccumulator, MetricsReport, SampleInput, SampleMetrics,
 };
 pub use classification::{
-    BCE_CLIP_EPS, ClassificationMetrics, F1_CURVE_LEN, F1_CURVE_OFFSETS_LOGIT, F1_CURVE_ZERO, F1_THRESHOLD,
-    Scratch, average_precision, average_precision_in, binary_cross_entropy, classification_metrics,
-    f1_score, f1_threshold_at_offset,
+    BCE_CLIP_EPS, ClassificationMetrics, F1_CURVE_LEN, F1_CURVE_OFFSETS_LOGIT, F1_CURVE_ZERO,
+    F1_THRESHOLD, Scratch, average_precision, average_precision_in, binary_cross_entropy,
+    classification_metrics, f1_score, f1_threshold_at_offset,
 };
 pub use distance::{AbsRelDistance, abs_rel_distance};
 

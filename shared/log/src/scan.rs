@@ -1,0 +1,489 @@
+//! A check of an MCAP file's record framing before the `mcap` crate parses it.
+//!
+//! The `mcap` crate trusts the lengths and offsets it reads: a damaged chunk that claims
+//! 4e17 uncompressed bytes makes it allocate them (an abort, not a panic), and a chunk
+//! index that points past the file makes it slice out of bounds. This walk reads only the
+//! fixed-layout fields of each top-level record (the MCAP specification's framing: opcode,
+//! `u64` length, content) and checks that every length, offset and size fits in the file,
+//! and that no chunk claims more than [`MAX_CHUNK_UNCOMPRESSED_BYTES`]. It decompresses
+//! nothing. What it cannot see (inside a compressed chunk) is left to the reader, whose
+//! calls into `mcap` also run under [`no_panic`].
+
+use std::collections::{HashMap, HashSet};
+use std::panic::{AssertUnwindSafe, catch_unwind};
+
+/// The most bytes one chunk may claim uncompressed. The writers occ knows keep chunks far
+/// smaller (MCAP's default chunk is 768 KiB; a 128-beam sweep is about 4 MiB).
+pub const MAX_CHUNK_UNCOMPRESSED_BYTES: u64 = 1 << 30;
+
+const MAGIC_LEN: usize = 8;
+const OP_FOOTER: u8 = 0x02;
+const OP_CHUNK: u8 = 0x06;
+const OP_MESSAGE_INDEX: u8 = 0x07;
+const OP_CHUNK_INDEX: u8 = 0x08;
+const OP_METADATA_INDEX: u8 = 0x0D;
+const OP_SUMMARY_OFFSET: u8 = 0x0E;
+
+/// Where the framing is broken, and why.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FramingError {
+    /// "record at byte N (opcode 0xNN)", or "footer".
+    pub where_: String,
+    /// What does not fit.
+    pub reason: String,
+}
+
+/// A little-endian cursor over one record's content that fails instead of panicking.
+struct Fields<'a> {
+    content: &'a [u8],
+    pos: usize,
+}
+
+impl<'a> Fields<'a> {
+    fn take(&mut self, n: u64, what: &str) -> Result<&'a [u8], String> {
+        let left = (self.content.len() - self.pos) as u64;
+        if n > left {
+            return Err(format!(
+                "{what} needs {n} bytes, the record has {left} left"
+            ));
+        }
+        let n = n as usize; // n <= left, which fits in usize
+        let out = &self.content[self.pos..self.pos + n];
+        self.pos += n;
+        Ok(out)
+    }
+
+    fn u32(&mut self, what: &str) -> Result<u32, String> {
+        let b = self.take(4, what)?;
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+
+    fn u64(&mut self, what: &str) -> Result<u64, String> {
+        let b = self.take(8, what)?;
+        let mut a = [0u8; 8];
+        a.copy_from_slice(b);
+        Ok(u64::from_le_bytes(a))
+    }
+
+    /// A `u32`-length-prefixed byte string (MCAP's `String` and `Map` framing).
+    fn prefixed32(&mut self, what: &str) -> Result<&'a [u8], String> {
+        let n = self.u32(what)?;
+        self.take(u64::from(n), what)
+    }
+}
+
+/// Checks that `[offset, offset + len)` lies in a file of `file_len` bytes.
+fn in_file(offset: u64, len: u64, file_len: u64, what: &str) -> Result<(), String> {
+    match offset.checked_add(len) {
+        Some(end) if end <= file_len => Ok(()),
+        _ => Err(format!(
+            "{what} spans bytes {offset}..+{len}, past the end of the {file_len}-byte file"
+        )),
+    }
+}
+
+fn check_uncompressed(size: u64) -> Result<(), String> {
+    if size > MAX_CHUNK_UNCOMPRESSED_BYTES {
+        return Err(format!(
+            "a chunk claims {size} uncompressed bytes, more than occ reads ({MAX_CHUNK_UNCOMPRESSED_BYTES})"
+        ));
+    }
+    Ok(())
+}
+
+fn check_chunk(f: &mut Fields<'_>) -> Result<(), String> {
+    f.u64("message start time")?;
+    f.u64("message end time")?;
+    let uncompressed = f.u64("uncompressed size")?;
+    check_uncompressed(uncompressed)?;
+    f.u32("uncompressed crc")?;
+    let compression = f.prefixed32("compression")?;
+    let records = f.u64("records length")?;
+    f.take(records, "records")?;
+    if compression.is_empty() && records != uncompressed {
+        return Err(format!(
+            "an uncompressed chunk of {records} bytes claims {uncompressed} uncompressed"
+        ));
+    }
+    Ok(())
+}
+
+/// What a chunk index points at, checked against the records once the walk is done.
+struct IndexedChunk {
+    where_: String,
+    start: u64,
+    length: u64,
+    message_indexes: Vec<u64>,
+}
+
+fn check_chunk_index(f: &mut Fields<'_>, file_len: u64) -> Result<(u64, u64, Vec<u64>), String> {
+    f.u64("message start time")?;
+    f.u64("message end time")?;
+    let start = f.u64("chunk start offset")?;
+    let length = f.u64("chunk length")?;
+    in_file(start, length, file_len, "the indexed chunk")?;
+    let map = f.prefixed32("message index offsets")?;
+    if !map.len().is_multiple_of(10) {
+        return Err(format!(
+            "message index offsets of {} bytes are not whole (channel u16, offset u64) pairs",
+            map.len()
+        ));
+    }
+    let index_length = f.u64("message index length")?;
+    let offsets: Vec<u64> = map
+        .chunks_exact(10)
+        .map(|pair| {
+            let mut a = [0u8; 8];
+            a.copy_from_slice(&pair[2..]);
+            u64::from_le_bytes(a)
+        })
+        .collect();
+    if let Some(&first) = offsets.iter().min() {
+        in_file(first, index_length, file_len, "the message indexes")?;
+    }
+    f.prefixed32("compression")?;
+    let compressed = f.u64("compressed size")?;
+    let uncompressed = f.u64("uncompressed size")?;
+    check_uncompressed(uncompressed)?;
+    if compressed > length {
+        return Err(format!(
+            "the index says {compressed} compressed bytes in a chunk record of {length}"
+        ));
+    }
+    Ok((start, length, offsets))
+}
+
+/// Walks the records of `buf` (a whole MCAP file: it starts and ends with the magic,
+/// which the caller has checked) up to the footer and checks their framing.
+pub fn check_framing(buf: &[u8]) -> Result<(), FramingError> {
+    let file_len = buf.len() as u64;
+    let mut pos = MAGIC_LEN;
+    // record start -> full length (opcode and length prefix included), by kind
+    let mut chunks: HashMap<u64, u64> = HashMap::new();
+    let mut message_indexes: HashSet<u64> = HashSet::new();
+    let mut indexed: Vec<IndexedChunk> = Vec::new();
+    let end = buf.len().saturating_sub(MAGIC_LEN);
+    loop {
+        let at = |op: u8| format!("record at byte {pos} (opcode 0x{op:02x})");
+        if pos + 9 > end {
+            return Err(FramingError {
+                where_: format!("byte {pos}"),
+                reason: "the records end without a footer".into(),
+            });
+        }
+        let op = buf[pos];
+        let mut a = [0u8; 8];
+        a.copy_from_slice(&buf[pos + 1..pos + 9]);
+        let len = u64::from_le_bytes(a);
+        let left = (end - pos - 9) as u64;
+        if len > left {
+            return Err(FramingError {
+                where_: at(op),
+                reason: format!("it claims {len} bytes, {left} remain before the end magic"),
+            });
+        }
+        let content = &buf[pos + 9..pos + 9 + len as usize];
+        let mut f = Fields { content, pos: 0 };
+        let checked = match op {
+            OP_CHUNK => check_chunk(&mut f).map(|()| {
+                chunks.insert(pos as u64, 9 + len);
+            }),
+            OP_MESSAGE_INDEX => {
+                message_indexes.insert(pos as u64);
+                Ok(())
+            }
+            OP_CHUNK_INDEX => {
+                check_chunk_index(&mut f, file_len).map(|(start, length, message_indexes)| {
+                    indexed.push(IndexedChunk {
+                        where_: at(op),
+                        start,
+                        length,
+                        message_indexes,
+                    });
+                })
+            }
+            OP_METADATA_INDEX => (|| {
+                let offset = f.u64("metadata offset")?;
+                let length = f.u64("metadata length")?;
+                in_file(offset, length, file_len, "the indexed metadata")
+            })(),
+            OP_SUMMARY_OFFSET => (|| {
+                f.take(1, "group opcode")?;
+                let start = f.u64("group start")?;
+                let length = f.u64("group length")?;
+                in_file(start, length, file_len, "the summary group")
+            })(),
+            OP_FOOTER => (|| {
+                let summary = f.u64("summary start")?;
+                let offsets = f.u64("summary offset start")?;
+                in_file(summary, 0, file_len, "the summary")?;
+                in_file(offsets, 0, file_len, "the summary offsets")
+            })(),
+            _ => Ok(()),
+        };
+        checked.map_err(|reason| FramingError {
+            where_: at(op),
+            reason,
+        })?;
+        pos += 9 + len as usize;
+        if op == OP_FOOTER {
+            if pos != end {
+                return Err(FramingError {
+                    where_: "footer".into(),
+                    reason: format!("{} bytes between the footer and the end magic", end - pos),
+                });
+            }
+            return check_indexed(&indexed, &chunks, &message_indexes);
+        }
+    }
+}
+
+/// Every chunk index points at a chunk record of its length, and every message index
+/// offset at a message index record.
+fn check_indexed(
+    indexed: &[IndexedChunk],
+    chunks: &HashMap<u64, u64>,
+    message_indexes: &HashSet<u64>,
+) -> Result<(), FramingError> {
+    for c in indexed {
+        let fail = |reason: String| FramingError {
+            where_: c.where_.clone(),
+            reason,
+        };
+        match chunks.get(&c.start) {
+            Some(&len) if len == c.length => {}
+            Some(&len) => {
+                return Err(fail(format!(
+                    "it gives the chunk at byte {} {} bytes, the record has {len}",
+                    c.start, c.length
+                )));
+            }
+            None => {
+                return Err(fail(format!("no chunk record starts at byte {}", c.start)));
+            }
+        }
+        if let Some(bad) = c
+            .message_indexes
+            .iter()
+            .find(|o| !message_indexes.contains(o))
+        {
+            return Err(fail(format!(
+                "no message index record starts at byte {bad}"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Runs `f`, turning a panic inside it (in the `mcap` crate, on damage the framing check
+/// cannot see) into `Err` with the panic's message.
+pub fn no_panic<T>(f: impl FnOnce() -> T) -> Result<T, String> {
+    catch_unwind(AssertUnwindSafe(f)).map_err(|payload| {
+        let message = payload
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "no message".into());
+        format!("the MCAP parser failed on damaged data ({message})")
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn record(op: u8, content: &[u8]) -> Vec<u8> {
+        let mut r = vec![op];
+        r.extend_from_slice(&(content.len() as u64).to_le_bytes());
+        r.extend_from_slice(content);
+        r
+    }
+
+    fn file(records: &[Vec<u8>]) -> Vec<u8> {
+        let mut b = b"\x89MCAP0\r\n".to_vec();
+        for r in records {
+            b.extend_from_slice(r);
+        }
+        b.extend_from_slice(b"\x89MCAP0\r\n");
+        b
+    }
+
+    fn footer() -> Vec<u8> {
+        record(OP_FOOTER, &[0u8; 20])
+    }
+
+    fn chunk(uncompressed: u64, compression: &[u8], records: &[u8]) -> Vec<u8> {
+        let mut c = Vec::new();
+        c.extend_from_slice(&[0u8; 16]);
+        c.extend_from_slice(&uncompressed.to_le_bytes());
+        c.extend_from_slice(&[0u8; 4]);
+        c.extend_from_slice(&(compression.len() as u32).to_le_bytes());
+        c.extend_from_slice(compression);
+        c.extend_from_slice(&(records.len() as u64).to_le_bytes());
+        c.extend_from_slice(records);
+        record(OP_CHUNK, &c)
+    }
+
+    #[test]
+    fn framing_accepts_whole_records_and_names_the_first_broken_one() {
+        assert_eq!(
+            check_framing(&file(&[chunk(3, b"", b"abc"), footer()])),
+            Ok(())
+        );
+        assert_eq!(
+            check_framing(&file(&[chunk(1 << 40, b"zstd", b"abc"), footer()])),
+            Err(FramingError {
+                where_: "record at byte 8 (opcode 0x06)".into(),
+                reason: format!(
+                    "a chunk claims {} uncompressed bytes, more than occ reads ({MAX_CHUNK_UNCOMPRESSED_BYTES})",
+                    1u64 << 40
+                ),
+            })
+        );
+        let e = check_framing(&file(&[chunk(4, b"", b"abc"), footer()])).unwrap_err();
+        assert!(e.reason.contains("uncompressed chunk of 3 bytes"), "{e:?}");
+        // a record longer than the file, and records that never reach a footer
+        let mut long = record(0x05, b"xyz");
+        long[1] = 200;
+        let e = check_framing(&file(&[long, footer()])).unwrap_err();
+        assert!(e.reason.contains("claims 200 bytes"), "{e:?}");
+        let e = check_framing(&file(&[record(0x05, b"xyz")])).unwrap_err();
+        assert!(e.reason.contains("without a footer"), "{e:?}");
+        // a chunk index that points past the file
+        let mut ci = vec![0u8; 16];
+        ci.extend_from_slice(&8u64.to_le_bytes());
+        ci.extend_from_slice(&u64::MAX.to_le_bytes());
+        ci.extend_from_slice(&[0u8; 4 + 8 + 4 + 16]);
+        let e = check_framing(&file(&[record(OP_CHUNK_INDEX, &ci), footer()])).unwrap_err();
+        assert!(e.reason.contains("the indexed chunk"), "{e:?}");
+    }
+
+    #[test]
+    fn no_panic_returns_the_message() {
+        assert_eq!(no_panic(|| 3), Ok(3));
+        let e = no_panic(|| -> u8 { panic!("index 9 out of range") }).unwrap_err();
+        assert!(e.contains("index 9 out of range"), "{e}");
+    }
+}
+
+/// One message of a chunk: its channel, log time and where its data lies in
+/// [`ChunkMessages::records`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChunkMessage {
+    /// Channel id.
+    pub channel_id: u16,
+    /// Log time, nanoseconds.
+    pub log_time: u64,
+    /// The message data's byte range in the decompressed records.
+    pub data: std::ops::Range<usize>,
+}
+
+/// The decompressed records of one chunk and the messages among them, in file order.
+#[derive(Debug, Clone, Default)]
+pub struct ChunkMessages {
+    /// The chunk's records, decompressed.
+    pub records: Vec<u8>,
+    /// Its messages.
+    pub messages: Vec<ChunkMessage>,
+}
+
+impl ChunkMessages {
+    /// The data of message `m`.
+    pub fn data(&self, m: &ChunkMessage) -> &[u8] {
+        self.records.get(m.data.clone()).unwrap_or_default()
+    }
+}
+
+/// Decompresses the chunk record at byte `start` of `buf` (`length` bytes, opcode and
+/// length prefix included, as its chunk index says) and lists its messages. Every length
+/// is checked before it is trusted: the chunk's claimed uncompressed size against
+/// [`MAX_CHUNK_UNCOMPRESSED_BYTES`] and against what the decompressor produced, its CRC
+/// (when not 0), and each inner record's length against the records that remain. Codecs:
+/// none, `zstd`, `lz4` (frame format), as MCAP defines them.
+pub fn chunk_messages(buf: &[u8], start: u64, length: u64) -> Result<ChunkMessages, String> {
+    in_file(start, length, buf.len() as u64, "the chunk")?;
+    // in_file bounds both by the buffer's length, a usize
+    let record = &buf[start as usize..(start + length) as usize];
+    let mut f = Fields {
+        content: record,
+        pos: 0,
+    };
+    let op = f.take(1, "opcode")?[0];
+    if op != OP_CHUNK {
+        return Err(format!("byte {start} holds opcode 0x{op:02x}, not a chunk"));
+    }
+    let len = f.u64("record length")?;
+    if len != length.saturating_sub(9) {
+        return Err(format!(
+            "the chunk record holds {len} bytes, its index says {}",
+            length.saturating_sub(9)
+        ));
+    }
+    f.u64("message start time")?;
+    f.u64("message end time")?;
+    let uncompressed = f.u64("uncompressed size")?;
+    check_uncompressed(uncompressed)?;
+    let crc = f.u32("uncompressed crc")?;
+    let compression = f.prefixed32("compression")?;
+    let n = f.u64("records length")?;
+    let data = f.take(n, "records")?;
+    let size = uncompressed as usize; // at most MAX_CHUNK_UNCOMPRESSED_BYTES
+    let records = match compression {
+        b"" => data.to_vec(),
+        b"zstd" => zstd::bulk::decompress(data, size).map_err(|e| format!("zstd: {e}"))?,
+        b"lz4" => {
+            use std::io::Read as _;
+            let mut out = Vec::with_capacity(size);
+            lz4::Decoder::new(data)
+                .map_err(|e| format!("lz4: {e}"))?
+                .take(uncompressed + 1)
+                .read_to_end(&mut out)
+                .map_err(|e| format!("lz4: {e}"))?;
+            out
+        }
+        other => {
+            return Err(format!(
+                "compression {:?} is not one occ reads (none, zstd, lz4)",
+                String::from_utf8_lossy(other)
+            ));
+        }
+    };
+    if records.len() as u64 != uncompressed {
+        return Err(format!(
+            "the chunk decompresses to {} bytes, its header says {uncompressed}",
+            records.len()
+        ));
+    }
+    if crc != 0 && crc32fast::hash(&records) != crc {
+        return Err("the chunk's records do not match its CRC".into());
+    }
+    let mut messages = Vec::new();
+    let mut pos = 0usize;
+    while pos < records.len() {
+        let mut r = Fields {
+            content: &records,
+            pos,
+        };
+        let op = r.take(1, "inner opcode")?[0];
+        let len = r.u64("inner record length")?;
+        let body_start = r.pos;
+        r.take(len, "inner record")?;
+        if op == 0x05 {
+            let mut m = Fields {
+                content: &records[body_start..r.pos],
+                pos: 0,
+            };
+            let channel = m.take(2, "channel id")?;
+            m.u32("sequence")?;
+            let log_time = m.u64("log time")?;
+            m.u64("publish time")?;
+            messages.push(ChunkMessage {
+                channel_id: u16::from_le_bytes([channel[0], channel[1]]),
+                log_time,
+                data: body_start + m.pos..r.pos,
+            });
+        }
+        pos = r.pos;
+    }
+    Ok(ChunkMessages { records, messages })
+}
