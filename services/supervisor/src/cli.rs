@@ -42,6 +42,9 @@ pub enum Command {
     Eval(EvalArgs),
     /// Write a checkpoint (or the seeded initial network) as an ONNX model.
     Export(ExportArgs),
+    /// Copy the readable part of a cut or damaged MCAP file (a recorder killed with
+    /// SIGKILL) into a complete file that ordinary readers open.
+    Recover(RecoverArgs),
     /// Calibrate a model's decision threshold per horizon from an `occ eval` report on
     /// validation logs: the F1-best occupancy-logit offsets, written into a copy of the model.
     Calibrate(CalibrateArgs),
@@ -208,6 +211,16 @@ pub struct ExportArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Output ONNX file.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// `occ recover`.
+#[derive(Debug, Args)]
+pub struct RecoverArgs {
+    /// The cut MCAP file.
+    pub input: PathBuf,
+    /// Where the complete copy goes.
     #[arg(long)]
     pub out: PathBuf,
 }

@@ -124,6 +124,9 @@ pub(crate) fn for_each_message(
             anyhow::anyhow!("{}: damaged at {}: {}", path.display(), e.where_, e.reason)
         })?;
     }
+    if let Some((at, reason)) = occ_log::scan::first_bad_record(bytes) {
+        anyhow::bail!("{}: damaged at byte {at}: {reason}", path.display());
+    }
     occ_log::scan::no_panic(|| -> anyhow::Result<()> {
         let stream = mcap::MessageStream::new(bytes)
             .with_context(|| format!("{}: not an MCAP file", path.display()))?;

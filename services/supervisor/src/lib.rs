@@ -13,6 +13,7 @@ mod export;
 mod graph_run;
 mod output;
 mod plan_rows;
+mod recover;
 mod render;
 mod sim;
 mod train;
@@ -119,6 +120,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(args) => eval::run_eval(&args),
         Command::Export(args) => export::run(&args),
         Command::Calibrate(args) => calibrate::run(&args),
+        Command::Recover(args) => recover::run(&args),
         Command::Bank(args) => bank::run(&args),
         Command::Chart(args) => chart::run(&args),
         Command::Bench(args) => bench::run(&args),

@@ -552,7 +552,11 @@ impl LogReader {
                     }
                 }
                 None => {
-                    // No chunk index: read every message in file order.
+                    // No chunk index: read every message in file order, once every chunk
+                    // is known to decode safely (the stream's chunk reader bounds nothing).
+                    if let Some((at, reason)) = crate::scan::first_bad_record(buf) {
+                        return Err(corrupt(&format!("chunk at byte {at}"), reason));
+                    }
                     let stream = mcap::MessageStream::new(buf)
                         .map_err(|e| corrupt("start of data", e.to_string()))?;
                     let mut kinds: Option<Kinds> = None;

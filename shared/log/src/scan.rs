@@ -487,3 +487,32 @@ pub fn chunk_messages(buf: &[u8], start: u64, length: u64) -> Result<ChunkMessag
     }
     Ok(ChunkMessages { records, messages })
 }
+
+/// The first top-level record of `buf` (an MCAP file, its end magic not required) that
+/// cannot be read safely: a record whose length runs past the file (where a cut file ends)
+/// or a chunk that [`chunk_messages`] refuses. `None` when every record up to the footer,
+/// or to the end, is sound. Decompresses every chunk, so it is for the paths that then
+/// stream the whole file (a log without a chunk index, a recording, a recovery).
+pub fn first_bad_record(buf: &[u8]) -> Option<(usize, String)> {
+    let mut pos = MAGIC_LEN;
+    while pos + 9 <= buf.len() {
+        let op = buf[pos];
+        let mut a = [0u8; 8];
+        a.copy_from_slice(&buf[pos + 1..pos + 9]);
+        let len = u64::from_le_bytes(a);
+        let left = (buf.len() - pos - 9) as u64;
+        if len > left {
+            return Some((pos, format!("a record of {len} bytes where {left} remain")));
+        }
+        if op == OP_CHUNK
+            && let Err(reason) = chunk_messages(buf, pos as u64, 9 + len)
+        {
+            return Some((pos, reason));
+        }
+        if op == OP_FOOTER {
+            return None;
+        }
+        pos += 9 + len as usize;
+    }
+    None
+}

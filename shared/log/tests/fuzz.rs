@@ -1,6 +1,9 @@
 //! Mutated logs never panic or abort the reader: every one of a few thousand seeded
 //! mutations of a small log (flipped bytes, length fields set to huge values, cut chunk
 //! indexes) opens with a clear error or reads to the end, each sweep an item or an error.
+//!
+//! `OCC_FUZZ_ITERS=N` runs N mutations instead of 2,500, `OCC_FUZZ_SEED=S` starts from
+//! another seed, and `OCC_FUZZ_LAST=PATH` writes each input there before trying it (BENCHMARKS.md, "The log reader under mutation", has the long run).
 
 #![allow(clippy::unwrap_used)]
 
@@ -104,10 +107,21 @@ fn mutate(bytes: &[u8], rng: &mut Rng) -> Vec<u8> {
 fn mutated_logs_never_panic() {
     let dir = tempfile::tempdir().unwrap();
     let base = small_log();
-    let mut rng = Rng(0x0CC);
+    let env = |name: &str, default: u64| {
+        std::env::var(name)
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(default)
+    };
+    let iters = env("OCC_FUZZ_ITERS", 2_500);
+    let mut rng = Rng(env("OCC_FUZZ_SEED", 0x0CC));
     let (mut opened, mut refused) = (0, 0);
-    for k in 0..2_500 {
+    for k in 0..iters {
         let bytes = mutate(&base, &mut rng);
+        if let Ok(last) = std::env::var("OCC_FUZZ_LAST") {
+            // each input before it is tried, so an abort leaves it behind
+            std::fs::write(last, &bytes).unwrap();
+        }
         let path = dir.path().join("m.mcap");
         std::fs::write(&path, &bytes).unwrap();
         let run = catch_unwind(AssertUnwindSafe(|| {
