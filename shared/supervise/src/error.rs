@@ -9,6 +9,16 @@ use crate::ExitInfo;
 /// What went wrong while supervising a graph.
 #[derive(Debug, thiserror::Error)]
 pub enum SuperviseError {
+    /// Another graph holds the transport prefix (or its lock cannot be taken).
+    #[error("prefix '{prefix}' ({}): {reason}", path.display())]
+    PrefixInUse {
+        /// The graph's transport prefix.
+        prefix: String,
+        /// The lock file.
+        path: std::path::PathBuf,
+        /// Why the lock was not taken.
+        reason: String,
+    },
     /// The graph's chains cannot be measured (duplicate or empty chain fields).
     #[error("graph {graph:?}: latency chains: {reason}")]
     Latency {

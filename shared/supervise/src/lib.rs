@@ -48,6 +48,7 @@
 
 mod error;
 mod flags;
+mod prefix_lock;
 mod resolve;
 mod spawner;
 mod supervisor;

@@ -173,6 +173,8 @@ pub struct Supervisor {
     stage_log: Option<String>,
     /// Per slot: the subscriber of `<node>/stamps` (while started).
     stamps: Vec<Option<Subscriber<LineageStamp>>>,
+    /// The prefix's lock, held while started.
+    prefix_lock: Option<crate::prefix_lock::PrefixLock>,
 }
 
 fn ms_to_ns(ms: u64) -> i64 {
@@ -286,6 +288,7 @@ impl Supervisor {
             latency,
             stage_log: None,
             stamps,
+            prefix_lock: None,
         })
     }
 
@@ -447,9 +450,13 @@ impl Supervisor {
                 graph: self.graph_name.clone(),
             });
         }
+        let lock = crate::prefix_lock::PrefixLock::acquire(&self.config.prefix)?;
+        tracing::debug!(path = %lock.path().display(), "transport prefix locked");
         self.cleanup_dead()?;
         let transport = Transport::new(&self.config, "occ-supervisor")
             .map_err(self.transport_err("open the supervisor's node"))?;
+        // held from here until stop (an early return above drops it)
+        self.prefix_lock = Some(lock);
         self.transport = Some(transport);
         if let Err(e) = self.open_stamps() {
             self.shutdown_after_error();
@@ -989,6 +996,7 @@ impl Supervisor {
                 source: Box::new(source),
             });
         }
+        self.prefix_lock = None;
         tracing::info!(graph = %self.graph_name, "stopped; every stage reaped");
         match first_error {
             Some(e) => Err(e),

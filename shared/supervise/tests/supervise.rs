@@ -334,3 +334,25 @@ fn idle_cpu_priority_puts_the_node_and_its_threads_in_sched_idle() {
         "{normal:?}"
     );
 }
+
+#[test]
+fn a_second_graph_on_a_running_prefix_gets_one_clear_error_and_starts_nothing() {
+    let p = prefix("twice");
+    let g = graph(&p, &["--mode", "ok"], &["--mode", "ok"], "");
+    let mut first = supervisor(&g);
+    first.start().expect("start");
+    let mut second = supervisor(&g);
+    let e = second.start().unwrap_err().to_string();
+    assert!(
+        e.contains(&p) && e.contains("another graph with this prefix is running"),
+        "{e}"
+    );
+    assert!(e.contains(&format!("pid {}", std::process::id())), "{e}");
+    assert!(second.stages().iter().all(|s| s.pid.is_none() && s.restarts == 0));
+    // the first graph is untouched, and once it stops the prefix is free
+    assert!(first.stages().iter().all(|s| s.state == StageRunState::Running));
+    first.stop().expect("stop");
+    second.start().expect("the prefix is free again");
+    second.stop().expect("stop");
+    assert_eq!(shm_files(&p), Vec::<String>::new());
+}

@@ -1,0 +1,121 @@
+//! One graph per transport prefix: the supervisor holds an exclusive `flock` on a file
+//! named after its user and prefix while the graph runs. A second graph with the same
+//! prefix gets one clear error at start, naming the process that holds it, instead of
+//! stages that fail to open their services and are restarted until their policy gives up.
+//! The kernel drops the lock when the holder exits, kill -9 included.
+
+use std::fs::{File, OpenOptions};
+use std::io::{Read as _, Seek as _, Write as _};
+use std::os::fd::AsRawFd as _;
+use std::os::unix::fs::OpenOptionsExt as _;
+use std::path::PathBuf;
+
+use crate::SuperviseError;
+
+/// The held lock; dropping it releases the prefix.
+#[derive(Debug)]
+pub struct PrefixLock {
+    _file: File,
+    path: PathBuf,
+}
+
+/// Where the lock of `prefix` lives: `$XDG_RUNTIME_DIR` (private to the user) when set,
+/// else the temporary directory, the file named with the user's id and the prefix.
+pub fn lock_path(prefix: &str) -> PathBuf {
+    // SAFETY: getuid has no preconditions and cannot fail.
+    let uid = unsafe { libc::getuid() };
+    let dir = std::env::var_os("XDG_RUNTIME_DIR")
+        .map(PathBuf::from)
+        .filter(|d| d.is_dir())
+        .unwrap_or_else(std::env::temp_dir);
+    let safe: String = prefix
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '_' || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    dir.join(format!("occ-{uid}-{safe}.lock"))
+}
+
+impl PrefixLock {
+    /// Takes the lock of `prefix`, or says who holds it.
+    pub fn acquire(prefix: &str) -> Result<PrefixLock, SuperviseError> {
+        let path = lock_path(prefix);
+        let fail = |reason: String| SuperviseError::PrefixInUse {
+            prefix: prefix.to_string(),
+            path: path.clone(),
+            reason,
+        };
+        let mut file = OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .mode(0o600)
+            .open(&path)
+            .map_err(|e| {
+                fail(format!(
+                    "cannot open the lock file: {e} (is it another user's?)"
+                ))
+            })?;
+        // SAFETY: the descriptor is open for the duration of the call.
+        let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+        if rc != 0 {
+            let err = std::io::Error::last_os_error();
+            if err.raw_os_error() == Some(libc::EWOULDBLOCK) {
+                let mut holder = String::new();
+                let _ = file.read_to_string(&mut holder);
+                let holder = holder.trim();
+                return Err(fail(format!(
+                    "another graph with this prefix is running (supervisor pid {}); stop it or give this graph another [graph] prefix",
+                    if holder.is_empty() { "unknown" } else { holder }
+                )));
+            }
+            return Err(fail(format!("cannot lock: {err}")));
+        }
+        let mut write_pid = || -> std::io::Result<()> {
+            file.set_len(0)?;
+            file.rewind()?;
+            write!(file, "{}", std::process::id())?;
+            file.flush()
+        };
+        write_pid().map_err(|e| fail(format!("cannot write the lock file: {e}")))?;
+        Ok(PrefixLock { _file: file, path })
+    }
+
+    /// The lock file.
+    pub fn path(&self) -> &std::path::Path {
+        &self.path
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_second_lock_of_a_prefix_names_the_holder_and_a_released_one_is_free() {
+        let prefix = format!("occ_lock_test_{}_", std::process::id());
+        let first = PrefixLock::acquire(&prefix).unwrap();
+        let e = PrefixLock::acquire(&prefix).unwrap_err().to_string();
+        assert!(e.contains(&prefix), "{e}");
+        assert!(e.contains(&format!("pid {}", std::process::id())), "{e}");
+        // another prefix is independent
+        let other = PrefixLock::acquire(&format!("{prefix}b")).unwrap();
+        let path = first.path().to_path_buf();
+        drop(first);
+        let again = PrefixLock::acquire(&prefix).unwrap();
+        use std::os::unix::fs::PermissionsExt as _;
+        let mode = std::fs::metadata(&path).unwrap().permissions().mode() & 0o777;
+        assert_eq!(mode, 0o600);
+        for lock in [again, other] {
+            let p = lock.path().to_path_buf();
+            drop(lock);
+            let _ = std::fs::remove_file(p);
+        }
+    }
+}
