@@ -82,6 +82,8 @@ struct GraphFile {
     recording: PathBuf,
     /// Extra node-level lines (`heartbeat_timeout_ms = 500`, `args = [...]`), per node.
     extra: Vec<(&'static str, String)>,
+    /// Extra `[graph]` lines (`max_points = 4096`).
+    graph_extra: String,
 }
 
 impl GraphFile {
@@ -95,6 +97,7 @@ impl GraphFile {
             forecaster: "backend = \"persistence\"".to_string(),
             recording,
             extra: Vec::new(),
+            graph_extra: String::new(),
         }
     }
 
@@ -106,6 +109,12 @@ impl GraphFile {
         g.extra
             .push(("ingest", format!("args = [\"--duration\", \"{sim_s}\"]")));
         g
+    }
+
+    fn with_graph(mut self, line: &str) -> Self {
+        self.graph_extra.push_str(line);
+        self.graph_extra.push('\n');
+        self
     }
 
     fn with(mut self, node: &'static str, line: &str) -> Self {
@@ -128,7 +137,7 @@ impl GraphFile {
 name = "cli_{tag}"
 mode = "{mode}"
 grid = "cpu"
-
+{graph_extra}
 [transport]
 prefix = "{prefix}"
 
@@ -200,6 +209,7 @@ budget_ms = 60
 "#,
             tag = self.tag,
             mode = self.mode,
+            graph_extra = self.graph_extra,
             prefix = self.prefix,
             ingest = self.ingest,
             forecaster = self.forecaster,
@@ -923,4 +933,74 @@ fn a_bad_graph_file_is_reported_and_not_retried() {
     );
     eprintln!("the configuration error took {:.1} s", out.wall_s);
     assert_no_shm(&g.prefix);
+}
+
+#[test]
+fn points_beyond_max_points_are_counted_in_the_stage_table_and_the_json() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    // the first sweep is small, so fitting max_points to it leaves the graph's 4096
+    let log = dir.path().join("growing.mcap");
+    let file = std::fs::File::create(&log).unwrap();
+    let mut w = occ_log::LogWriter::new(
+        std::io::BufWriter::new(file),
+        &occ_log::LogTopics::default(),
+    )
+    .unwrap();
+    let (sweeps, big) = (20i64, 5_000usize);
+    for j in 0..sweeps {
+        let t = 1_000_000_000 + 100_000_000 * j;
+        let pose = occ_geom::pose_from_xyz_yaw(0.5 * j as f64, 0.0, 1.8, 0.0);
+        w.write_transform(t, "world", "lidar", &pose).unwrap();
+        let n = if j == 0 { 100 } else { big };
+        let pts: Vec<[f32; 3]> = (0..n)
+            .map(|i| {
+                let a = i as f32 * 0.01;
+                [10.0 * a.cos(), 10.0 * a.sin(), 0.5]
+            })
+            .collect();
+        w.write_points(t, "lidar", &pts, None).unwrap();
+    }
+    drop(w.finish().unwrap());
+    let recording = dir.path().join("trunc.mcap");
+    let g = GraphFile::replay("trunc", "lockstep", recording).with_graph("max_points = 4096");
+    let graph = g.write(dir.path(), "trunc.toml");
+    let json = dir.path().join("trunc.json");
+    let done = run_occ(
+        dir.path(),
+        "trunc",
+        &[
+            "replay",
+            graph.to_str().unwrap(),
+            "--log",
+            log.to_str().unwrap(),
+            "--pace",
+            "lockstep",
+            "--json",
+            json.to_str().unwrap(),
+        ],
+    );
+    done.assert_success("replay with truncated sweeps");
+    assert_no_shm(&g.prefix);
+    let report = read_report(&json);
+    let want = (sweeps as u64 - 1) * (big as u64 - 4096);
+    assert_eq!(
+        stage_field(&report, "ingest", "discarded"),
+        want,
+        "{report}"
+    );
+    assert_eq!(
+        stage_field(&report, "voxelizer", "discarded"),
+        0,
+        "{report}"
+    );
+    let text = format!("{}{}", done.stdout, done.stderr);
+    assert!(
+        text.contains("discarded"),
+        "the stage table has no discarded column:\n{text}"
+    );
+    assert!(
+        text.contains(&want.to_string()),
+        "the table does not show {want}:\n{text}"
+    );
 }

@@ -642,6 +642,7 @@ impl IngestStage {
         loan.send()?;
         ctx.set_lineage(&frame);
         if dropped > 0 {
+            ctx.record_discarded(dropped as u64);
             if self.dropped_points_total == dropped as u64 {
                 // the first truncation is said without -v; the total at the stop
                 tracing::warn!(

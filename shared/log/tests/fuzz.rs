@@ -148,9 +148,10 @@ fn mutated_logs_never_panic() {
             Err(_) => panic!("mutation {k} panicked the reader"),
         }
     }
+    eprintln!("{iters} mutations: {opened} opened and read to the end, {refused} refused");
     // the mutations are not all caught by the magic checks alone
     assert!(
-        opened > 100 && refused > 100,
+        opened > iters / 25 && refused > iters / 25,
         "opened {opened}, refused {refused}"
     );
 }

@@ -300,6 +300,12 @@ impl StageContext {
         self.stop.store(true, Ordering::Release);
     }
 
+    /// Count `n` items of input this stage dropped itself (points past `max_points`): they
+    /// reach the stage table and the latency report as `discarded`.
+    pub fn record_discarded(&mut self, n: u64) {
+        self.stats.record_discarded(n);
+    }
+
     /// Register an input for drop accounting (call once per input port, in `init`).
     pub fn input(&mut self) -> InputId {
         self.stats.add_input()
@@ -433,6 +439,7 @@ impl StatusPublisher {
         status.idle_steps = stats.idle_steps;
         status.inputs = stats.inputs;
         status.drops = stats.drops;
+        status.discarded = stats.discarded;
         status.last_processing_ns = stats.last_processing_ns;
         status.processing_p50_ns = stats.processing_p50_ns;
         status.processing_p99_ns = stats.processing_p99_ns;

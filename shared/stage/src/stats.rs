@@ -87,6 +87,9 @@ pub struct StatsSnapshot {
     pub inputs: u64,
     /// Input samples lost upstream (sum of sequence gaps).
     pub drops: u64,
+    /// Items of its input the stage dropped itself and counted (points beyond a sweep's
+    /// `max_points`, for example): [`StageStats::record_discarded`].
+    pub discarded: u64,
     /// Processing time of the last unit of work, ns.
     pub last_processing_ns: i64,
     /// Median processing time over the window, ns.
@@ -115,6 +118,7 @@ pub struct StageStats {
     idle_steps: u64,
     inputs: u64,
     drops: u64,
+    discarded: u64,
     processing: DurationWindow,
     queue_wait: DurationWindow,
     last_sequence: Vec<Option<u64>>,
@@ -146,6 +150,11 @@ impl StageStats {
         dropped
     }
 
+    /// Count `n` items of input the stage dropped itself (points past a limit).
+    pub fn record_discarded(&mut self, n: u64) {
+        self.discarded = self.discarded.saturating_add(n);
+    }
+
     /// Record a queue wait.
     pub fn record_queue_wait(&mut self, ns: i64) {
         self.queue_wait.record(ns);
@@ -173,6 +182,7 @@ impl StageStats {
             idle_steps: self.idle_steps,
             inputs: self.inputs,
             drops: self.drops,
+            discarded: self.discarded,
             last_processing_ns: self.processing.last_ns(),
             processing_p50_ns,
             processing_p99_ns,

@@ -98,11 +98,14 @@ pub struct StageStatus {
     pub clock_ns: i64,
     /// Node name, UTF-8, NUL-padded (truncated to [`NODE_NAME_BYTES`]).
     pub node_name: [u8; NODE_NAME_BYTES],
+    /// Items of input the stage dropped itself and counted (ingest: points beyond a
+    /// sweep's `max_points`).
+    pub discarded: u64,
 }
 
 // The status message is part of the wire contract between stage and supervisor.
 const _: () = {
-    assert!(size_of::<StageStatus>() == 208);
+    assert!(size_of::<StageStatus>() == 216);
     assert!(align_of::<StageStatus>() == 8);
     assert!(offset_of!(StageStatus, frame) == 0);
     assert!(offset_of!(StageStatus, node_id_hash) == 48);
@@ -123,6 +126,7 @@ const _: () = {
     assert!(offset_of!(StageStatus, mono_ns) == 160);
     assert!(offset_of!(StageStatus, clock_ns) == 168);
     assert!(offset_of!(StageStatus, node_name) == 176);
+    assert!(offset_of!(StageStatus, discarded) == 208);
 };
 
 impl StageStatus {
@@ -200,6 +204,7 @@ unsafe impl WireHeader for StageStatus {
             mono_ns: 0,
             clock_ns: 0,
             node_name: [0; NODE_NAME_BYTES],
+            discarded: 0,
         }
     }
 

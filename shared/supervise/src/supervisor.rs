@@ -354,6 +354,10 @@ impl Supervisor {
         for slot in &self.slots {
             self.latency
                 .set_restarts(&slot.node.name, u64::from(slot.restarts));
+            if let Some(status) = &slot.last_status {
+                self.latency
+                    .set_discarded(&slot.node.name, status.discarded);
+            }
         }
         if self.transport.is_some() {
             self.latency.report_at(self.clock.now_ns())

@@ -348,9 +348,19 @@ fn a_second_graph_on_a_running_prefix_gets_one_clear_error_and_starts_nothing() 
         "{e}"
     );
     assert!(e.contains(&format!("pid {}", std::process::id())), "{e}");
-    assert!(second.stages().iter().all(|s| s.pid.is_none() && s.restarts == 0));
+    assert!(
+        second
+            .stages()
+            .iter()
+            .all(|s| s.pid.is_none() && s.restarts == 0)
+    );
     // the first graph is untouched, and once it stops the prefix is free
-    assert!(first.stages().iter().all(|s| s.state == StageRunState::Running));
+    assert!(
+        first
+            .stages()
+            .iter()
+            .all(|s| s.state == StageRunState::Running)
+    );
     first.stop().expect("stop");
     second.start().expect("the prefix is free again");
     second.stop().expect("stop");

@@ -131,6 +131,7 @@ struct StageState {
     inputs: HashMap<String, InputState>,
     drops: u64,
     restarts: u64,
+    discarded: u64,
 }
 
 /// Rebuilds latency chains and per-stage statistics from [`Stamp`]s.
@@ -208,6 +209,14 @@ impl LatencyRecorder {
         let slot = self.stage_slot(stage);
         if let Some(state) = self.stages.get_mut(slot) {
             state.restarts = restarts;
+        }
+    }
+
+    /// Set the count of input items `stage` dropped itself (from its status).
+    pub fn set_discarded(&mut self, stage: &str, discarded: u64) {
+        let slot = self.stage_slot(stage);
+        if let Some(state) = self.stages.get_mut(slot) {
+            state.discarded = discarded;
         }
     }
 
@@ -429,6 +438,7 @@ impl LatencyRecorder {
                     handoff_p50_ms: handoff.p50_ms,
                     handoff_p99_ms: handoff.p99_ms,
                     drops: stage.drops,
+                    discarded: stage.discarded,
                     restarts: stage.restarts,
                 }
             })

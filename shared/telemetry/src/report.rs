@@ -65,6 +65,10 @@ pub struct StageReport {
     pub handoff_p99_ms: Option<f64>,
     /// Input samples lost (sequence gaps, summed over inputs).
     pub drops: u64,
+    /// Items of input the stage dropped itself and counted, from its status (ingest: points
+    /// beyond a sweep's `max_points`).
+    #[serde(default)]
+    pub discarded: u64,
     /// Restarts (from the supervisor).
     pub restarts: u64,
 }
@@ -174,6 +178,7 @@ impl fmt::Display for LatencyReport {
                 "handoff_p50_ms",
                 "handoff_p99_ms",
                 "drops",
+                "discarded",
                 "restarts",
             ]
             .map(str::to_owned)
@@ -189,6 +194,7 @@ impl fmt::Display for LatencyReport {
                 ms(s.handoff_p50_ms),
                 ms(s.handoff_p99_ms),
                 s.drops.to_string(),
+                s.discarded.to_string(),
                 s.restarts.to_string(),
             ]);
         }
