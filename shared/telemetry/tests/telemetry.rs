@@ -339,6 +339,7 @@ fn json_has_exactly_the_contract_keys_plus_documented_extras() {
         "mean_ms",
         "handoff_p50_ms",
         "handoff_p99_ms",
+        "discarded",
     ];
     expected_stage.sort_unstable();
     assert_eq!(keys(stage), expected_stage);
