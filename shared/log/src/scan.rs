@@ -359,6 +359,49 @@ mod tests {
     }
 
     #[test]
+    fn chunks_of_every_codec_decode_to_the_messages_written() {
+        use std::collections::BTreeMap;
+        for compression in [
+            None,
+            Some(mcap::Compression::Zstd),
+            Some(mcap::Compression::Lz4),
+        ] {
+            let mut w = mcap::WriteOptions::new()
+                .compression(compression)
+                .create(std::io::Cursor::new(Vec::new()))
+                .unwrap();
+            let ch = w.add_channel(0, "/t", "raw", &BTreeMap::new()).unwrap();
+            for k in 0..50u64 {
+                let header = mcap::records::MessageHeader {
+                    channel_id: ch,
+                    sequence: k as u32,
+                    log_time: 1000 + k,
+                    publish_time: 1000 + k,
+                };
+                w.write_to_known_channel(&header, &vec![k as u8; 300])
+                    .unwrap();
+            }
+            w.finish().unwrap();
+            let bytes = w.into_inner().into_inner();
+            assert_eq!(check_framing(&bytes), Ok(()), "{compression:?}");
+            assert_eq!(first_bad_record(&bytes), None, "{compression:?}");
+            let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+            let mut seen = 0u64;
+            for index in &summary.chunk_indexes {
+                let chunk =
+                    chunk_messages(&bytes, index.chunk_start_offset, index.chunk_length).unwrap();
+                for m in &chunk.messages {
+                    assert_eq!(m.channel_id, ch);
+                    assert_eq!(m.log_time, 1000 + seen);
+                    assert_eq!(chunk.data(m), &vec![seen as u8; 300][..]);
+                    seen += 1;
+                }
+            }
+            assert_eq!(seen, 50, "{compression:?}");
+        }
+    }
+
+    #[test]
     fn no_panic_returns_the_message() {
         assert_eq!(no_panic(|| 3), Ok(3));
         let e = no_panic(|| -> u8 { panic!("index 9 out of range") }).unwrap_err();
