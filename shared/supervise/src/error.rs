@@ -9,6 +9,14 @@ use crate::ExitInfo;
 /// What went wrong while supervising a graph.
 #[derive(Debug, thiserror::Error)]
 pub enum SuperviseError {
+    /// The graph's transport root is not private to this user.
+    #[error("transport root {}: {reason}", path.display())]
+    UnsafeRoot {
+        /// The root directory.
+        path: std::path::PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// Another graph holds the transport prefix (or its lock cannot be taken).
     #[error("prefix '{prefix}' ({}): {reason}", path.display())]
     PrefixInUse {

@@ -93,9 +93,69 @@ impl PrefixLock {
     }
 }
 
+/// A graph's own transport root (`[transport] root`) must be private to its user: when it
+/// exists it must be a directory owned by this user that neither the group nor others can
+/// write (else another user could plant or replace iceoryx2's files there). iceoryx2 creates
+/// one that does not exist.
+pub fn check_private_root(root: &std::path::Path) -> Result<(), SuperviseError> {
+    use std::os::unix::fs::MetadataExt as _;
+    let unsafe_root = |reason: String| SuperviseError::UnsafeRoot {
+        path: root.to_path_buf(),
+        reason,
+    };
+    let meta = match std::fs::symlink_metadata(root) {
+        Ok(m) => m,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(unsafe_root(format!("cannot inspect it: {e}"))),
+    };
+    if !meta.file_type().is_dir() {
+        return Err(unsafe_root(
+            "it is not a directory (a symlink is not accepted)".into(),
+        ));
+    }
+    // SAFETY: getuid has no preconditions and cannot fail.
+    let uid = unsafe { libc::getuid() };
+    if meta.uid() != uid {
+        return Err(unsafe_root(format!(
+            "it is owned by uid {}, not by this user (uid {uid})",
+            meta.uid()
+        )));
+    }
+    let mode = meta.mode() & 0o777;
+    if mode & 0o022 != 0 {
+        return Err(unsafe_root(format!(
+            "its mode {mode:o} lets the group or others write it (chmod go-w, or use another root)"
+        )));
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_transport_root_others_can_write_is_refused() {
+        use std::os::unix::fs::PermissionsExt as _;
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("root");
+        assert!(
+            check_private_root(&root).is_ok(),
+            "a root that does not exist yet"
+        );
+        std::fs::create_dir(&root).unwrap();
+        std::fs::set_permissions(&root, std::fs::Permissions::from_mode(0o700)).unwrap();
+        assert!(check_private_root(&root).is_ok());
+        std::fs::set_permissions(&root, std::fs::Permissions::from_mode(0o777)).unwrap();
+        let e = check_private_root(&root).unwrap_err().to_string();
+        assert!(e.contains("mode 777"), "{e}");
+        let file = dir.path().join("file");
+        std::fs::write(&file, b"").unwrap();
+        assert!(check_private_root(&file).is_err());
+        let link = dir.path().join("link");
+        std::os::unix::fs::symlink(dir.path(), &link).unwrap();
+        assert!(check_private_root(&link).is_err());
+    }
 
     #[test]
     fn a_second_lock_of_a_prefix_names_the_holder_and_a_released_one_is_free() {

@@ -454,6 +454,9 @@ impl Supervisor {
                 graph: self.graph_name.clone(),
             });
         }
+        if let Some(root) = &self.config.root_path {
+            crate::prefix_lock::check_private_root(root)?;
+        }
         let lock = crate::prefix_lock::PrefixLock::acquire(&self.config.prefix)?;
         tracing::debug!(path = %lock.path().display(), "transport prefix locked");
         self.cleanup_dead()?;
