@@ -55,35 +55,53 @@ fn mean_rows(evaluations: &[&ForecastMetrics]) -> Vec<HorizonMetrics> {
         .collect()
 }
 
-/// Prints the critic's metrics per horizon: the critic's own run summary when the recording
-/// has it (a replay that reached the end of the log), else the mean over the evaluations.
+/// Prints the critic's metrics per horizon ([`metrics_table`]).
 pub fn print_recording_metrics(path: &Path) -> anyhow::Result<()> {
     let messages = read_metrics(path)?;
+    output::line(&metrics_table(path, &messages));
+    Ok(())
+}
+
+/// The critic's metrics per horizon: the mean over every evaluation the recording holds,
+/// checked against the critic's own run summary when there is one. A critic that was
+/// restarted sums only the evaluations since its restart, so its summary then covers part
+/// of the run, and the table says so.
+fn metrics_table(path: &Path, messages: &[ForecastMetrics]) -> String {
     let evaluations: Vec<&ForecastMetrics> = messages.iter().filter(|m| !m.summary).collect();
-    let summary = messages.iter().find(|m| m.summary);
-    let (rows, source) = match summary {
-        Some(s) => (s.horizons.clone(), "the critic's run summary"),
-        None => (
-            mean_rows(&evaluations),
-            "mean over the recorded evaluations",
-        ),
+    let summary = messages.iter().rfind(|m| m.summary);
+    let rows = mean_rows(&evaluations);
+    let check = match summary {
+        None => "no run summary from the critic (the replay did not reach the end?)".to_string(),
+        Some(s) => {
+            let differs = s.horizons.len() != rows.len()
+                || s.horizons.iter().zip(&rows).any(|(a, b)| {
+                    [(a.f1, b.f1), (a.ap, b.ap), (a.bce, b.bce)]
+                        .iter()
+                        .any(|&(x, y)| x.is_finite() != y.is_finite() || (x - y).abs() > 1e-4)
+                });
+            if differs {
+                "the critic's own run summary differs: it covers only the evaluations since its last restart".to_string()
+            } else {
+                "the critic's own run summary agrees".to_string()
+            }
+        }
     };
-    output::line(&format!(
-        "\nonline critic (label-free, from {}): {} forecasts evaluated; {source}",
+    let mut out = format!(
+        "\nonline critic (label-free, from {}): {} forecasts evaluated; mean over the recorded evaluations; {check}",
         path.display(),
         evaluations.len()
-    ));
+    );
     if rows.is_empty() {
-        output::line("no forecast was evaluated (the log is shorter than the longest horizon?)");
-        return Ok(());
+        out.push_str("\nno forecast was evaluated (the log is shorter than the longest horizon?)");
+        return out;
     }
-    output::line(&format!(
-        "{:>10}  {:>7}  {:>7}  {:>7}  {:>7}",
+    out.push_str(&format!(
+        "\n{:>10}  {:>7}  {:>7}  {:>7}  {:>7}",
         "horizon_s", "bce", "f1", "ap", "abs_rel"
     ));
     for r in &rows {
-        output::line(&format!(
-            "{:>10.1}  {:>7.3}  {:>7.3}  {:>7.3}  {:>7.3}",
+        out.push_str(&format!(
+            "\n{:>10.1}  {:>7.3}  {:>7.3}  {:>7.3}  {:>7.3}",
             f64::from(r.horizon_ms) / 1000.0,
             r.bce,
             r.f1,
@@ -91,5 +109,52 @@ pub fn print_recording_metrics(path: &Path) -> anyhow::Result<()> {
             r.abs_rel
         ));
     }
-    Ok(())
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn forecast(sweep_id: u64, f1: f32, summary: bool) -> ForecastMetrics {
+        ForecastMetrics {
+            sweep_id,
+            sensor_time_ns: 0,
+            summary,
+            horizons: vec![HorizonMetrics {
+                horizon_ms: 1000,
+                bce: 0.5,
+                f1,
+                ap: 0.7,
+                abs_rel: f32::NAN,
+                f1_curve: Vec::new(),
+            }],
+        }
+    }
+
+    #[test]
+    fn the_table_is_the_recorded_mean_and_says_when_the_summary_covers_part_of_the_run() {
+        let p = Path::new("r.mcap");
+        let whole = [
+            forecast(0, 0.6, false),
+            forecast(1, 0.8, false),
+            forecast(1, 0.7, true),
+        ];
+        let t = metrics_table(p, &whole);
+        assert!(t.contains("2 forecasts evaluated"), "{t}");
+        assert!(t.contains("summary agrees"), "{t}");
+        assert!(t.contains("0.700"), "{t}");
+        // a restarted critic summed only the last evaluation
+        let partial = [
+            forecast(0, 0.6, false),
+            forecast(1, 0.8, false),
+            forecast(1, 0.8, true),
+        ];
+        let t = metrics_table(p, &partial);
+        assert!(t.contains("summary differs"), "{t}");
+        assert!(t.contains("0.700"), "the table is the mean of both: {t}");
+        let t = metrics_table(p, &partial[..2]);
+        assert!(t.contains("no run summary"), "{t}");
+        assert!(metrics_table(p, &[]).contains("no forecast was evaluated"));
+    }
 }
