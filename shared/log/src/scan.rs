@@ -91,21 +91,57 @@ fn check_uncompressed(size: u64) -> Result<(), String> {
     Ok(())
 }
 
-fn check_chunk(f: &mut Fields<'_>) -> Result<(), String> {
+/// The fields of a chunk record that occ needs, each length checked.
+struct ChunkHeader<'a> {
+    /// Claimed uncompressed size, at most [`MAX_CHUNK_UNCOMPRESSED_BYTES`].
+    uncompressed: u64,
+    uncompressed_crc: u32,
+    compression: &'a [u8],
+    /// The (compressed) records.
+    records: &'a [u8],
+}
+
+fn chunk_header<'a>(f: &mut Fields<'a>) -> Result<ChunkHeader<'a>, String> {
     f.u64("message start time")?;
     f.u64("message end time")?;
     let uncompressed = f.u64("uncompressed size")?;
     check_uncompressed(uncompressed)?;
-    f.u32("uncompressed crc")?;
+    let uncompressed_crc = f.u32("uncompressed crc")?;
     let compression = f.prefixed32("compression")?;
-    let records = f.u64("records length")?;
-    f.take(records, "records")?;
-    if compression.is_empty() && records != uncompressed {
+    let n = f.u64("records length")?;
+    let records = f.take(n, "records")?;
+    if compression.is_empty() && n != uncompressed {
         return Err(format!(
-            "an uncompressed chunk of {records} bytes claims {uncompressed} uncompressed"
+            "an uncompressed chunk of {n} bytes claims {uncompressed} uncompressed"
         ));
     }
-    Ok(())
+    Ok(ChunkHeader {
+        uncompressed,
+        uncompressed_crc,
+        compression,
+        records,
+    })
+}
+
+/// The top-level record at byte `pos` of `buf`, whose records end at `end`: its opcode
+/// and content, or why its length does not fit.
+fn record_at(buf: &[u8], pos: usize, end: usize) -> Result<(u8, &[u8]), String> {
+    if pos.saturating_add(9) > end {
+        return Err(format!(
+            "{} bytes are left, too few for a record",
+            end.saturating_sub(pos)
+        ));
+    }
+    let op = buf[pos];
+    let mut a = [0u8; 8];
+    a.copy_from_slice(&buf[pos + 1..pos + 9]);
+    let len = u64::from_le_bytes(a);
+    let left = (end - pos - 9) as u64;
+    if len > left {
+        return Err(format!("it claims {len} bytes, {left} remain"));
+    }
+    // len <= left, which fits in usize
+    Ok((op, &buf[pos + 9..pos + 9 + len as usize]))
 }
 
 /// What a chunk index points at, checked against the records once the walk is done.
@@ -171,21 +207,14 @@ pub fn check_framing(buf: &[u8]) -> Result<(), FramingError> {
                 reason: "the records end without a footer".into(),
             });
         }
-        let op = buf[pos];
-        let mut a = [0u8; 8];
-        a.copy_from_slice(&buf[pos + 1..pos + 9]);
-        let len = u64::from_le_bytes(a);
-        let left = (end - pos - 9) as u64;
-        if len > left {
-            return Err(FramingError {
-                where_: at(op),
-                reason: format!("it claims {len} bytes, {left} remain before the end magic"),
-            });
-        }
-        let content = &buf[pos + 9..pos + 9 + len as usize];
+        let (op, content) = record_at(buf, pos, end).map_err(|reason| FramingError {
+            where_: at(buf[pos]),
+            reason: format!("{reason} before the end magic"),
+        })?;
+        let len = content.len() as u64;
         let mut f = Fields { content, pos: 0 };
         let checked = match op {
-            OP_CHUNK => check_chunk(&mut f).map(|()| {
+            OP_CHUNK => chunk_header(&mut f).map(|_| {
                 chunks.insert(pos as u64, 9 + len);
             }),
             OP_MESSAGE_INDEX => {
@@ -286,6 +315,148 @@ pub fn no_panic<T>(f: impl FnOnce() -> T) -> Result<T, String> {
             .unwrap_or_else(|| "no message".into());
         format!("the MCAP parser failed on damaged data ({message})")
     })
+}
+
+/// One message of a chunk: its channel, log time and where its data lies in
+/// [`ChunkMessages::records`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ChunkMessage {
+    /// Channel id.
+    pub channel_id: u16,
+    /// Log time, nanoseconds.
+    pub log_time: u64,
+    /// The message data's byte range in the decompressed records.
+    pub data: std::ops::Range<usize>,
+}
+
+/// The decompressed records of one chunk and the messages among them, in file order.
+#[derive(Debug, Clone, Default)]
+pub struct ChunkMessages {
+    /// The chunk's records, decompressed.
+    pub records: Vec<u8>,
+    /// Its messages.
+    pub messages: Vec<ChunkMessage>,
+}
+
+impl ChunkMessages {
+    /// The data of message `m`.
+    pub fn data(&self, m: &ChunkMessage) -> &[u8] {
+        self.records.get(m.data.clone()).unwrap_or_default()
+    }
+}
+
+/// Decompresses the chunk record at byte `start` of `buf` (`length` bytes, opcode and
+/// length prefix included, as its chunk index says) and lists its messages. Every length
+/// is checked before it is trusted: the chunk's claimed uncompressed size against
+/// [`MAX_CHUNK_UNCOMPRESSED_BYTES`] and against what the decompressor produced, its CRC
+/// (when not 0), and each inner record's length against the records that remain. Codecs:
+/// none, `zstd`, `lz4` (frame format), as MCAP defines them.
+pub fn chunk_messages(buf: &[u8], start: u64, length: u64) -> Result<ChunkMessages, String> {
+    in_file(start, length, buf.len() as u64, "the chunk")?;
+    // in_file bounds both by the buffer's length, a usize
+    let (start, end) = (start as usize, (start + length) as usize);
+    let (op, content) = record_at(buf, start, end)?;
+    if op != OP_CHUNK {
+        return Err(format!("byte {start} holds opcode 0x{op:02x}, not a chunk"));
+    }
+    if 9 + content.len() != end - start {
+        return Err(format!(
+            "the chunk record holds {} bytes, its index says {}",
+            content.len(),
+            (end - start).saturating_sub(9)
+        ));
+    }
+    let ChunkHeader {
+        uncompressed,
+        uncompressed_crc: crc,
+        compression,
+        records: data,
+    } = chunk_header(&mut Fields { content, pos: 0 })?;
+    let size = uncompressed as usize; // at most MAX_CHUNK_UNCOMPRESSED_BYTES
+    let records = match compression {
+        b"" => data.to_vec(),
+        b"zstd" => zstd::bulk::decompress(data, size).map_err(|e| format!("zstd: {e}"))?,
+        b"lz4" => {
+            use std::io::Read as _;
+            let mut out = Vec::with_capacity(size);
+            lz4::Decoder::new(data)
+                .map_err(|e| format!("lz4: {e}"))?
+                .take(uncompressed + 1)
+                .read_to_end(&mut out)
+                .map_err(|e| format!("lz4: {e}"))?;
+            out
+        }
+        other => {
+            return Err(format!(
+                "compression {:?} is not one occ reads (none, zstd, lz4)",
+                String::from_utf8_lossy(other)
+            ));
+        }
+    };
+    if records.len() as u64 != uncompressed {
+        return Err(format!(
+            "the chunk decompresses to {} bytes, its header says {uncompressed}",
+            records.len()
+        ));
+    }
+    if crc != 0 && crc32fast::hash(&records) != crc {
+        return Err("the chunk's records do not match its CRC".into());
+    }
+    let mut messages = Vec::new();
+    let mut pos = 0usize;
+    while pos < records.len() {
+        let mut r = Fields {
+            content: &records,
+            pos,
+        };
+        let op = r.take(1, "inner opcode")?[0];
+        let len = r.u64("inner record length")?;
+        let body_start = r.pos;
+        r.take(len, "inner record")?;
+        if op == 0x05 {
+            let mut m = Fields {
+                content: &records[body_start..r.pos],
+                pos: 0,
+            };
+            let channel = m.take(2, "channel id")?;
+            m.u32("sequence")?;
+            let log_time = m.u64("log time")?;
+            m.u64("publish time")?;
+            messages.push(ChunkMessage {
+                channel_id: u16::from_le_bytes([channel[0], channel[1]]),
+                log_time,
+                data: body_start + m.pos..r.pos,
+            });
+        }
+        pos = r.pos;
+    }
+    Ok(ChunkMessages { records, messages })
+}
+
+/// The first top-level record of `buf` (an MCAP file, its end magic not required) that
+/// cannot be read safely: a record whose length runs past the file (where a cut file ends)
+/// or a chunk that [`chunk_messages`] refuses. `None` when every record up to the footer,
+/// or to the end, is sound. Decompresses every chunk, so it is for the paths that then
+/// stream the whole file (a log without a chunk index, a recording, a recovery).
+pub fn first_bad_record(buf: &[u8]) -> Option<(usize, String)> {
+    let mut pos = MAGIC_LEN;
+    while pos + 9 <= buf.len() {
+        let (op, content) = match record_at(buf, pos, buf.len()) {
+            Ok(r) => r,
+            Err(reason) => return Some((pos, reason)),
+        };
+        let full = 9 + content.len();
+        if op == OP_CHUNK
+            && let Err(reason) = chunk_messages(buf, pos as u64, full as u64)
+        {
+            return Some((pos, reason));
+        }
+        if op == OP_FOOTER {
+            return None;
+        }
+        pos += full;
+    }
+    None
 }
 
 #[cfg(test)]
@@ -407,155 +578,4 @@ mod tests {
         let e = no_panic(|| -> u8 { panic!("index 9 out of range") }).unwrap_err();
         assert!(e.contains("index 9 out of range"), "{e}");
     }
-}
-
-/// One message of a chunk: its channel, log time and where its data lies in
-/// [`ChunkMessages::records`].
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ChunkMessage {
-    /// Channel id.
-    pub channel_id: u16,
-    /// Log time, nanoseconds.
-    pub log_time: u64,
-    /// The message data's byte range in the decompressed records.
-    pub data: std::ops::Range<usize>,
-}
-
-/// The decompressed records of one chunk and the messages among them, in file order.
-#[derive(Debug, Clone, Default)]
-pub struct ChunkMessages {
-    /// The chunk's records, decompressed.
-    pub records: Vec<u8>,
-    /// Its messages.
-    pub messages: Vec<ChunkMessage>,
-}
-
-impl ChunkMessages {
-    /// The data of message `m`.
-    pub fn data(&self, m: &ChunkMessage) -> &[u8] {
-        self.records.get(m.data.clone()).unwrap_or_default()
-    }
-}
-
-/// Decompresses the chunk record at byte `start` of `buf` (`length` bytes, opcode and
-/// length prefix included, as its chunk index says) and lists its messages. Every length
-/// is checked before it is trusted: the chunk's claimed uncompressed size against
-/// [`MAX_CHUNK_UNCOMPRESSED_BYTES`] and against what the decompressor produced, its CRC
-/// (when not 0), and each inner record's length against the records that remain. Codecs:
-/// none, `zstd`, `lz4` (frame format), as MCAP defines them.
-pub fn chunk_messages(buf: &[u8], start: u64, length: u64) -> Result<ChunkMessages, String> {
-    in_file(start, length, buf.len() as u64, "the chunk")?;
-    // in_file bounds both by the buffer's length, a usize
-    let record = &buf[start as usize..(start + length) as usize];
-    let mut f = Fields {
-        content: record,
-        pos: 0,
-    };
-    let op = f.take(1, "opcode")?[0];
-    if op != OP_CHUNK {
-        return Err(format!("byte {start} holds opcode 0x{op:02x}, not a chunk"));
-    }
-    let len = f.u64("record length")?;
-    if len != length.saturating_sub(9) {
-        return Err(format!(
-            "the chunk record holds {len} bytes, its index says {}",
-            length.saturating_sub(9)
-        ));
-    }
-    f.u64("message start time")?;
-    f.u64("message end time")?;
-    let uncompressed = f.u64("uncompressed size")?;
-    check_uncompressed(uncompressed)?;
-    let crc = f.u32("uncompressed crc")?;
-    let compression = f.prefixed32("compression")?;
-    let n = f.u64("records length")?;
-    let data = f.take(n, "records")?;
-    let size = uncompressed as usize; // at most MAX_CHUNK_UNCOMPRESSED_BYTES
-    let records = match compression {
-        b"" => data.to_vec(),
-        b"zstd" => zstd::bulk::decompress(data, size).map_err(|e| format!("zstd: {e}"))?,
-        b"lz4" => {
-            use std::io::Read as _;
-            let mut out = Vec::with_capacity(size);
-            lz4::Decoder::new(data)
-                .map_err(|e| format!("lz4: {e}"))?
-                .take(uncompressed + 1)
-                .read_to_end(&mut out)
-                .map_err(|e| format!("lz4: {e}"))?;
-            out
-        }
-        other => {
-            return Err(format!(
-                "compression {:?} is not one occ reads (none, zstd, lz4)",
-                String::from_utf8_lossy(other)
-            ));
-        }
-    };
-    if records.len() as u64 != uncompressed {
-        return Err(format!(
-            "the chunk decompresses to {} bytes, its header says {uncompressed}",
-            records.len()
-        ));
-    }
-    if crc != 0 && crc32fast::hash(&records) != crc {
-        return Err("the chunk's records do not match its CRC".into());
-    }
-    let mut messages = Vec::new();
-    let mut pos = 0usize;
-    while pos < records.len() {
-        let mut r = Fields {
-            content: &records,
-            pos,
-        };
-        let op = r.take(1, "inner opcode")?[0];
-        let len = r.u64("inner record length")?;
-        let body_start = r.pos;
-        r.take(len, "inner record")?;
-        if op == 0x05 {
-            let mut m = Fields {
-                content: &records[body_start..r.pos],
-                pos: 0,
-            };
-            let channel = m.take(2, "channel id")?;
-            m.u32("sequence")?;
-            let log_time = m.u64("log time")?;
-            m.u64("publish time")?;
-            messages.push(ChunkMessage {
-                channel_id: u16::from_le_bytes([channel[0], channel[1]]),
-                log_time,
-                data: body_start + m.pos..r.pos,
-            });
-        }
-        pos = r.pos;
-    }
-    Ok(ChunkMessages { records, messages })
-}
-
-/// The first top-level record of `buf` (an MCAP file, its end magic not required) that
-/// cannot be read safely: a record whose length runs past the file (where a cut file ends)
-/// or a chunk that [`chunk_messages`] refuses. `None` when every record up to the footer,
-/// or to the end, is sound. Decompresses every chunk, so it is for the paths that then
-/// stream the whole file (a log without a chunk index, a recording, a recovery).
-pub fn first_bad_record(buf: &[u8]) -> Option<(usize, String)> {
-    let mut pos = MAGIC_LEN;
-    while pos + 9 <= buf.len() {
-        let op = buf[pos];
-        let mut a = [0u8; 8];
-        a.copy_from_slice(&buf[pos + 1..pos + 9]);
-        let len = u64::from_le_bytes(a);
-        let left = (buf.len() - pos - 9) as u64;
-        if len > left {
-            return Some((pos, format!("a record of {len} bytes where {left} remain")));
-        }
-        if op == OP_CHUNK
-            && let Err(reason) = chunk_messages(buf, pos as u64, 9 + len)
-        {
-            return Some((pos, reason));
-        }
-        if op == OP_FOOTER {
-            return None;
-        }
-        pos += 9 + len as usize;
-    }
-    None
 }
