@@ -520,11 +520,20 @@ fn lockstep_replay(
     tag: &str,
     ingest_args: Option<&str>,
 ) -> (Finished, Recording, serde_json::Value) {
-    let recording = dir.join(format!("{tag}.mcap"));
-    let mut g = GraphFile::replay(tag, "realtime", recording.clone());
+    let mut g = GraphFile::replay(tag, "realtime", dir.join(format!("{tag}.mcap")));
     if let Some(args) = ingest_args {
         g = g.with("ingest", args);
     }
+    lockstep_replay_of(dir, log, &g)
+}
+
+/// [`lockstep_replay`] of the graph `g`: its run, recording and latency report.
+fn lockstep_replay_of(
+    dir: &Path,
+    log: &Path,
+    g: &GraphFile,
+) -> (Finished, Recording, serde_json::Value) {
+    let tag = g.tag.as_str();
     let graph = g.write(dir, &format!("{tag}.toml"));
     let json = dir.join(format!("{tag}.json"));
     let done = run_occ(
@@ -543,7 +552,7 @@ fn lockstep_replay(
     );
     done.assert_success(&format!("lock-step replay {tag}"));
     assert_no_shm(&g.prefix);
-    (done, read_recording(&recording), read_report(&json))
+    (done, read_recording(&g.recording), read_report(&json))
 }
 
 #[test]
@@ -962,27 +971,9 @@ fn points_beyond_max_points_are_counted_in_the_stage_table_and_the_json() {
         w.write_points(t, "lidar", &pts, None).unwrap();
     }
     drop(w.finish().unwrap());
-    let recording = dir.path().join("trunc.mcap");
-    let g = GraphFile::replay("trunc", "lockstep", recording).with_graph("max_points = 4096");
-    let graph = g.write(dir.path(), "trunc.toml");
-    let json = dir.path().join("trunc.json");
-    let done = run_occ(
-        dir.path(),
-        "trunc",
-        &[
-            "replay",
-            graph.to_str().unwrap(),
-            "--log",
-            log.to_str().unwrap(),
-            "--pace",
-            "lockstep",
-            "--json",
-            json.to_str().unwrap(),
-        ],
-    );
-    done.assert_success("replay with truncated sweeps");
-    assert_no_shm(&g.prefix);
-    let report = read_report(&json);
+    let g = GraphFile::replay("trunc", "lockstep", dir.path().join("trunc.mcap"))
+        .with_graph("max_points = 4096");
+    let (done, _, report) = lockstep_replay_of(dir.path(), &log, &g);
     let want = (sweeps as u64 - 1) * (big as u64 - 4096);
     assert_eq!(
         stage_field(&report, "ingest", "discarded"),

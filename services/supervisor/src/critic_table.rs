@@ -12,6 +12,7 @@ use crate::output;
 pub fn read_metrics(path: &Path) -> anyhow::Result<Vec<ForecastMetrics>> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let mut out = Vec::new();
+    crate::eval::check_recording(&bytes, path)?;
     crate::eval::for_each_message(&bytes, path, |i, topic, _, data| {
         if topic == TOPIC_METRICS {
             let decoded = ForecastMetrics::decode(data)

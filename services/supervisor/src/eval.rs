@@ -112,13 +112,10 @@ struct Recorded {
     plans: BTreeMap<u64, (i64, Vec<Waypoint>)>,
 }
 
-/// Calls `f(index, topic, log_time, data)` for every message of the MCAP file `bytes`
-/// (read from `path`, named in errors), without copying the payloads.
-pub(crate) fn for_each_message(
-    bytes: &[u8],
-    path: &Path,
-    mut f: impl FnMut(usize, &str, u64, &[u8]) -> anyhow::Result<()>,
-) -> anyhow::Result<()> {
+/// Checks, once per file, that the MCAP file `bytes` (read from `path`) can be streamed
+/// safely: its framing (when it is whole) and every chunk's lengths (`occ_log::scan`; the
+/// `mcap` stream trusts them). [`for_each_message`] expects bytes that passed.
+pub(crate) fn check_recording(bytes: &[u8], path: &Path) -> anyhow::Result<()> {
     if bytes.len() >= 16 && bytes.starts_with(mcap::MAGIC) && bytes.ends_with(mcap::MAGIC) {
         occ_log::scan::check_framing(bytes).map_err(|e| {
             anyhow::anyhow!("{}: damaged at {}: {}", path.display(), e.where_, e.reason)
@@ -127,6 +124,17 @@ pub(crate) fn for_each_message(
     if let Some((at, reason)) = occ_log::scan::first_bad_record(bytes) {
         anyhow::bail!("{}: damaged at byte {at}: {reason}", path.display());
     }
+    Ok(())
+}
+
+/// Calls `f(index, topic, log_time, data)` for every message of the MCAP file `bytes`
+/// (read from `path`, named in errors; checked by [`check_recording`]), without copying
+/// the payloads.
+pub(crate) fn for_each_message(
+    bytes: &[u8],
+    path: &Path,
+    mut f: impl FnMut(usize, &str, u64, &[u8]) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     occ_log::scan::no_panic(|| -> anyhow::Result<()> {
         let stream = mcap::MessageStream::new(bytes)
             .with_context(|| format!("{}: not an MCAP file", path.display()))?;
@@ -669,6 +677,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         // one read of the recording serves the tables and the figures
         let recorded =
             std::fs::read(&rec_path).with_context(|| format!("reading {}", rec_path.display()))?;
+        check_recording(&recorded, &rec_path)?;
         let rec = read_recording(&recorded, &rec_path)?;
         evaluated += rec.metrics.len() as u64;
         let times_ns: Vec<i64> = reader.cloud_log_times_ns().collect();
