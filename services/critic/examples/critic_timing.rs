@@ -18,19 +18,9 @@ mod common;
 use common::wire_sweep;
 
 fn persistence(grid: &Grid, s: &SimSweep) -> Vec<f32> {
-    let [t, l, w] = grid.forecast_shape();
-    let mut map = vec![-4.0f32; l * w];
-    for (p, &g) in s.points_sensor.iter().zip(&s.is_ground) {
-        if let (false, Some(c)) = (g, grid.cell_of([p[0].into(), p[1].into(), p[2].into()])) {
-            map[c.row * w + c.col] = 4.0;
-        }
-    }
-    let mut out = Vec::with_capacity(2 * t * l * w);
-    for _ in 0..t {
-        out.extend_from_slice(&map);
-    }
-    out.resize(2 * t * l * w, 0.0);
-    out
+    let mut map = vec![false; grid.length * grid.width];
+    common::obstacles(grid, s, s, &mut map);
+    common::forecast(grid, &common::logits(&map))
 }
 
 fn percentile(v: &mut [f64], q: f64) -> f64 {

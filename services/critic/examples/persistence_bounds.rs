@@ -19,23 +19,7 @@ use occ_msg::{DType, FrameHeader, TensorHeader};
 use occ_sim::{Scenario, SimConfig, SimSweep, World};
 
 mod common;
-use common::wire_sweep;
-
-/// The obstacle cells of sweep `s` seen from the frame of sweep `present`.
-fn obstacles(grid: &Grid, s: &SimSweep, present: &SimSweep, map: &mut [bool]) {
-    let w = grid.width;
-    let present_from_s = present.world_from_sensor.inverse() * s.world_from_sensor;
-    for (p, &g) in s.points_sensor.iter().zip(&s.is_ground) {
-        if g {
-            continue;
-        }
-        let q = present_from_s
-            * nalgebra::Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
-        if let Some(c) = grid.cell_of([q.x, q.y, q.z]) {
-            map[c.row * w + c.col] = true;
-        }
-    }
-}
+use common::{forecast, logits, obstacles, wire_sweep};
 
 fn dilate(grid: &Grid, map: &[bool]) -> Vec<bool> {
     let (l, w) = (grid.length, grid.width);
@@ -77,17 +61,9 @@ fn evaluate(
         };
         let th =
             TensorHeader::new(frame, DType::F32, &[2, t, l, w], grid.grid_from_sensor()).unwrap();
-        let map = make(k);
-        let mut logits = Vec::with_capacity(2 * t * l * w);
-        if map.len() == l * w {
-            for _ in 0..t {
-                logits.extend_from_slice(&map);
-            }
-        } else {
-            logits.extend_from_slice(&map);
-        }
-        logits.resize(2 * t * l * w, 0.0);
-        critic.push_forecast(&th, &logits).unwrap();
+        critic
+            .push_forecast(&th, &forecast(grid, &make(k)))
+            .unwrap();
         for e in critic.evaluate_ready() {
             for (hz, row) in e.metrics_rows().iter().enumerate() {
                 f1[hz] += row[1];
@@ -142,11 +118,10 @@ fn main() {
             m
         })
         .collect();
-    let logit = |m: &[bool]| m.iter().map(|&o| if o { 4.0 } else { -4.0 }).collect();
-    let (f1, ap, present) = evaluate(&grid, &sweeps, &|k| logit(&present_obstacles[k]));
+    let (f1, ap, present) = evaluate(&grid, &sweeps, &|k| logits(&present_obstacles[k]));
     print_row("persistence", &f1, &ap);
     let unseen = |k: usize| {
-        let mut map: Vec<f32> = logit(&present_obstacles[k]);
+        let mut map = logits(&present_obstacles[k]);
         if let Some(fs) = present.get(&sweeps[k].index) {
             for (v, &f) in map.iter_mut().zip(fs) {
                 if f == 0 {
@@ -159,7 +134,7 @@ fn main() {
     let (f1, ap, _) = evaluate(&grid, &sweeps, &unseen);
     print_row("unseen", &f1, &ap);
     let (f1, ap, _) = evaluate(&grid, &sweeps, &|k| {
-        logit(&dilate(&grid, &present_obstacles[k]))
+        logits(&dilate(&grid, &present_obstacles[k]))
     });
     print_row("dilated", &f1, &ap);
     let past = |k: usize| {
@@ -167,7 +142,7 @@ fn main() {
         for j in k.saturating_sub(4)..k {
             obstacles(&grid, &sweeps[j], &sweeps[k], &mut m);
         }
-        logit(&m)
+        logits(&m)
     };
     let (f1, ap, _) = evaluate(&grid, &sweeps, &past);
     print_row("past", &f1, &ap);
@@ -224,7 +199,7 @@ fn main() {
                     }
                 }
             }
-            out.extend(m.iter().map(|&o| if o { 4.0f32 } else { -4.0 }));
+            out.extend(logits(&m));
         }
         out
     };
