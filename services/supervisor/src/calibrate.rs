@@ -40,15 +40,12 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
         "{}: the report is of persistence, not of a model",
         args.eval.display()
     );
-    let metadata = occ_onnx::read_metadata(&args.model)?;
-    let variant = metadata
-        .iter()
-        .find(|(k, _)| k == occ_model::METADATA_VARIANT)
-        .map_or("ours", |(_, v)| v.as_str());
+    let variant = crate::eval::stored_variant(&args.model)?.unwrap_or(occ_graph::Variant::Ours);
     anyhow::ensure!(
-        variant == report.variant,
-        "{} is a {variant} model, but {} evaluated a {} model",
+        variant.name() == report.variant,
+        "{} is a {} model, but {} evaluated a {} model",
         args.model.display(),
+        variant.name(),
         args.eval.display(),
         report.variant
     );
@@ -103,8 +100,12 @@ pub fn run(args: &CalibrateArgs) -> anyhow::Result<()> {
         .collect::<anyhow::Result<_>>()?;
     let bytes =
         std::fs::read(&args.model).with_context(|| format!("reading {}", args.model.display()))?;
-    let calibrated = occ_onnx::calibrate::apply_logit_offsets(&bytes, &offsets, variant == "ff")
-        .with_context(|| format!("calibrating {}", args.model.display()))?;
+    let calibrated = occ_onnx::calibrate::apply_logit_offsets(
+        &bytes,
+        &offsets,
+        variant == occ_graph::Variant::Ff,
+    )
+    .with_context(|| format!("calibrating {}", args.model.display()))?;
     std::fs::write(&args.out, calibrated)
         .with_context(|| format!("writing {}", args.out.display()))?;
     output::line(&format!(

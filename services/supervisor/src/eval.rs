@@ -75,18 +75,21 @@ fn model_choice(args: &EvalArgs) -> anyhow::Result<ModelChoice> {
         "--model {}: no such file (an ONNX model, or `persistence`)",
         path.display()
     );
-    let metadata =
-        occ_onnx::read_metadata(&path).with_context(|| format!("--model {}", path.display()))?;
-    let stored = metadata
-        .iter()
-        .find(|(k, _)| k == occ_model::METADATA_VARIANT)
-        .and_then(|(_, v)| Variant::from_name(v));
+    let stored = stored_variant(&path).with_context(|| format!("--model {}", path.display()))?;
     Ok(ModelChoice {
         backend: Backend::Onnx,
         variant: forced.or(stored).unwrap_or(Variant::Ours),
         label: path.display().to_string(),
         path: Some(path),
     })
+}
+
+/// The variant an ONNX model says it is (`occ.variant` in its metadata), if any.
+pub(crate) fn stored_variant(path: &Path) -> anyhow::Result<Option<Variant>> {
+    Ok(occ_onnx::read_metadata(path)?
+        .iter()
+        .find(|(k, _)| k == occ_model::METADATA_VARIANT)
+        .and_then(|(_, v)| Variant::from_name(v)))
 }
 
 /// Where the recording of log `k` of `n` goes.
