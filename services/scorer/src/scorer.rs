@@ -5,8 +5,8 @@ use std::collections::BTreeMap;
 
 use occ_geom::{Grid, Pose};
 use occ_plan::{
-    Bank, COST_CLAMP, Candidates, CostDims, CostSource, EgoState, Margin, PRIOR_WEIGHT_PER_M,
-    PlanError, Prior, Sampler, SamplerConfig, Trajectory, Waypoint, cell_cost_grad,
+    Bank, Candidates, CostDims, CostSource, EgoState, Footprint, FootprintReach, Margin,
+    PRIOR_WEIGHT_PER_M, PlanError, Prior, Sampler, SamplerConfig, Trajectory, Waypoint,
     constant_state_trajectory, ego_state_from_poses, expert_trajectory, horizon_stamps_s,
     max_margin_loss,
 };
@@ -134,6 +134,22 @@ pub enum PlanCost {
     /// The residual-cost head alone, clamped: the imitation-learning baseline (IL), whose
     /// occupancy head has no training signal and is not read.
     Residual,
+    /// `clamp(residual + 200 σ(occupancy logit))` with the occupancy read under the ego's
+    /// footprint posed at the waypoint ([`FootprintReach`]; the residual at the waypoint's
+    /// cell): occ's footprint cost (`--occupancy-read footprint`), for ours and FF.
+    Footprint,
+}
+
+impl PlanCost {
+    /// The cost of `--variant` with `--occupancy-read` (`cell` or `footprint`): IL reads
+    /// its residual alone whatever the reading.
+    pub fn of(variant: &str, occupancy_read: &str) -> PlanCost {
+        match (variant, occupancy_read) {
+            ("il", _) => PlanCost::Residual,
+            (_, "footprint") => PlanCost::Footprint,
+            _ => PlanCost::Heads,
+        }
+    }
 }
 
 /// The scorer's configuration.
@@ -300,11 +316,24 @@ pub struct PlanLoss {
     pub violated: usize,
 }
 
-/// The cost source of a plan or a loss: both heads, or the residual alone (IL).
-fn cost_source<'a>(cost: PlanCost, residual: &'a [f32], logits: &'a [f32]) -> CostSource<'a> {
+/// The cost source of a plan or a loss: both heads, the residual alone (IL), or the
+/// residual and the dilated logits read under the footprint (`dilated` and `reach` are used
+/// by [`PlanCost::Footprint`] only).
+fn cost_source<'a>(
+    cost: PlanCost,
+    residual: &'a [f32],
+    logits: &'a [f32],
+    dilated: &'a [f32],
+    reach: &'a FootprintReach,
+) -> CostSource<'a> {
     match cost {
         PlanCost::Heads => CostSource::Heads { residual, logits },
         PlanCost::Residual => CostSource::Residual(residual),
+        PlanCost::Footprint => CostSource::Footprint {
+            residual,
+            dilated,
+            reach,
+        },
     }
 }
 
@@ -337,6 +366,11 @@ pub struct Scorer {
     cost: PlanCost,
     prior_weight_per_m: f64,
     prior: Trajectory,
+    /// The footprint's reading on the grid (used by [`PlanCost::Footprint`]).
+    reach: FootprintReach,
+    /// The last frame's dilated logits and the dilation's scratch ([`PlanCost::Footprint`]).
+    dilated: Vec<f32>,
+    dilate_scratch: Vec<f32>,
 }
 
 impl Scorer {
@@ -398,6 +432,7 @@ impl Scorer {
             CandidateSource::Sampler { count } => *count,
             CandidateSource::Bank(bank) => bank.config.per_query,
         };
+        let reach = FootprintReach::new(&grid, &Footprint::of_grid(&grid))?;
         Ok(Self {
             grid,
             candidates: Candidates::with_capacity(stamps_s.clone(), capacity),
@@ -412,6 +447,9 @@ impl Scorer {
             cost: config.cost,
             prior_weight_per_m: config.prior_weight_per_m,
             prior: Vec::new(),
+            reach,
+            dilated: Vec::new(),
+            dilate_scratch: Vec::new(),
         })
     }
 
@@ -609,7 +647,12 @@ impl Scorer {
             reference: &self.prior,
             weight_per_m: self.prior_weight_per_m,
         };
-        let costs = cost_source(self.cost, residual, logits);
+        if self.cost == PlanCost::Footprint {
+            let dims = CostDims::of(&self.grid);
+            self.reach
+                .dilate(&dims, logits, &mut self.dilate_scratch, &mut self.dilated)?;
+        }
+        let costs = cost_source(self.cost, residual, logits, &self.dilated, &self.reach);
         let best = occ_plan::plan(
             &self.grid,
             costs,
@@ -723,7 +766,8 @@ impl Scorer {
     /// margin of the paper is not available here. The cost map reads the forecast's occupancy
     /// logits (the paper's training reads the raymaxed freespace logits, which the critic
     /// holds, not the scorer). For IL ([`PlanCost::Residual`]) the cost is the clamped
-    /// residual alone. One sample, no batch mean: scale 1.
+    /// residual alone; with [`PlanCost::Footprint`] the occupancy is read under the footprint,
+    /// as the plan reads it. One sample, no batch mean: scale 1.
     ///
     /// The gradient: per horizon whose term of the maximiser is positive, `+dc/dr` at the
     /// expert's cell and `-dc/dr` at the maximiser's (`dc/dr` = 1 inside the clamp, 0 outside;
@@ -762,7 +806,13 @@ impl Scorer {
             return Err(ScorerError::ExpertOffGrid { horizon });
         }
         let (logits, residual) = forecast.split_at(cells);
-        let costs = cost_source(self.cost, residual, logits);
+        let dims = CostDims::of(&self.grid);
+        let mut dilated = Vec::new();
+        if self.cost == PlanCost::Footprint {
+            self.reach
+                .dilate(&dims, logits, &mut Vec::new(), &mut dilated)?;
+        }
+        let costs = cost_source(self.cost, residual, logits, &dilated, &self.reach);
         let prior = Prior {
             reference: prior,
             weight_per_m: self.prior_weight_per_m,
@@ -775,31 +825,29 @@ impl Scorer {
             Margin::L2,
             Some(prior),
         )?;
-        let cells_used = loss
-            .expert_cells
-            .iter()
-            .map(|&i| ("expert", i))
-            .chain(loss.candidate_cells.iter().map(|&i| ("candidate", i)));
-        for (what, index) in cells_used {
-            if !costs.at(index).is_finite() {
-                return Err(ScorerError::NonFiniteLoss {
-                    what,
-                    index,
-                    loss: loss.loss,
-                });
+        let maximiser = candidates.get(loss.argmax).ok_or(PlanError::NoCandidates)?;
+        let waypoints_used = [("expert", expert, 1.0f32), ("candidate", maximiser, -1.0)];
+        for (what, wps, _) in waypoints_used {
+            for (t, w) in wps.iter().enumerate() {
+                if !costs.at_waypoint(&dims, t, w).is_finite() {
+                    return Err(ScorerError::NonFiniteLoss {
+                        what,
+                        index: dims.waypoint_index(t, w),
+                        loss: loss.loss,
+                    });
+                }
             }
         }
+        // Per violated horizon: +1 at the expert's cell and -1 at the maximiser's, through
+        // the clamp (`MaxMarginLoss::grad_costs_sparse`, read per waypoint).
         grad_residual.fill(0.0);
-        for (i, g) in loss.grad_costs_sparse(1.0) {
-            if let (Some(out), Some(&r), Some(&x)) =
-                (grad_residual.get_mut(i), residual.get(i), logits.get(i))
-            {
-                let dr = match self.cost {
-                    PlanCost::Heads => cell_cost_grad(r, x).0,
-                    PlanCost::Residual if r.abs() > COST_CLAMP => 0.0,
-                    PlanCost::Residual => 1.0,
-                };
-                *out += g * dr;
+        for (_, wps, sign) in waypoints_used {
+            for (t, w) in wps.iter().enumerate() {
+                if loss.terms.get(t).is_some_and(|&term| term > 0.0)
+                    && let Some(out) = grad_residual.get_mut(dims.waypoint_index(t, w))
+                {
+                    *out += sign * costs.residual_grad_at(&dims, t, w);
+                }
             }
         }
         Ok(PlanLoss {

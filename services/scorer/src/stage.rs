@@ -120,6 +120,11 @@ pub struct ScorerArgs {
     /// per metre per waypoint (0: off).
     #[arg(long, default_value_t = PRIOR_WEIGHT_PER_M)]
     pub prior_weight: f64,
+    /// Where the occupancy term is read: `cell`, the cell under each waypoint (the paper's
+    /// cost), or `footprint`, the most occupied cell under the ego's footprint posed at the
+    /// waypoint (`occ_plan::FootprintReach`). IL reads no occupancy either way.
+    #[arg(long, default_value = "cell", value_parser = ["cell", "footprint"])]
+    pub occupancy_read: String,
 }
 
 impl Default for ScorerArgs {
@@ -139,6 +144,7 @@ impl Default for ScorerArgs {
             lead_sweeps: None,
             variant: "ours".into(),
             prior_weight: PRIOR_WEIGHT_PER_M,
+            occupancy_read: "cell".into(),
             ego_box: None,
         }
     }
@@ -180,11 +186,7 @@ impl ScorerArgs {
             candidates,
             seed: self.seed,
             pose_history,
-            cost: if self.variant == "il" {
-                PlanCost::Residual
-            } else {
-                PlanCost::Heads
-            },
+            cost: PlanCost::of(&self.variant, &self.occupancy_read),
             prior_weight_per_m: self.prior_weight,
         })
     }

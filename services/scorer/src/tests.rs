@@ -599,8 +599,21 @@ mod grad {
 
     #[test]
     fn the_dense_gradient_matches_finite_differences_of_the_loss() {
+        dense_gradient_matches_finite_differences(PlanCost::Heads);
+    }
+
+    #[test]
+    fn the_footprint_costs_gradient_matches_finite_differences_of_the_loss() {
+        dense_gradient_matches_finite_differences(PlanCost::Footprint);
+    }
+
+    fn dense_gradient_matches_finite_differences(cost: PlanCost) {
         let g = tiny_grid();
-        let s = Scorer::new(g.clone(), ScorerConfig::default()).unwrap();
+        let config = ScorerConfig {
+            cost,
+            ..ScorerConfig::default()
+        };
+        let s = Scorer::new(g.clone(), config).unwrap();
         let stamps = horizon_stamps_s(&g);
         let line = |vx: f64, vy: f64| -> Trajectory {
             stamps
@@ -668,7 +681,7 @@ mod grad {
             );
             nonzero += usize::from(grad[i] != 0.0);
         }
-        assert!(nonzero >= 2, "{nonzero}");
+        assert!(nonzero >= 2, "{cost:?}: {nonzero}");
     }
 
     #[test]

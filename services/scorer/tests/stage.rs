@@ -11,7 +11,7 @@ use occ_geom::{Grid, Profile, pose_from_xyz_yaw};
 use occ_graph::MessageType;
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
 use occ_scorer::stage::tensor_spec;
-use occ_scorer::{ScorerArgs, ScorerStage};
+use occ_scorer::{PlanCost, ScorerArgs, ScorerStage};
 use occ_stage::edges::{grid_edge_spec, sweep_spec, sweep_spec_depth};
 use occ_stage::{
     LineageStamp, StageArgs, StageExit, StatusWatcher, SystemMonotonicClock, run_stage_with,
@@ -288,10 +288,18 @@ fn arguments_parse_with_the_documented_defaults() {
         "-1,1,-1.2,3.5",
         "--prior-weight",
         "4",
+        "--occupancy-read",
+        "footprint",
     ])
     .unwrap();
     assert_eq!(cli.scorer.grad_cost.as_deref(), Some("g2"));
     assert_eq!(cli.scorer.prior_weight, 4.0);
+    assert_eq!(cli.scorer.occupancy_read, "footprint");
+    // IL reads no occupancy whatever the reading; ours and FF read it where they are told
+    assert_eq!(PlanCost::of("ours", "footprint"), PlanCost::Footprint);
+    assert_eq!(PlanCost::of("ff", "footprint"), PlanCost::Footprint);
+    assert_eq!(PlanCost::of("ours", "cell"), PlanCost::Heads);
+    assert_eq!(PlanCost::of("il", "footprint"), PlanCost::Residual);
     let b = cli.scorer.ego_box.expect("--ego-box");
     assert_eq!((b.x_min_m, b.y_max_m), (-1.0, 3.5));
     let g = occ_stage::edges::stage_grid("cpu", Some(b)).unwrap();

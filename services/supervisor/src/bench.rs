@@ -107,8 +107,13 @@ fn plan(args: &PlanBenchArgs) -> anyhow::Result<()> {
     }
     let profile = Profile::from_name(&args.profile)?;
     let grid = Grid::profile(profile);
-    let result =
-        occ_plan::bench::run(&grid, args.candidates, args.iters).context("planner benchmark")?;
+    let result = occ_plan::bench::run(
+        &grid,
+        args.candidates,
+        args.iters,
+        args.occupancy_read == "footprint",
+    )
+    .context("planner benchmark")?;
     let mut v = serde_json::to_value(&result).context("serializing the benchmark result")?;
     if let Some(obj) = v.as_object_mut() {
         obj.insert("profile".into(), json!(profile.name()));

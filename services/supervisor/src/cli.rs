@@ -467,6 +467,10 @@ pub struct PlanBenchArgs {
     /// Timed frames.
     #[arg(long, default_value_t = 300)]
     pub iters: usize,
+    /// Where the occupancy is read: `cell` (the paper's cost) or `footprint` (the scorer's
+    /// `--occupancy-read footprint`).
+    #[arg(long, default_value = "cell", value_parser = ["cell", "footprint"])]
+    pub occupancy_read: String,
     /// Threads (the planner runs on one; other values are refused).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,

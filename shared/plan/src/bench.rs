@@ -1,7 +1,8 @@
 //! The benchmark of `occ bench plan` and the criterion bench: per frame, sample the
 //! candidates for a new ego state and seed (with the prior's trajectory), score them
 //! against the two network heads plus the prior
-//! (cost evaluated at the touched cells only) and take the argmin, on one thread.
+//! (cost evaluated at the touched cells only, or, with the footprint reading, the logits
+//! dilated once per frame and read under the footprint) and take the argmin, on one thread.
 
 use occ_clock::Stopwatch;
 use occ_geom::Grid;
@@ -9,8 +10,9 @@ use serde::Serialize;
 
 use crate::rng::SplitMix64;
 use crate::{
-    Candidates, CostSource, EgoState, PRIOR_WEIGHT_PER_M, PlanError, Prior, Sampler, SamplerConfig,
-    argmin, constant_state_trajectory, horizon_stamps_s, score_candidates,
+    Candidates, CostDims, CostSource, EgoState, Footprint, FootprintReach, PRIOR_WEIGHT_PER_M,
+    PlanError, Prior, Sampler, SamplerConfig, argmin, constant_state_trajectory, horizon_stamps_s,
+    score_candidates,
 };
 
 /// The figures of one `occ bench plan` run (one JSON line).
@@ -26,6 +28,8 @@ pub struct BenchResult {
     pub horizons: usize,
     /// Candidates per frame.
     pub candidates: usize,
+    /// Where the occupancy is read: `cell` or `footprint` (the dilation is timed as scoring).
+    pub occupancy_read: String,
     /// Timed frames.
     pub iters: usize,
     /// Median of sampling + scoring + argmin per frame, milliseconds.
@@ -77,14 +81,19 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Times `iters` frames (at least 1, after 3 untimed warm-up frames) of sampling
-/// `candidates` candidates over the grid's horizons and scoring them on `grid`.
-pub fn run(grid: &Grid, candidates: usize, iters: usize) -> Result<BenchResult, PlanError> {
+/// `candidates` candidates over the grid's horizons and scoring them on `grid`, the
+/// occupancy read at the waypoint cells or (`footprint`) under the grid's ego footprint.
+pub fn run(
+    grid: &Grid,
+    candidates: usize,
+    iters: usize,
+    footprint: bool,
+) -> Result<BenchResult, PlanError> {
     let iters = iters.max(1);
     let (residual, logits) = synthetic_heads(grid, 7);
-    let costs = CostSource::Heads {
-        residual: &residual,
-        logits: &logits,
-    };
+    let dims = CostDims::of(grid);
+    let reach = FootprintReach::new(grid, &Footprint::of_grid(grid))?;
+    let (mut dilated, mut scratch) = (Vec::new(), Vec::new());
     let stamps = horizon_stamps_s(grid);
     let mut sampler = Sampler::new(SamplerConfig::default())?;
     let mut cands = Candidates::with_capacity(stamps.clone(), candidates);
@@ -106,6 +115,19 @@ pub fn run(grid: &Grid, candidates: usize, iters: usize) -> Result<BenchResult, 
             weight_per_m: PRIOR_WEIGHT_PER_M,
         };
         let t_sample = sw.elapsed_s();
+        let costs = if footprint {
+            reach.dilate(&dims, &logits, &mut scratch, &mut dilated)?;
+            CostSource::Footprint {
+                residual: &residual,
+                dilated: &dilated,
+                reach: &reach,
+            }
+        } else {
+            CostSource::Heads {
+                residual: &residual,
+                logits: &logits,
+            }
+        };
         score_candidates(grid, costs, &cands, Some(prior), &mut scores)?;
         let plan = argmin(&scores)?;
         let t_total = sw.elapsed_s();
@@ -128,6 +150,7 @@ pub fn run(grid: &Grid, candidates: usize, iters: usize) -> Result<BenchResult, 
         grid_cells: [grid.width, grid.length],
         horizons: stamps.len(),
         candidates,
+        occupancy_read: if footprint { "footprint" } else { "cell" }.into(),
         iters,
         ms_per_frame_p50: p50,
         ms_per_frame_p99: percentile(&sorted, 0.99),

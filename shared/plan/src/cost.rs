@@ -17,7 +17,7 @@
 
 use occ_geom::Grid;
 
-use crate::{Candidates, PlanError, Waypoint};
+use crate::{Candidates, FootprintReach, PlanError, Waypoint};
 
 /// Weight of the occupancy term.
 pub const OCCUPANCY_WEIGHT: f32 = 200.0;
@@ -163,11 +163,10 @@ impl CostDims {
     /// clamped to the grid. NaN lands in cell (0, 0) (callers check finiteness).
     #[inline]
     pub fn clamped_cell(&self, x_m: f64, y_m: f64) -> usize {
-        let col = ((x_m - self.x_min_m) * self.inv_cell_per_m).floor();
-        let row = ((y_m - self.y_min_m) * self.inv_cell_per_m).floor();
-        // `as usize` saturates: negative and NaN give 0.
-        let col = (col as usize).min(self.width - 1);
-        let row = (row as usize).min(self.length - 1);
+        let col = floor_index((x_m - self.x_min_m) * self.inv_cell_per_m);
+        let row = floor_index((y_m - self.y_min_m) * self.inv_cell_per_m);
+        let col = col.min(self.width - 1);
+        let row = row.min(self.length - 1);
         row * self.width + col
     }
 
@@ -201,6 +200,16 @@ impl CostDims {
     }
 }
 
+/// `floor(v)` as an index: 0 for negative values and NaN, saturating above. Inline, where
+/// `f64::floor` is a libm call on the baseline x86-64 target (no SSE4.1), which cost the
+/// scoring loop a tenth of its time.
+#[inline]
+fn floor_index(v: f64) -> usize {
+    // `as` truncates toward zero and saturates (NaN gives 0); below zero every value maps
+    // to 0 either way, so truncation is the floor here.
+    if v > 0.0 { v as usize } else { 0 }
+}
+
 /// Where costs come from: a precomputed map, or the two network heads evaluated only
 /// at the cells the candidates touch (14 k cells for 2000 candidates, instead of the
 /// whole `[T, L, W]` map).
@@ -218,6 +227,16 @@ pub enum CostSource<'a> {
         /// Occupancy (or raymaxed freespace) logits.
         logits: &'a [f32],
     },
+    /// The residual at the waypoint's cell and the occupancy read under the ego's footprint
+    /// ([`FootprintReach`]): occ's footprint cost.
+    Footprint {
+        /// Residual cost, `[T, L, W]`.
+        residual: &'a [f32],
+        /// Occupancy logits dilated by [`FootprintReach::dilate`], `[T, L, W]`.
+        dilated: &'a [f32],
+        /// How the footprint is read.
+        reach: &'a FootprintReach,
+    },
 }
 
 impl CostSource<'_> {
@@ -230,6 +249,56 @@ impl CostSource<'_> {
                 dims.check("residual cost", residual.len())?;
                 dims.check("occupancy logits", logits.len())
             }
+            CostSource::Footprint {
+                residual, dilated, ..
+            } => {
+                dims.check("residual cost", residual.len())?;
+                dims.check("dilated occupancy logits", dilated.len())
+            }
+        }
+    }
+
+    /// The cost of waypoint `t` at `w`: the cell's for the one-cell sources, the
+    /// footprint's for [`CostSource::Footprint`] (which the shape check made in range).
+    #[inline]
+    pub fn at_waypoint(&self, dims: &CostDims, t: usize, w: &Waypoint) -> f32 {
+        match self {
+            CostSource::Footprint {
+                residual,
+                dilated,
+                reach,
+            } => {
+                let r = residual
+                    .get(dims.waypoint_index(t, w))
+                    .copied()
+                    .unwrap_or(f32::NAN);
+                cell_cost(r, reach.read(dims, dilated, t, w))
+            }
+            _ => self.at(dims.waypoint_index(t, w)),
+        }
+    }
+
+    /// `d cost / d residual` at waypoint `t` at `w`: 1 inside the clamp, 0 outside.
+    pub fn residual_grad_at(&self, dims: &CostDims, t: usize, w: &Waypoint) -> f32 {
+        let i = dims.waypoint_index(t, w);
+        match self {
+            CostSource::Map(_) => 0.0,
+            CostSource::Residual(r) => match r.get(i) {
+                Some(v) if v.abs() <= COST_CLAMP => 1.0,
+                _ => 0.0,
+            },
+            CostSource::Heads { residual, logits } => match (residual.get(i), logits.get(i)) {
+                (Some(&r), Some(&x)) => cell_cost_grad(r, x).0,
+                _ => 0.0,
+            },
+            CostSource::Footprint {
+                residual,
+                dilated,
+                reach,
+            } => match residual.get(i) {
+                Some(&r) => cell_cost_grad(r, reach.read(dims, dilated, t, w)).0,
+                None => 0.0,
+            },
         }
     }
 
@@ -245,6 +314,13 @@ impl CostSource<'_> {
                     _ => f32::NAN,
                 }
             }
+            // One cell stands for the footprint centred on it: its dilated logit.
+            CostSource::Footprint {
+                residual, dilated, ..
+            } => match (residual.get(index), dilated.get(index)) {
+                (Some(&r), Some(&x)) => cell_cost(r, x),
+                _ => f32::NAN,
+            },
         }
     }
 }
@@ -306,6 +382,16 @@ pub fn score_candidates(
                 }),
             );
         }
+        CostSource::Footprint { .. } => {
+            out.extend(candidates.iter().map(|wps| {
+                let map: f64 = wps
+                    .iter()
+                    .enumerate()
+                    .map(|(t, w)| f64::from(costs.at_waypoint(&dims, t, w)))
+                    .sum();
+                map + prior.map_or(0.0, |p| p.trajectory(wps))
+            }));
+        }
     }
     Ok(())
 }
@@ -344,7 +430,7 @@ pub fn trajectory_cost(
     Ok(trajectory
         .iter()
         .enumerate()
-        .map(|(t, w)| f64::from(costs.at(dims.waypoint_index(t, w))))
+        .map(|(t, w)| f64::from(costs.at_waypoint(&dims, t, w)))
         .sum())
 }
 

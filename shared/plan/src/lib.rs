@@ -7,7 +7,8 @@
 //!   expert waypoints from logged `world_from_sensor` poses.
 //! - [`cost_map`], [`score_candidates`], [`plan`]: `c = clamp(residual + 200 σ(x), ±1000)`
 //!   summed at the waypoint cells, plus the tie-breaking [`Prior`] toward keeping the
-//!   current speed and curvature; argmin with ties to the lowest index.
+//!   current speed and curvature; argmin with ties to the lowest index. [`FootprintReach`]
+//!   reads the occupancy term under the ego's footprint instead of one cell (occ's option).
 //! - [`max_margin_loss`] with the L2 or freespace-guided [`Margin`], its sparse gradient
 //!   and the chain rule into both heads ([`cost_backward_sparse`]).
 //! - [`PlanningMetrics`]: L2, point and box collision at 1, 2, 3 s.
@@ -26,6 +27,7 @@ mod error;
 mod fresnel;
 mod loss;
 mod metrics;
+mod reach;
 mod rng;
 mod sampler;
 mod trajectory;
@@ -49,6 +51,7 @@ pub use metrics::{
     Footprint, PlanningMeans, PlanningMetrics, PlanningReport, SampleOutcome, box_collides,
     boxes_in_reference, point_collides, quad_contains, quads_overlap,
 };
+pub use reach::{FootprintReach, MAX_REACH_POINTS};
 pub use rng::{SplitMix64, frame_seed};
 pub use sampler::{
     ACCEL_WINDOW_MPS2, CIRCLE_LATERAL_ACCEL_MPS2, CLOTHOID_JERK_MPS3, CandidateSpec,

@@ -164,7 +164,7 @@ pub fn max_margin_loss(
         .iter()
         .zip(expert)
         .enumerate()
-        .map(|(t, (&i, w))| f64::from(costs.at(i)) + prior_at(t, w))
+        .map(|(t, (_, w))| f64::from(costs.at_waypoint(&dims, t, w)) + prior_at(t, w))
         .collect();
 
     let term = |t: usize, w: &Waypoint, e: &Waypoint| -> (f64, usize) {
@@ -179,7 +179,7 @@ pub fn max_margin_loss(
             }
         }
         let v = expert_costs.get(t).copied().unwrap_or(f64::NAN)
-            - f64::from(costs.at(idx))
+            - f64::from(costs.at_waypoint(&dims, t, w))
             - prior_at(t, w)
             + m;
         (v.max(0.0), idx)

@@ -1294,10 +1294,163 @@ fn ego_state_and_expert_trajectories_from_the_simulator() {
 
 #[test]
 fn bench_runs_and_reports_its_keys() {
-    let r = bench::run(&cpu(), 200, 3).unwrap();
+    let r = bench::run(&cpu(), 200, 3, false).unwrap();
     assert_eq!(r.bench, "plan");
+    assert_eq!(r.occupancy_read, "cell");
+    let f = bench::run(&cpu(), 200, 3, true).unwrap();
+    assert_eq!(f.occupancy_read, "footprint");
+    assert!(f.score_ms_p50 > 0.0);
     assert_eq!(r.threads, 1);
     assert!(r.ms_per_frame_p50 > 0.0 && r.candidates_per_s > 0.0);
     let json = serde_json::to_value(&r).unwrap();
     assert!(json.get("ms_per_frame_p50").is_some());
+}
+
+// ---------------------------------------------------------------- Footprint reach
+
+/// The reach of the cpu grid's footprint (the simulated 1.9 x 4.0 m car).
+fn cpu_reach() -> (Grid, CostDims, FootprintReach) {
+    let g = cpu();
+    let reach = FootprintReach::new(&g, &Footprint::of_grid(&g)).unwrap();
+    (g.clone(), CostDims::of(&g), reach)
+}
+
+#[test]
+fn the_footprint_is_covered_by_squares_along_its_centre_line() {
+    let (_, _, reach) = cpu_reach();
+    // 4.0 m long, 1.9 m wide: ceil(4.0 / 1.9) = 3 points, 0.95 m from either end, 1.05 m
+    // apart; squares of half side round(0.95 / 0.4) = 2 cells.
+    let ys: Vec<f64> = reach.points_m().iter().map(|p| p[1]).collect();
+    for (y, want) in ys.iter().zip([-0.55, 0.5, 1.55]) {
+        assert!((y - want).abs() < 1e-12, "{ys:?}");
+    }
+    assert_eq!(ys.len(), 3);
+    assert!(reach.points_m().iter().all(|p| p[0] == 0.0));
+    assert_eq!(reach.radius_cells(), 2);
+    // The cells whose centre lies inside x in [-0.95, 0.95], y in [-1.5, 2.5]: centres at
+    // odd multiples of 0.2 m, so 4 columns (-0.6 ... 0.6) by 10 rows (-1.4 ... 2.2).
+    assert_eq!(reach.ego_cells(), 40);
+    let bad = Footprint {
+        width_m: 0.0,
+        ..Footprint::of_grid(&cpu())
+    };
+    assert!(FootprintReach::new(&cpu(), &bad).is_err());
+    let long = Footprint {
+        width_m: 0.1,
+        ..Footprint::of_grid(&cpu())
+    };
+    assert!(FootprintReach::new(&cpu(), &long).is_err());
+}
+
+#[test]
+fn dilation_is_the_brute_force_window_maximum_with_the_ego_left_out() {
+    let (g, dims, reach) = cpu_reach();
+    let mut rng = SplitMix64::new(7);
+    let logits: Vec<f32> = (0..dims.len())
+        .map(|_| rng.uniform(-4.0, 4.0) as f32)
+        .collect();
+    let (mut scratch, mut out) = (Vec::new(), Vec::new());
+    reach
+        .dilate(&dims, &logits, &mut scratch, &mut out)
+        .unwrap();
+    let footprint = Footprint::of_grid(&g).corners(&Waypoint::new(0.0, 0.0, 0.0));
+    let k = reach.radius_cells() as i64;
+    let (w, l) = (dims.width as i64, dims.length as i64);
+    for i in (0..dims.len()).step_by(97) {
+        let t = i / dims.cells();
+        let (row, col) = (
+            ((i % dims.cells()) as i64) / w,
+            ((i % dims.cells()) as i64) % w,
+        );
+        let mut want = f32::NEG_INFINITY;
+        for r in (row - k).max(0)..=(row + k).min(l - 1) {
+            for c in (col - k).max(0)..=(col + k).min(w - 1) {
+                let (x, y) = g.cell_center_m(c as usize, r as usize);
+                if !quad_contains(&footprint, x, y) {
+                    let j = t * dims.cells() + (r * w + c) as usize;
+                    want = want.max(logits[j]);
+                }
+            }
+        }
+        assert_eq!(out[i], want, "cell {i}");
+    }
+    // A NaN spreads over its square, and only there.
+    let mut with_nan = logits.clone();
+    let centre = 3 * dims.cells() + 100 * dims.width + 20;
+    with_nan[centre] = f32::NAN;
+    reach
+        .dilate(&dims, &with_nan, &mut scratch, &mut out)
+        .unwrap();
+    assert!(out[centre + 2 * dims.width + 2].is_nan());
+    assert!(!out[centre + 3 * dims.width].is_nan());
+    assert!(!out[centre + 3].is_nan());
+    assert!(
+        reach
+            .dilate(&dims, &logits[1..], &mut scratch, &mut out)
+            .is_err()
+    );
+}
+
+#[test]
+fn the_footprint_cost_sees_an_obstacle_beside_the_waypoints() {
+    let (g, dims, reach) = cpu_reach();
+    // A stopped car 1.0 m to the right of the straight path, 10 m ahead: no waypoint cell
+    // of the straight line touches it, the footprint (0.95 m to either side) does.
+    let mut logits = vec![-8.0f32; dims.len()];
+    let residual = vec![0.0f32; dims.len()];
+    for t in 0..dims.horizons {
+        for y in [9.8, 10.2, 10.6] {
+            let cell = dims.clamped_cell(1.0, y);
+            logits[t * dims.cells() + cell] = 8.0;
+        }
+    }
+    let stamps = horizon_stamps_s(&g);
+    let mut cands = Candidates::new(stamps.clone());
+    let straight: Vec<Waypoint> = stamps
+        .iter()
+        .map(|&s| Waypoint::new(0.0, 10.0 * s / 3.0, 0.0))
+        .collect();
+    // Through y = 10 m at t = 3 s (3.33 m/s); and the same line 2.5 m to the left.
+    let left: Vec<Waypoint> = straight
+        .iter()
+        .map(|w| Waypoint::new(w.x_m - 2.5, w.y_m, 0.0))
+        .collect();
+    cands.push(&straight).unwrap();
+    cands.push(&left).unwrap();
+    let cell_source = CostSource::Heads {
+        residual: &residual,
+        logits: &logits,
+    };
+    let (mut scratch, mut dilated) = (Vec::new(), Vec::new());
+    reach
+        .dilate(&dims, &logits, &mut scratch, &mut dilated)
+        .unwrap();
+    let foot = CostSource::Footprint {
+        residual: &residual,
+        dilated: &dilated,
+        reach: &reach,
+    };
+    let mut costs = Vec::new();
+    let by_cell = plan(&g, cell_source, &cands, None, &mut costs).unwrap();
+    assert_eq!(
+        by_cell.index, 0,
+        "one cell per waypoint sees nothing: {costs:?}"
+    );
+    assert!((costs[0] - costs[1]).abs() < 1e-9);
+    let by_foot = plan(&g, foot, &cands, None, &mut costs).unwrap();
+    assert_eq!(by_foot.index, 1, "the footprint sees the car: {costs:?}");
+    assert!(costs[0] > costs[1] + 100.0, "{costs:?}");
+    // The expert's cost and the loss read the footprint too.
+    let straight_cost = trajectory_cost(&g, foot, &straight).unwrap();
+    assert!((straight_cost - costs[0]).abs() < 1e-6);
+    // A waypoint turned by 90 degrees reads along x, not along y.
+    let turned = Waypoint::new(0.0, 10.2, FRAC_PI_4 * 2.0);
+    let t = dims.horizons - 1;
+    assert!(reach.read(&dims, &dilated, t, &turned) > 7.0);
+    let far = Waypoint::new(-2.0, 10.2, FRAC_PI_4 * 2.0);
+    assert!(reach.read(&dims, &dilated, t, &far) < -7.0);
+    assert!(
+        reach.read(&dims, &dilated, t, &Waypoint::new(-3.0, 10.2, 0.0)) < -7.0,
+        "2 m to the left of the car, heading straight"
+    );
 }
