@@ -24,6 +24,15 @@ pub use inspect::{LogReport, PointsStats, inspect};
 pub use reader::{LogReader, MetadataRecord, ReadOptions, SkipCounts, Sweeps, TopicInfo};
 pub use writer::{LogFormat, LogWriter};
 
+/// Decodes one `foxglove.PointCloud` as the reader decodes a sweep: its finite points in
+/// the cloud's `frame_id`, or why it cannot be read (the fuzz target `ros2_messages` of
+/// `fuzz/` decodes every PointCloud2 it accepts through this).
+pub fn decode_points(cloud: &foxglove::messages::PointCloud) -> Result<Vec<[f32; 3]>, String> {
+    cloud::decode_cloud(cloud)
+        .map(|d| d.points)
+        .map_err(|fault| format!("{fault:?}"))
+}
+
 /// Topic and frame names. The defaults are occ's conventions.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LogTopics {

@@ -202,6 +202,7 @@ struct RawBoxes {
 
 enum Bytes {
     Mapped(Mmap),
+    Owned(Vec<u8>),
     Empty,
 }
 
@@ -209,6 +210,7 @@ impl Bytes {
     fn as_slice(&self) -> &[u8] {
         match self {
             Bytes::Mapped(m) => m,
+            Bytes::Owned(v) => v,
             Bytes::Empty => &[],
         }
     }
@@ -402,6 +404,31 @@ impl LogReader {
             // documented contract of `LogReader`.
             Bytes::Mapped(unsafe { Mmap::map(&file) }.map_err(io_err)?)
         };
+        Self::from_bytes(path, bytes, topics, options)
+    }
+
+    /// [`LogReader::open_unchecked`] of a log held in memory; `name` stands for its path in
+    /// errors (the fuzz targets in `fuzz/` read their inputs this way).
+    pub fn open_bytes_unchecked(
+        name: &Path,
+        log: Vec<u8>,
+        topics: &LogTopics,
+        options: ReadOptions,
+    ) -> Result<LogReader, LogError> {
+        let bytes = if log.is_empty() {
+            Bytes::Empty
+        } else {
+            Bytes::Owned(log)
+        };
+        Self::from_bytes(name, bytes, topics, options)
+    }
+
+    fn from_bytes(
+        path: &Path,
+        bytes: Bytes,
+        topics: &LogTopics,
+        options: ReadOptions,
+    ) -> Result<LogReader, LogError> {
         let buf = bytes.as_slice();
         let corrupt = |where_: &str, reason: String| LogError::Corrupt {
             path: path.to_path_buf(),

@@ -6,8 +6,11 @@
 //! fixed-layout fields of each top-level record (the MCAP specification's framing: opcode,
 //! `u64` length, content) and checks that every length, offset and size fits in the file,
 //! and that no chunk claims more than [`MAX_CHUNK_UNCOMPRESSED_BYTES`]. It decompresses
-//! nothing. What it cannot see (inside a compressed chunk) is left to the reader, whose
-//! calls into `mcap` also run under [`no_panic`].
+//! nothing. Every string, byte array and map a record holds is checked to fit inside the
+//! record too ([`check_record_fields`]): `mcap` reserves a length prefix's bytes before it
+//! reads them, so one damaged prefix in a channel record made it allocate 4 GiB (found by
+//! the coverage-guided fuzzer, `fuzz/`). Inside a chunk, [`chunk_messages`] applies the
+//! same checks to every record it decompresses. What is left is read under [`no_panic`].
 
 use std::collections::{HashMap, HashSet};
 use std::panic::{AssertUnwindSafe, catch_unwind};
@@ -17,10 +20,18 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 pub const MAX_CHUNK_UNCOMPRESSED_BYTES: u64 = 1 << 30;
 
 const MAGIC_LEN: usize = 8;
+const OP_HEADER: u8 = 0x01;
 const OP_FOOTER: u8 = 0x02;
+const OP_SCHEMA: u8 = 0x03;
+const OP_CHANNEL: u8 = 0x04;
+const OP_MESSAGE: u8 = 0x05;
 const OP_CHUNK: u8 = 0x06;
 const OP_MESSAGE_INDEX: u8 = 0x07;
 const OP_CHUNK_INDEX: u8 = 0x08;
+const OP_ATTACHMENT: u8 = 0x09;
+const OP_ATTACHMENT_INDEX: u8 = 0x0A;
+const OP_STATISTICS: u8 = 0x0B;
+const OP_METADATA: u8 = 0x0C;
 const OP_METADATA_INDEX: u8 = 0x0D;
 const OP_SUMMARY_OFFSET: u8 = 0x0E;
 
@@ -70,6 +81,90 @@ impl<'a> Fields<'a> {
         let n = self.u32(what)?;
         self.take(u64::from(n), what)
     }
+
+    /// A `Map<String, String>`: its byte length, then whole (key, value) strings.
+    fn string_map(&mut self, what: &str) -> Result<(), String> {
+        let mut entries = Fields {
+            content: self.prefixed32(what)?,
+            pos: 0,
+        };
+        while entries.pos < entries.content.len() {
+            entries.prefixed32(what)?;
+            entries.prefixed32(what)?;
+        }
+        Ok(())
+    }
+}
+
+/// Checks that every length-prefixed field of a record (`op`, `content` without the opcode
+/// and length) fits inside it, and that arrays and maps hold whole entries (the MCAP
+/// specification's record layouts). Records of other opcodes are not looked into.
+pub fn check_record_fields(op: u8, content: &[u8]) -> Result<(), String> {
+    let mut f = Fields { content, pos: 0 };
+    match op {
+        OP_HEADER => {
+            f.prefixed32("profile")?;
+            f.prefixed32("library")?;
+        }
+        OP_SCHEMA => {
+            f.take(2, "schema id")?;
+            f.prefixed32("schema name")?;
+            f.prefixed32("schema encoding")?;
+            f.prefixed32("schema data")?;
+        }
+        OP_CHANNEL => {
+            f.take(4, "channel and schema ids")?;
+            f.prefixed32("topic")?;
+            f.prefixed32("message encoding")?;
+            f.string_map("channel metadata")?;
+        }
+        OP_MESSAGE => {
+            f.take(2 + 4 + 8 + 8, "message header")?;
+        }
+        OP_MESSAGE_INDEX => {
+            f.take(2, "channel id")?;
+            let entries = f.prefixed32("message index entries")?;
+            if !entries.len().is_multiple_of(16) {
+                return Err(format!(
+                    "message index entries of {} bytes are not whole (time u64, offset u64) pairs",
+                    entries.len()
+                ));
+            }
+        }
+        OP_ATTACHMENT => {
+            f.take(16, "attachment times")?;
+            f.prefixed32("attachment name")?;
+            f.prefixed32("attachment media type")?;
+            let n = f.u64("attachment data length")?;
+            f.take(n, "attachment data")?;
+            f.u32("attachment crc")?;
+        }
+        OP_ATTACHMENT_INDEX => {
+            f.take(40, "attachment index fields")?;
+            f.prefixed32("attachment name")?;
+            f.prefixed32("attachment media type")?;
+        }
+        OP_STATISTICS => {
+            f.take(8 + 2 + 4 * 4 + 16, "statistics counts")?;
+            let counts = f.prefixed32("channel message counts")?;
+            if !counts.len().is_multiple_of(10) {
+                return Err(format!(
+                    "channel message counts of {} bytes are not whole (channel u16, count u64) pairs",
+                    counts.len()
+                ));
+            }
+        }
+        OP_METADATA => {
+            f.prefixed32("metadata name")?;
+            f.string_map("metadata")?;
+        }
+        OP_METADATA_INDEX => {
+            f.take(16, "metadata offset and length")?;
+            f.prefixed32("metadata name")?;
+        }
+        _ => {}
+    }
+    Ok(())
 }
 
 /// Checks that `[offset, offset + len)` lies in a file of `file_len` bytes.
@@ -213,7 +308,7 @@ pub fn check_framing(buf: &[u8]) -> Result<(), FramingError> {
         })?;
         let len = content.len() as u64;
         let mut f = Fields { content, pos: 0 };
-        let checked = match op {
+        let checked = check_record_fields(op, content).and_then(|()| match op {
             OP_CHUNK => chunk_header(&mut f).map(|_| {
                 chunks.insert(pos as u64, 9 + len);
             }),
@@ -249,7 +344,7 @@ pub fn check_framing(buf: &[u8]) -> Result<(), FramingError> {
                 in_file(offsets, 0, file_len, "the summary offsets")
             })(),
             _ => Ok(()),
-        };
+        });
         checked.map_err(|reason| FramingError {
             where_: at(op),
             reason,
@@ -412,8 +507,10 @@ pub fn chunk_messages(buf: &[u8], start: u64, length: u64) -> Result<ChunkMessag
         let op = r.take(1, "inner opcode")?[0];
         let len = r.u64("inner record length")?;
         let body_start = r.pos;
-        r.take(len, "inner record")?;
-        if op == 0x05 {
+        let body = r.take(len, "inner record")?;
+        check_record_fields(op, body)
+            .map_err(|reason| format!("record at byte {pos} of the chunk: {reason}"))?;
+        if op == OP_MESSAGE {
             let mut m = Fields {
                 content: &records[body_start..r.pos],
                 pos: 0,
@@ -514,11 +611,12 @@ mod tests {
         let e = check_framing(&file(&[chunk(4, b"", b"abc"), footer()])).unwrap_err();
         assert!(e.reason.contains("uncompressed chunk of 3 bytes"), "{e:?}");
         // a record longer than the file, and records that never reach a footer
-        let mut long = record(0x05, b"xyz");
+        // (0x80: a custom opcode, whose content the walk does not look into)
+        let mut long = record(0x80, b"xyz");
         long[1] = 200;
         let e = check_framing(&file(&[long, footer()])).unwrap_err();
         assert!(e.reason.contains("claims 200 bytes"), "{e:?}");
-        let e = check_framing(&file(&[record(0x05, b"xyz")])).unwrap_err();
+        let e = check_framing(&file(&[record(0x80, b"xyz")])).unwrap_err();
         assert!(e.reason.contains("without a footer"), "{e:?}");
         // a chunk index that points past the file
         let mut ci = vec![0u8; 16];
@@ -527,6 +625,60 @@ mod tests {
         ci.extend_from_slice(&[0u8; 4 + 8 + 4 + 16]);
         let e = check_framing(&file(&[record(OP_CHUNK_INDEX, &ci), footer()])).unwrap_err();
         assert!(e.reason.contains("the indexed chunk"), "{e:?}");
+    }
+
+    /// `s` as an MCAP string.
+    fn string(s: &[u8]) -> Vec<u8> {
+        let mut out = (s.len() as u32).to_le_bytes().to_vec();
+        out.extend_from_slice(s);
+        out
+    }
+
+    #[test]
+    fn length_prefixes_must_fit_their_record() {
+        // A channel record: ids, topic, encoding, an empty metadata map.
+        let mut channel = vec![1, 0, 1, 0];
+        channel.extend(string(b"/lidar/points"));
+        channel.extend(string(b"protobuf"));
+        channel.extend(0u32.to_le_bytes());
+        assert_eq!(check_record_fields(OP_CHANNEL, &channel), Ok(()));
+        assert_eq!(
+            check_framing(&file(&[record(OP_CHANNEL, &channel), footer()])),
+            Ok(())
+        );
+        // The fuzzer's find: a topic length of 0xfc000003 in a 40-byte record, which made
+        // the mcap crate reserve 4 GiB before reading it.
+        let mut huge = channel.clone();
+        huge[4..8].copy_from_slice(&0xfc00_0003u32.to_le_bytes());
+        let e = check_framing(&file(&[record(OP_CHANNEL, &huge), footer()])).unwrap_err();
+        assert_eq!(e.where_, "record at byte 8 (opcode 0x04)");
+        assert!(e.reason.contains("topic needs 4227858435 bytes"), "{e:?}");
+        // A metadata map whose value runs past the map.
+        let mut meta = string(b"occ.seed");
+        let mut entries = string(b"purpose");
+        entries.extend(20u32.to_le_bytes());
+        entries.extend_from_slice(b"fuzz");
+        meta.extend(string(&entries));
+        let e = check_record_fields(OP_METADATA, &meta).unwrap_err();
+        assert!(e.contains("metadata needs 20 bytes"), "{e}");
+        // Schema data, attachment data and whole index entries.
+        let mut schema = vec![1, 0];
+        schema.extend(string(b"foxglove.PointCloud"));
+        schema.extend(string(b"protobuf"));
+        schema.extend(100u32.to_le_bytes());
+        assert!(check_record_fields(OP_SCHEMA, &schema).is_err());
+        let mut attachment = vec![0u8; 16];
+        attachment.extend(string(b"a"));
+        attachment.extend(string(b"b"));
+        attachment.extend(u64::MAX.to_le_bytes());
+        assert!(check_record_fields(OP_ATTACHMENT, &attachment).is_err());
+        let mut index = vec![1, 0];
+        index.extend(string(&[0u8; 15]));
+        let e = check_record_fields(OP_MESSAGE_INDEX, &index).unwrap_err();
+        assert!(e.contains("not whole"), "{e}");
+        assert!(check_record_fields(OP_MESSAGE, &[0u8; 21]).is_err());
+        assert!(check_record_fields(OP_STATISTICS, &[0u8; 45]).is_err());
+        assert_eq!(check_record_fields(OP_STATISTICS, &[0u8; 46]), Ok(()));
     }
 
     #[test]

@@ -106,6 +106,28 @@ impl<W: Write + Seek> LogWriter<W> {
             .compression_threads(0)
             .library(LIBRARY)
             .profile("");
+        Self::with_options(w, topics, options)
+    }
+
+    /// Starts a log whose chunks are neither compressed nor checksummed (CRC 0, which the
+    /// format reads as "not computed"): the fuzz seeds of `fuzz/`, where a mutation inside
+    /// a chunk should reach the record decoding instead of failing the CRC.
+    pub fn new_plain(w: W, topics: &LogTopics) -> Result<Self, LogError> {
+        let options = mcap::WriteOptions::new()
+            .compression(None)
+            .calculate_chunk_crcs(false)
+            .calculate_data_section_crc(false)
+            .calculate_summary_section_crc(false)
+            .library(LIBRARY)
+            .profile("");
+        Self::with_options(w, topics, options)
+    }
+
+    fn with_options(
+        w: W,
+        topics: &LogTopics,
+        options: mcap::WriteOptions,
+    ) -> Result<Self, LogError> {
         let mcap = mcap::Writer::with_options(w, options).map_err(|source| LogError::Write {
             what: "MCAP header".into(),
             source,

@@ -155,3 +155,32 @@ fn mutated_logs_never_panic() {
         "opened {opened}, refused {refused}"
     );
 }
+
+/// The inputs the coverage-guided fuzzer (`fuzz/`, BENCHMARKS.md) found, each a file in
+/// `tests/fuzz_regressions/`: each is refused with an error naming the damaged record,
+/// found by occ's own checks before the mcap crate reads it.
+#[test]
+fn inputs_the_fuzzer_found_are_refused_by_name() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fuzz_regressions");
+    let mut seen = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        let run = catch_unwind(AssertUnwindSafe(|| {
+            LogReader::open_unchecked(&path, &LogTopics::default(), Default::default())
+                .map(|r| r.sweeps().count())
+                .map_err(|e| e.to_string())
+        }));
+        let err = match run {
+            Ok(Err(e)) => e,
+            Ok(Ok(n)) => panic!("{}: opened, {n} sweeps", path.display()),
+            Err(_) => panic!("{}: the reader panicked", path.display()),
+        };
+        assert!(
+            err.contains("record at byte") && err.contains("needs"),
+            "{}: {err}",
+            path.display()
+        );
+        seen += 1;
+    }
+    assert!(seen >= 2, "{seen} regression inputs in {}", dir.display());
+}
