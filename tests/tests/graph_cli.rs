@@ -43,7 +43,12 @@ fn prefix(tag: &str) -> String {
 
 /// Simulates a 4 s urban log (40 sweeps) with `occ sim` into `dir`.
 fn simulate(dir: &Path) -> PathBuf {
-    let log = dir.join("drive.mcap");
+    simulate_for(dir, "drive.mcap", 4)
+}
+
+/// Simulates a `seconds` long urban log (10 sweeps a second) into `dir/name`.
+fn simulate_for(dir: &Path, name: &str, seconds: u32) -> PathBuf {
+    let log = dir.join(name);
     let out = occ_tests::occ(&[
         "sim",
         "--scenario",
@@ -51,7 +56,7 @@ fn simulate(dir: &Path) -> PathBuf {
         "--seed",
         "1",
         "--duration",
-        "4",
+        &seconds.to_string(),
         "--out",
         log.to_str().unwrap(),
     ]);
@@ -582,11 +587,28 @@ fn lockstep_replay_is_deterministic() {
         count(&a, TOPIC_OCCUPANCY),
         "one plan per recorded forecast: {counts:?}"
     );
-    for (topic, messages) in &a {
+    assert_same_recordings(&a, &b);
+    for report in [&a_report, &b_report] {
+        for stage in entries(report, "stages") {
+            assert_eq!(stage["drops"], 0, "a stage lost input samples: {stage}");
+            assert_eq!(stage["restarts"], 0, "a stage restarted: {stage}");
+        }
+    }
+}
+
+/// Every topic of `a` and `b` holds the same messages, byte for byte and in order (the
+/// latency reports only as many).
+fn assert_same_recordings(a: &Recording, b: &Recording) {
+    assert_eq!(
+        a.keys().collect::<Vec<_>>(),
+        b.keys().collect::<Vec<_>>(),
+        "the same topics"
+    );
+    for (topic, messages) in a {
         if topic == TOPIC_LATENCY {
             assert_eq!(
                 messages.len(),
-                count(&b, topic),
+                count(b, topic),
                 "{topic}: message counts differ"
             );
             continue;
@@ -610,12 +632,66 @@ fn lockstep_replay_is_deterministic() {
             );
         }
     }
-    for report in [&a_report, &b_report] {
-        for stage in entries(report, "stages") {
-            assert_eq!(stage["drops"], 0, "a stage lost input samples: {stage}");
-            assert_eq!(stage["restarts"], 0, "a stage restarted: {stage}");
-        }
-    }
+}
+
+#[test]
+fn a_killed_ingest_resumes_after_its_last_sweep_and_the_recording_is_unchanged() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    let log = simulate_for(dir.path(), "resume.mcap", 12);
+    let sweeps = sweep_times(&log).len();
+    let (_, clean, _) = lockstep_replay(dir.path(), &log, "resume_clean", None);
+    assert_eq!(count(&clean, TOPIC_PLAN), sweeps, "one plan per sweep");
+
+    let g = GraphFile::replay("resume", "realtime", dir.path().join("resume_killed.mcap"));
+    let graph = g.write(dir.path(), "resume.toml");
+    let json = dir.path().join("resume.json");
+    let mut occ = Occ::start(
+        dir.path(),
+        "resume",
+        &[
+            "replay",
+            graph.to_str().unwrap(),
+            "--log",
+            log.to_str().unwrap(),
+            "--pace",
+            "lockstep",
+            "--json",
+            json.to_str().unwrap(),
+        ],
+        false,
+    );
+    let stages = occ.wait_ready();
+    std::thread::sleep(Duration::from_millis(700));
+    let ingest = stages["occ-ingest"];
+    assert!(
+        !ended(ingest, "occ-ingest"),
+        "ingest finished before it could be killed"
+    );
+    signal(ingest, libc::SIGKILL);
+    let done = occ.finish();
+    done.assert_success("the lock-step replay with a killed ingest");
+    assert_no_shm(&g.prefix);
+    let report = read_report(&json);
+    assert!(
+        stage_field(&report, "ingest", "restarts") >= 1,
+        "no restart of ingest: {report}"
+    );
+    assert!(
+        !done.stderr.contains("no credit in time"),
+        "the resumed ingest waited out a credit:\n{}",
+        done.stderr
+    );
+    assert!(
+        done.stderr
+            .contains("resumes after the last sweep published"),
+        "the restart did not resume:\n{}",
+        done.stderr
+    );
+    let killed = read_recording(&g.recording);
+    // nothing lost, nothing sent twice: the recording is the clean run's
+    assert_eq!(count(&killed, TOPIC_PLAN), sweeps, "one plan per sweep");
+    assert_same_recordings(&clean, &killed);
 }
 
 #[test]

@@ -20,6 +20,11 @@
 //!   `--credit-timeout-ms` (it crashed and lost a sweep) is passed over, with a warning and a
 //!   count, so that a restart does not deadlock the replay.
 //! - In `--clock log` the stage's log clock is advanced to each sweep's time as it is published.
+//! - A restart resumes (`--resume-after-ns T --resume-sweep-id N`, which the supervisor passes
+//!   from the last sweep the killed process stamped): sweeps at or before sensor time `T` are
+//!   skipped, the first one published is sweep `N`, and in lock-step the credits start as if
+//!   every earlier sweep were done. Nothing the dead process sent is sent again, and nothing
+//!   is skipped.
 //!
 //! Reading (decompressing a log, raycasting the simulator) runs on a source thread that hands
 //! sweeps over through a bounded channel, so the stage loop keeps its heartbeats.
@@ -128,6 +133,13 @@ pub struct IngestArgs {
     /// Lock-step: how long to wait for one credit before passing a silent node over.
     #[arg(long, default_value_t = 10_000)]
     pub credit_timeout_ms: u64,
+    /// A restart: skip the source's sweeps at or before this sensor time (ns), the last one
+    /// the previous process published (with `--resume-sweep-id`; the supervisor passes both).
+    #[arg(long, requires = "resume_sweep_id")]
+    pub resume_after_ns: Option<i64>,
+    /// A restart: the sweep id (and sequence) of the first sweep this process publishes.
+    #[arg(long, requires = "resume_after_ns")]
+    pub resume_sweep_id: Option<u64>,
 }
 
 /// Lock-step credits: the highest sweep each credit node has stamped.
@@ -152,6 +164,8 @@ struct CreditNode {
 
 impl Credits {
     fn open(ctx: &StageContext, args: &IngestArgs) -> Result<Option<Self>, StageError> {
+        // a resumed ingest: every sweep before the first it publishes is taken as done
+        let done = args.resume_sweep_id.unwrap_or(0);
         if args.pace != Pace::Lockstep {
             return Ok(None);
         }
@@ -173,7 +187,7 @@ impl Credits {
                 Ok(CreditNode {
                     name: name.clone(),
                     stamps,
-                    done: 0,
+                    done,
                 })
             })
             .collect::<Result<Vec<_>, StageError>>()?;
@@ -400,6 +414,8 @@ pub struct IngestStage {
     pacer: Pacer,
     credits: Option<Credits>,
     sequence: u64,
+    /// Started with `--resume-sweep-id`: a source with nothing left is done, not empty.
+    resumed: bool,
     dropped_points_total: u64,
 }
 
@@ -447,11 +463,17 @@ impl Stage for IngestStage {
                 let reader = occ_log::LogReader::open(&path, &topics)
                     .map_err(|e| StageError::config("--log", e))?;
                 tracing::info!(log = %path.display(), sweeps = reader.cloud_count(), pace = %args.pace, points_topic = %topics.points, sensor_frame = %topics.sensor_frame, "replaying");
+                let after_ns = args.resume_after_ns;
                 spawn_source(
                     "log",
                     move |out| {
                         let mut warned = false;
                         for item in reader.sweeps() {
+                            if let (Ok(s), Some(after)) = (&item, after_ns)
+                                && s.time_ns <= after
+                            {
+                                continue;
+                            }
                             let item = item.map(|s| from_log(&reader, s, setting_m, &mut warned));
                             if !out.emit(item.map_err(|e| e.to_string())) {
                                 return;
@@ -464,11 +486,15 @@ impl Stage for IngestStage {
             SourceKind::Sim => {
                 let mut world = sim_source(&args)?;
                 tracing::info!(scenario = %args.scenario, seed = args.seed, duration_s = args.duration_s, sweeps = world.total_sweeps(), pace = %args.pace, "simulating");
+                let after_ns = args.resume_after_ns;
                 spawn_source(
                     "sim",
                     move |out| {
                         let mounted_m = world.base_from_sensor().translation.vector.z;
                         while let Some(s) = world.next_sweep() {
+                            if after_ns.is_some_and(|after| s.time_ns <= after) {
+                                continue;
+                            }
                             let sweep = SourceSweep {
                                 time_ns: s.time_ns,
                                 points_sensor: s.points_sensor,
@@ -500,6 +526,13 @@ impl Stage for IngestStage {
         if let Some(c) = &credits {
             tracing::info!(credit_from = ?args.credit_from, window = c.window, "lock-step");
         }
+        if let (Some(after_ns), Some(first)) = (args.resume_after_ns, args.resume_sweep_id) {
+            tracing::warn!(
+                after_ns,
+                first_sweep_id = first,
+                "resuming after the last sweep the previous process published"
+            );
+        }
         Ok(Self {
             publisher,
             max_points: args.max_points,
@@ -508,7 +541,8 @@ impl Stage for IngestStage {
             pending: None,
             pacer: Pacer::new(args.pace),
             credits,
-            sequence: 0,
+            sequence: args.resume_sweep_id.unwrap_or(0),
+            resumed: args.resume_sweep_id.is_some(),
             dropped_points_total: 0,
         })
     }
@@ -526,7 +560,7 @@ impl Stage for IngestStage {
                 Err(RecvTimeoutError::Timeout) => return Ok(Step::Idle),
                 // A source that ends before its first sweep leaves nothing to flag as the
                 // end of the log: the others would wait for it forever.
-                Err(RecvTimeoutError::Disconnected) if self.sequence == 0 => {
+                Err(RecvTimeoutError::Disconnected) if self.sequence == 0 && !self.resumed => {
                     return Err(StageError::config(
                         "--log",
                         "the source ended without one usable sweep (every cloud empty, \

@@ -96,3 +96,101 @@ fn a_missing_log_is_a_configuration_error() {
     assert_eq!(status.code(), Some(i32::from(occ_stage::EXIT_CONFIG)));
     assert_no_remnants(&prefix);
 }
+
+/// Runs `occ-ingest` on the 1 s simulated drive at 4x with `extra` flags; every frame it
+/// published as `(sweep_id, sensor_time_ns)`, and its exit code.
+fn simulated_run(tag: &str, extra: &[&str]) -> (Vec<(u64, i64)>, Option<i32>) {
+    let prefix = format!("oing_{tag}_{}_", std::process::id());
+    let transport = Transport::new(&TransportConfig::new(prefix.clone()), "test").expect("node");
+    let spec = sweep_spec("sweep", 4096, "h1", DEFAULT_EDGE_SUBSCRIBERS);
+    let sub = transport
+        .subscriber::<SweepHeader>(&spec)
+        .expect("subscriber");
+    let mut child = Command::new(INGEST)
+        .args([
+            "--prefix",
+            &prefix,
+            "--node",
+            "ingest",
+            "--graph-hash",
+            "h1",
+        ])
+        .args(["--source", "sim", "--duration", "1s", "--pace", "x4.0"])
+        .args(["--max-points", "4096"])
+        .args(extra)
+        .spawn()
+        .expect("spawn occ-ingest");
+    let mut frames = Vec::new();
+    let mut status = None;
+    for _ in 0..300 {
+        if let Some(s) = sub
+            .receive_timeout(Duration::from_millis(20))
+            .expect("receive")
+        {
+            let h = *s.header();
+            assert_eq!(h.frame.sweep_id, h.frame.sequence);
+            frames.push((h.frame.sweep_id, h.frame.sensor_time_ns));
+        } else if let Some(exit) = child.try_wait().expect("try_wait") {
+            status = Some(exit);
+            break;
+        }
+    }
+    let status = match status {
+        Some(s) => s,
+        None => child.wait().expect("wait"),
+    };
+    drop(sub);
+    drop(transport);
+    assert_no_remnants(&prefix);
+    (frames, status.code())
+}
+
+#[test]
+fn a_resumed_ingest_starts_after_the_sweep_it_is_given() {
+    let (all, code) = simulated_run("full", &[]);
+    assert_eq!(code, Some(0));
+    assert!(all.len() >= 8, "{all:?}");
+    let (id, time) = all[4];
+    let resume = [
+        "--resume-after-ns".to_string(),
+        time.to_string(),
+        "--resume-sweep-id".to_string(),
+        (id + 1).to_string(),
+    ];
+    let resume: Vec<&str> = resume.iter().map(String::as_str).collect();
+    let (rest, code) = simulated_run("resumed", &resume);
+    assert_eq!(code, Some(0));
+    // the same sweeps under the same ids, from the one after the given sweep
+    let expected: Vec<(u64, i64)> = all.iter().copied().filter(|&(i, _)| i > id).collect();
+    assert_eq!(rest.first(), expected.first(), "{rest:?}");
+    assert!(
+        rest.iter().all(|f| expected.contains(f)),
+        "{rest:?} against {expected:?}"
+    );
+    // resumed after the last sweep: nothing is left, and that is a clean end
+    let (last_id, last_time) = *all.last().unwrap();
+    let (nothing, code) = simulated_run(
+        "done",
+        &[
+            "--resume-after-ns",
+            &last_time.to_string(),
+            "--resume-sweep-id",
+            &(last_id + 1).to_string(),
+        ],
+    );
+    assert_eq!((nothing.len(), code), (0, Some(0)), "{nothing:?}");
+    // the two flags come together: one alone is a configuration error
+    let status = Command::new(INGEST)
+        .args([
+            "--prefix",
+            "oing_half_",
+            "--node",
+            "ingest",
+            "--source",
+            "sim",
+        ])
+        .args(["--resume-after-ns", "5"])
+        .status()
+        .expect("run occ-ingest");
+    assert_eq!(status.code(), Some(i32::from(occ_stage::EXIT_CONFIG)));
+}

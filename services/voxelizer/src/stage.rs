@@ -7,7 +7,8 @@
 //! with a [`TensorHeader`]: dtype, shape, the grid's `grid_from_sensor`, and the lineage
 //! (`sweep_id`, `sensor_time_ns`, `ingest_mono_ns`, flags) of the sweep. The flag
 //! [`FrameFlags::PARTIAL_HISTORY`] is added while the history is not yet full. After the sweep
-//! flagged [`FrameFlags::END_OF_LOG`] the stage is done.
+//! flagged [`FrameFlags::END_OF_LOG`] the stage is done. A sweep with the id of the newest one
+//! taken (a restarted ingest that sent it again) is ignored and counted as discarded.
 
 use std::time::Duration;
 
@@ -80,6 +81,8 @@ pub struct VoxelizerStage {
     grid_from_sensor: [f32; 12],
     sequence: u64,
     points: Vec<[f32; 3]>,
+    /// The id of the newest sweep taken: the same id again is a repeat, ignored.
+    newest_sweep_id: Option<u64>,
 }
 
 impl Stage for VoxelizerStage {
@@ -119,6 +122,7 @@ impl Stage for VoxelizerStage {
             grid_from_sensor,
             sequence: 0,
             points: Vec::new(),
+            newest_sweep_id: None,
         })
     }
 
@@ -139,6 +143,17 @@ impl Stage for VoxelizerStage {
         // the sweep's memory goes back to ingest before the output is produced
         drop(sample);
         let sweep_id = header.frame.sweep_id;
+        if self.newest_sweep_id == Some(sweep_id) {
+            // A restarted ingest resumes after the last sweep it stamped; one it sent but
+            // had not stamped yet when it died comes again, and is voxelized once.
+            tracing::warn!(
+                sweep_id,
+                "the newest sweep came again (a restarted source); ignored"
+            );
+            ctx.record_discarded(1);
+            return Ok(Step::Continue);
+        }
+        self.newest_sweep_id = Some(sweep_id);
         if let Err(e) = self.voxelizer.push(
             sweep_id,
             header.frame.sensor_time_ns,

@@ -148,6 +148,11 @@ struct Slot {
     last_exit: Option<ExitInfo>,
     stop_escalation: Option<StopEscalation>,
     last_status: Option<StageStatus>,
+    /// An ingest node run from occ's own binary: the last sweep it stamped (what it
+    /// published), passed to its restart as `--resume-after-ns` / `--resume-sweep-id`.
+    last_published: Option<occ_msg::FrameHeader>,
+    /// Whether `binary` is occ's own stage binary (the derived flags are its own).
+    own_binary: bool,
 }
 
 /// Supervises one graph's stage processes.
@@ -187,13 +192,17 @@ fn ns_to_ms(ns: i64) -> u64 {
     u64::try_from(ns / NS_PER_MS).unwrap_or(0)
 }
 
-/// [`crate::stage_flags`] for occ's own stage binaries: those whose file is named
-/// `occ-<kind>`; a tool or a test double resolved instead gets none.
-fn derived_flags(graph: &Graph, node: &Node, binary: &std::path::Path) -> Vec<String> {
-    let own = binary
+/// Whether `binary` is occ's own stage binary for `node`: its file is named `occ-<kind>`.
+fn is_own_binary(node: &Node, binary: &std::path::Path) -> bool {
+    binary
         .file_name()
-        .is_some_and(|f| f.to_string_lossy() == node.kind.default_binary());
-    if own {
+        .is_some_and(|f| f.to_string_lossy() == node.kind.default_binary())
+}
+
+/// [`crate::stage_flags`] for occ's own stage binaries; a tool or a test double resolved
+/// instead gets none.
+fn derived_flags(graph: &Graph, node: &Node, binary: &std::path::Path) -> Vec<String> {
+    if is_own_binary(node, binary) {
         crate::stage_flags(graph, node)
     } else {
         Vec::new()
@@ -220,6 +229,8 @@ impl Supervisor {
                 node: node.clone(),
                 binary: binaries.resolve(node),
                 flags: derived_flags(graph, node, &binaries.resolve(node)),
+                own_binary: is_own_binary(node, &binaries.resolve(node)),
+                last_published: None,
                 child: None,
                 watcher: None,
                 state: StageRunState::Pending,
@@ -318,15 +329,23 @@ impl Supervisor {
         Ok(())
     }
 
-    /// Feed every stamp that arrived into the latency recorder.
+    /// Feed every stamp that arrived into the latency recorder; an ingest node's stamps also
+    /// say the last sweep it published.
     fn drain_stamps(&mut self) {
-        for (slot, sub) in self.slots.iter().zip(&self.stamps) {
+        for (slot, sub) in self.slots.iter_mut().zip(&self.stamps) {
             let Some(sub) = sub else { continue };
             let input = slot.node.inputs.first().map(|e| e.service.as_str());
             loop {
                 match sub.try_receive() {
                     Ok(Some(sample)) => {
                         let s = *sample.header();
+                        if slot.node.kind == occ_graph::NodeKind::Ingest
+                            && slot
+                                .last_published
+                                .is_none_or(|f| s.frame.sweep_id >= f.sweep_id)
+                        {
+                            slot.last_published = Some(s.frame);
+                        }
                         self.latency.record(&Stamp {
                             stage: &slot.node.name,
                             input,
@@ -613,6 +632,19 @@ impl Supervisor {
             c.arg("--iceoryx-root").arg(root);
         }
         c.args(&slot.flags).args(&node.args).stdin(Stdio::null());
+        // A restarted ingest resumes after the last sweep it published (occ-ingest's
+        // `--resume-after-ns`); the first start, and a binary not occ's, get nothing.
+        if slot.restarts > 0
+            && slot.own_binary
+            && node.kind == occ_graph::NodeKind::Ingest
+            && let Some(last) = slot.last_published
+        {
+            tracing::warn!(node = %node.name, after_sweep_id = last.sweep_id, "the restart resumes after the last sweep published");
+            c.arg("--resume-after-ns")
+                .arg(last.sensor_time_ns.to_string())
+                .arg("--resume-sweep-id")
+                .arg(last.sweep_id.saturating_add(1).to_string());
+        }
         if let Some(filter) = &self.stage_log {
             c.env("RUST_LOG", filter);
         }
@@ -703,13 +735,17 @@ impl Supervisor {
         Self::drain_status(slot);
         slot.watcher = None;
         tracing::info!(node = %node, "killed and reaped");
-        // a killed process leaves its iceoryx2 resources behind
+        // what it stamped before it was killed, then the iceoryx2 resources it left behind
+        self.drain_stamps();
         self.cleanup_dead()
     }
 
     /// Book a failure of stage `i` (already reaped): either schedule a restart (state
     /// `Backoff`) or return the error that stops the graph.
     fn after_failure(&mut self, i: usize, reason: FailureReason) -> Result<(), SuperviseError> {
+        // the stamps the dead stage sent before it died, before its resources are cleaned
+        // up: an ingest's last one is where its restart resumes
+        self.drain_stamps();
         self.cleanup_dead()?;
         let now = self.clock.now_ns();
         let slot = &mut self.slots[i];
