@@ -392,6 +392,30 @@ impl Occ {
     }
 }
 
+/// Starts `occ replay` of `g` (written to `dir/<tag>.toml`) on `log`, with `extra` flags,
+/// its latency report going to `dir/<tag>.json`; the process and the report's path.
+fn start_replay(
+    dir: &Path,
+    g: &GraphFile,
+    log: &Path,
+    extra: &[&str],
+    verbose: bool,
+) -> (Occ, PathBuf) {
+    let tag = g.tag.as_str();
+    let graph = g.write(dir, &format!("{tag}.toml"));
+    let json = dir.join(format!("{tag}.json"));
+    let mut args = vec![
+        "replay",
+        graph.to_str().unwrap(),
+        "--log",
+        log.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    (Occ::start(dir, tag, &args, verbose), json)
+}
+
 impl Drop for Occ {
     fn drop(&mut self) {
         if matches!(self.child.try_wait(), Ok(None)) {
@@ -644,23 +668,7 @@ fn a_killed_ingest_resumes_after_its_last_sweep_and_the_recording_is_unchanged()
     assert_eq!(count(&clean, TOPIC_PLAN), sweeps, "one plan per sweep");
 
     let g = GraphFile::replay("resume", "realtime", dir.path().join("resume_killed.mcap"));
-    let graph = g.write(dir.path(), "resume.toml");
-    let json = dir.path().join("resume.json");
-    let mut occ = Occ::start(
-        dir.path(),
-        "resume",
-        &[
-            "replay",
-            graph.to_str().unwrap(),
-            "--log",
-            log.to_str().unwrap(),
-            "--pace",
-            "lockstep",
-            "--json",
-            json.to_str().unwrap(),
-        ],
-        false,
-    );
+    let (mut occ, json) = start_replay(dir.path(), &g, &log, &["--pace", "lockstep"], false);
     let stages = occ.wait_ready();
     std::thread::sleep(Duration::from_millis(700));
     let ingest = stages["occ-ingest"];
@@ -773,21 +781,7 @@ fn a_killed_stage_is_restarted_and_the_graph_continues() {
     let times = sweep_times(&log);
     let recording = dir.path().join("crash.mcap");
     let g = GraphFile::replay("crash", "realtime", recording.clone());
-    let graph = g.write(dir.path(), "crash.toml");
-    let json = dir.path().join("crash.json");
-    let mut occ = Occ::start(
-        dir.path(),
-        "crash",
-        &[
-            "replay",
-            graph.to_str().unwrap(),
-            "--log",
-            log.to_str().unwrap(),
-            "--json",
-            json.to_str().unwrap(),
-        ],
-        false,
-    );
+    let (mut occ, json) = start_replay(dir.path(), &g, &log, &[], false);
     let stages = occ.wait_ready();
     std::thread::sleep(Duration::from_millis(500));
     signal(stages["occ-voxelizer"], libc::SIGKILL);
@@ -841,21 +835,7 @@ fn a_hung_stage_is_detected_by_its_missed_heartbeats() {
     let log = simulate(dir.path());
     let g = GraphFile::replay("hang", "realtime", dir.path().join("hang.mcap"))
         .with("scorer", "heartbeat_timeout_ms = 500");
-    let graph = g.write(dir.path(), "hang.toml");
-    let json = dir.path().join("hang.json");
-    let mut occ = Occ::start(
-        dir.path(),
-        "hang",
-        &[
-            "replay",
-            graph.to_str().unwrap(),
-            "--log",
-            log.to_str().unwrap(),
-            "--json",
-            json.to_str().unwrap(),
-        ],
-        true,
-    );
+    let (mut occ, json) = start_replay(dir.path(), &g, &log, &[], true);
     let stages = occ.wait_ready();
     std::thread::sleep(Duration::from_millis(500));
     // stopped, the scorer neither works nor heartbeats; the supervisor SIGKILLs it
