@@ -744,9 +744,21 @@ fn killing_the_supervisor_leaves_no_orphan() {
 
     let mut occ = Occ::start(dir.path(), "orphan_1", &["run", graph], false);
     let stages = occ.wait_ready();
+    let files = shm_files(&g.prefix);
+    assert!(!files.is_empty(), "the graph runs in /dev/shm");
+    // every file of the running graph is the user's alone, iceoryx2's management file
+    // (created 0666) included
+    for name in &files {
+        use std::os::unix::fs::PermissionsExt;
+        let Ok(meta) = std::fs::metadata(Path::new("/dev/shm").join(name)) else {
+            continue; // removed meanwhile
+        };
+        let mode = meta.permissions().mode() & 0o777;
+        assert_eq!(mode & 0o077, 0, "{name} is {mode:o}");
+    }
     assert!(
-        !shm_files(&g.prefix).is_empty(),
-        "the graph runs in /dev/shm"
+        files.iter().any(|n| n.ends_with(".global_mgmt")),
+        "no management file among {files:?}"
     );
     occ.child.kill().expect("SIGKILL occ");
     occ.child.wait().expect("reap occ");

@@ -479,8 +479,14 @@ impl Supervisor {
         let lock = crate::prefix_lock::PrefixLock::acquire(&self.config.prefix)?;
         tracing::debug!(path = %lock.path().display(), "transport prefix locked");
         self.cleanup_dead()?;
+        // iceoryx2 makes the prefix's management file 0666: another user's one is refused
+        // before the node opens it, and ours is made 0600 once the node has created it
+        occ_transport::secure_global_mgmt(&self.config)
+            .map_err(self.transport_err("check the prefix's management file"))?;
         let transport = Transport::new(&self.config, "occ-supervisor")
             .map_err(self.transport_err("open the supervisor's node"))?;
+        occ_transport::secure_global_mgmt(&self.config)
+            .map_err(self.transport_err("make the prefix's management file private"))?;
         // held from here until stop (an early return above drops it)
         self.prefix_lock = Some(lock);
         self.transport = Some(transport);

@@ -162,6 +162,14 @@ pub enum TransportError {
         /// iceoryx2's reason.
         cause: String,
     },
+    /// A prefix's iceoryx2 management file is another user's, or cannot be made private.
+    #[error("{}: {reason}", path.display())]
+    ManagementFile {
+        /// The file (`/dev/shm/<prefix><hash>_node.<version>.global_mgmt`).
+        path: std::path::PathBuf,
+        /// What is wrong with it.
+        reason: String,
+    },
     /// An I/O failure in the benchmark's Unix-socket comparison or its threads.
     #[error("benchmark failed: {cause}")]
     Bench {

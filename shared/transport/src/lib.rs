@@ -71,6 +71,7 @@ pub use error::TransportError;
 pub use header::{PAYLOAD_ALIGN, WireHeader};
 pub use node::{
     CleanupReport, Transport, TransportConfig, cleanup_dead_nodes, remove_graph_remnants,
+    secure_global_mgmt,
 };
 pub use pubsub::{Loan, Publisher, Received, Subscriber};
 pub use spec::{

@@ -166,6 +166,72 @@ pub fn cleanup_dead_nodes(config: &TransportConfig) -> Result<CleanupReport, Tra
     Ok(report)
 }
 
+/// Where POSIX shared memory lives on Linux, and so iceoryx2's per-prefix management segment.
+const SHM_DIR: &str = "/dev/shm";
+
+/// Whether `name` is iceoryx2 0.10's global management segment of `prefix`:
+/// `<prefix><40 hex digits>_node.<version>.global_mgmt` (the digits hash iceoryx2's root;
+/// one file per iceoryx2 version that ran). A longer prefix that starts with `prefix` does
+/// not match.
+fn is_global_mgmt_of(name: &str, prefix: &str) -> bool {
+    let Some(rest) = name.strip_prefix(prefix) else {
+        return false;
+    };
+    let (hash, tail) = rest.split_at(rest.len().min(40));
+    hash.len() == 40
+        && hash.bytes().all(|b| b.is_ascii_hexdigit())
+        && tail.starts_with("_node.")
+        && tail.ends_with(".global_mgmt")
+}
+
+/// The files in `/dev/shm` that hold `config`'s prefix's global management segment.
+fn global_mgmt_files(config: &TransportConfig) -> Vec<std::path::PathBuf> {
+    std::fs::read_dir(SHM_DIR)
+        .map(|dir| {
+            dir.filter_map(Result::ok)
+                .filter(|e| is_global_mgmt_of(&e.file_name().to_string_lossy(), &config.prefix))
+                .map(|e| e.path())
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Makes the prefix's iceoryx2 management segment private to this user. iceoryx2 0.10
+/// creates it with mode 0666, so any local user could write its node counter, and a file
+/// another user created first under the prefix would stop the graph. A file owned by another
+/// user is refused with [`TransportError::ManagementFile`], naming the owner. The user's own
+/// file is set to 0600. Returns how many files were checked. The supervisor calls it before
+/// it opens its node (a file left by someone else) and right after (the file it created).
+pub fn secure_global_mgmt(config: &TransportConfig) -> Result<usize, TransportError> {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let me = unsafe { libc::geteuid() };
+    let files = global_mgmt_files(config);
+    for path in &files {
+        let fail = |reason: String| TransportError::ManagementFile {
+            path: path.clone(),
+            reason,
+        };
+        let meta = std::fs::symlink_metadata(path)
+            .map_err(|e| fail(format!("cannot read its owner: {e}")))?;
+        if meta.uid() != me {
+            return Err(fail(format!(
+                "owned by uid {}, not this user ({me}): another user's file blocks the transport prefix {:?}; remove it, or give the graph another [transport] prefix",
+                meta.uid(),
+                config.prefix
+            )));
+        }
+        if !meta.file_type().is_file() {
+            return Err(fail("not a regular file".into()));
+        }
+        if meta.permissions().mode() & 0o077 != 0 {
+            std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600))
+                .map_err(|e| fail(format!("cannot make it private (0600): {e}")))?;
+        }
+    }
+    Ok(files.len())
+}
+
 /// Remove what iceoryx2 keeps per prefix even when no node is left: its global management
 /// segment (a 16-byte node counter in `/dev/shm`). For the supervisor after a clean stop, so that
 /// nothing of the graph stays in shared memory. Returns whether something was removed.
@@ -191,4 +257,27 @@ pub fn remove_graph_remnants(config: &TransportConfig) -> Result<bool, Transport
         prefix: config.prefix.clone(),
         cause: format!("{e:?}"),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::is_global_mgmt_of;
+
+    #[test]
+    fn only_the_prefixs_own_management_file_matches() {
+        let hash = "9204dd183d1c4d8e1ff592a30766ffa6765aa8b5";
+        let name = format!("occ_demo_{hash}_node.0_10_0.global_mgmt");
+        assert!(is_global_mgmt_of(&name, "occ_demo_"));
+        // a shorter prefix that the name merely starts with
+        assert!(!is_global_mgmt_of(&name, "occ_"));
+        assert!(!is_global_mgmt_of(&name, "occ_demo_x"));
+        assert!(!is_global_mgmt_of(
+            &format!("occ_demo_{hash}_node.0_10_0.service"),
+            "occ_demo_"
+        ));
+        assert!(!is_global_mgmt_of(
+            "occ_demo_node.0_10_0.global_mgmt",
+            "occ_demo_"
+        ));
+    }
 }

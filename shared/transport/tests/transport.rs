@@ -614,3 +614,44 @@ fn handoff_of_22_5_mb() {
         r.bytes, r.iters, r.handoff_us_p50, r.handoff_us_p99, r.uds_copy_us_p50, r.uds_copy_us_p99
     );
 }
+
+#[test]
+fn the_management_file_is_made_private_and_another_users_is_refused() {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let prefix = format!("otr_mgmt_{}_", std::process::id());
+    let config = TransportConfig::new(prefix.clone());
+    let transport = Transport::new(&config, "mgmt").expect("node");
+    let file = std::fs::read_dir("/dev/shm")
+        .unwrap()
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .find(|p| {
+            let name = p.file_name().unwrap().to_string_lossy().into_owned();
+            name.starts_with(&prefix) && name.contains("_node.") && name.ends_with(".global_mgmt")
+        })
+        .expect("iceoryx2's management file of the prefix");
+    assert_eq!(occ_transport::secure_global_mgmt(&config).unwrap(), 1);
+    let meta = std::fs::metadata(&file).unwrap();
+    assert_eq!(
+        meta.permissions().mode() & 0o777,
+        0o600,
+        "{}",
+        file.display()
+    );
+    // A file another user owns is refused by name (only root can make one here).
+    if meta.uid() == 0 {
+        std::os::unix::fs::chown(&file, Some(12_345), None).unwrap();
+        let err = occ_transport::secure_global_mgmt(&config).unwrap_err();
+        let text = err.to_string();
+        assert!(
+            text.contains("owned by uid 12345") && text.contains(&prefix),
+            "{text}"
+        );
+        std::os::unix::fs::chown(&file, Some(0), None).unwrap();
+    } else {
+        eprintln!("not root: the foreign-owner case needs a second user and is not run");
+    }
+    drop(transport);
+    occ_transport::remove_graph_remnants(&config).expect("cleanup");
+    assert!(!file.exists(), "{}", file.display());
+}
