@@ -23,8 +23,8 @@
 //! - A restart resumes (`--resume-after-ns T --resume-sweep-id N`, which the supervisor passes
 //!   from the last sweep the killed process stamped): sweeps at or before sensor time `T` are
 //!   skipped, the first one published is sweep `N`, and in lock-step the credits start as if
-//!   every earlier sweep were done. Nothing the dead process sent is sent again, and nothing
-//!   is skipped.
+//!   every earlier sweep were done. Nothing is skipped; only a sweep that the dead process
+//!   sent but had not yet stamped comes again, and the voxelizer ignores that repeat.
 //!
 //! Reading (decompressing a log, raycasting the simulator) runs on a source thread that hands
 //! sweeps over through a bounded channel, so the stage loop keeps its heartbeats.
