@@ -3,7 +3,7 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::process::Command;
+use std::process::{Child, Command};
 use std::time::Duration;
 
 use occ_ingest::{DEFAULT_EDGE_SUBSCRIBERS, sweep_spec};
@@ -15,25 +15,7 @@ const INGEST: &str = env!("CARGO_BIN_EXE_occ-ingest");
 #[test]
 fn simulated_sweeps_arrive_in_order_until_end_of_log() {
     let prefix = format!("oing_sim_{}_", std::process::id());
-    let max_points = 4096; // below a sweep's size: truncation is exercised
-    let transport = Transport::new(&TransportConfig::new(prefix.clone()), "test").expect("node");
-    let spec = sweep_spec("sweep", max_points, "h1", DEFAULT_EDGE_SUBSCRIBERS);
-    let sub = transport
-        .subscriber::<SweepHeader>(&spec)
-        .expect("subscriber");
-    let mut child = Command::new(INGEST)
-        .args([
-            "--prefix",
-            &prefix,
-            "--node",
-            "ingest",
-            "--graph-hash",
-            "h1",
-        ])
-        .args(["--source", "sim", "--duration", "1s", "--pace", "x4.0"])
-        .args(["--max-points", &max_points.to_string()])
-        .spawn()
-        .expect("spawn occ-ingest");
+    let (transport, sub, mut child) = spawn_simulated(&prefix, &[]);
     let mut ids = Vec::new();
     let mut last = false;
     for _ in 0..300 {
@@ -45,7 +27,7 @@ fn simulated_sweeps_arrive_in_order_until_end_of_log() {
         };
         let h = *s.header();
         assert_eq!(h.frame.sweep_id, h.frame.sequence);
-        assert_eq!(h.points as usize, max_points);
+        assert_eq!(h.points as usize, MAX_POINTS);
         assert!(h.dropped_points > 0, "{h:?}");
         assert_eq!(s.payload().len(), h.payload_bytes());
         let rows = s.payload_f32().expect("f32");
@@ -97,29 +79,35 @@ fn a_missing_log_is_a_configuration_error() {
     assert_no_remnants(&prefix);
 }
 
-/// Runs `occ-ingest` on the 1 s simulated drive at 4x with `extra` flags; every frame it
-/// published as `(sweep_id, sensor_time_ns)`, and its exit code.
-fn simulated_run(tag: &str, extra: &[&str]) -> (Vec<(u64, i64)>, Option<i32>) {
-    let prefix = format!("oing_{tag}_{}_", std::process::id());
-    let transport = Transport::new(&TransportConfig::new(prefix.clone()), "test").expect("node");
-    let spec = sweep_spec("sweep", 4096, "h1", DEFAULT_EDGE_SUBSCRIBERS);
+/// Points a sweep keeps: below a simulated sweep's size, so truncation is exercised.
+const MAX_POINTS: usize = 4096;
+
+/// Subscribes to the sweep service under `prefix`, then starts `occ-ingest` on the 1 s
+/// simulated drive at 4x with `extra` flags.
+fn spawn_simulated(
+    prefix: &str,
+    extra: &[&str],
+) -> (Transport, occ_transport::Subscriber<SweepHeader>, Child) {
+    let transport = Transport::new(&TransportConfig::new(prefix), "test").expect("node");
+    let spec = sweep_spec("sweep", MAX_POINTS, "h1", DEFAULT_EDGE_SUBSCRIBERS);
     let sub = transport
         .subscriber::<SweepHeader>(&spec)
         .expect("subscriber");
-    let mut child = Command::new(INGEST)
-        .args([
-            "--prefix",
-            &prefix,
-            "--node",
-            "ingest",
-            "--graph-hash",
-            "h1",
-        ])
+    let child = Command::new(INGEST)
+        .args(["--prefix", prefix, "--node", "ingest", "--graph-hash", "h1"])
         .args(["--source", "sim", "--duration", "1s", "--pace", "x4.0"])
-        .args(["--max-points", "4096"])
+        .args(["--max-points", &MAX_POINTS.to_string()])
         .args(extra)
         .spawn()
         .expect("spawn occ-ingest");
+    (transport, sub, child)
+}
+
+/// Runs [`spawn_simulated`]; every frame it published as `(sweep_id, sensor_time_ns)`,
+/// and its exit code.
+fn simulated_run(tag: &str, extra: &[&str]) -> (Vec<(u64, i64)>, Option<i32>) {
+    let prefix = format!("oing_{tag}_{}_", std::process::id());
+    let (transport, sub, mut child) = spawn_simulated(&prefix, extra);
     let mut frames = Vec::new();
     let mut status = None;
     for _ in 0..300 {

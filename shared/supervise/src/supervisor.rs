@@ -199,16 +199,6 @@ fn is_own_binary(node: &Node, binary: &std::path::Path) -> bool {
         .is_some_and(|f| f.to_string_lossy() == node.kind.default_binary())
 }
 
-/// [`crate::stage_flags`] for occ's own stage binaries; a tool or a test double resolved
-/// instead gets none.
-fn derived_flags(graph: &Graph, node: &Node, binary: &std::path::Path) -> Vec<String> {
-    if is_own_binary(node, binary) {
-        crate::stage_flags(graph, node)
-    } else {
-        Vec::new()
-    }
-}
-
 impl Supervisor {
     /// A supervisor for `graph`, its binaries found by `binaries`, its deadlines measured on
     /// `clock` (host-monotonic: `occ_clock::SystemMonotonicClock`). Starts nothing yet but the
@@ -225,22 +215,32 @@ impl Supervisor {
         let mut slots: Vec<Slot> = graph
             .topological_order()
             .into_iter()
-            .map(|node| Slot {
-                node: node.clone(),
-                binary: binaries.resolve(node),
-                flags: derived_flags(graph, node, &binaries.resolve(node)),
-                own_binary: is_own_binary(node, &binaries.resolve(node)),
-                last_published: None,
-                child: None,
-                watcher: None,
-                state: StageRunState::Pending,
-                restarts: 0,
-                hangs: 0,
-                spawned_ns: 0,
-                restart_at_ns: 0,
-                last_exit: None,
-                stop_escalation: None,
-                last_status: None,
+            .map(|node| {
+                let binary = binaries.resolve(node);
+                let own_binary = is_own_binary(node, &binary);
+                Slot {
+                    node: node.clone(),
+                    binary,
+                    // occ's own stage binaries get the flags derived from the graph file; a tool or
+                    // a test double resolved instead gets none
+                    flags: if own_binary {
+                        crate::stage_flags(graph, node)
+                    } else {
+                        Vec::new()
+                    },
+                    own_binary,
+                    last_published: None,
+                    child: None,
+                    watcher: None,
+                    state: StageRunState::Pending,
+                    restarts: 0,
+                    hangs: 0,
+                    spawned_ns: 0,
+                    restart_at_ns: 0,
+                    last_exit: None,
+                    stop_escalation: None,
+                    last_status: None,
+                }
             })
             .collect();
         // In lock-step every stage paces the replay: nothing is real-time, and a stage
