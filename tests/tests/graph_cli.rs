@@ -20,7 +20,9 @@ use std::time::Duration;
 
 use occ_clock::Stopwatch;
 use occ_log::{LogReader, LogTopics};
-use occ_recorder::{TOPIC_LATENCY, TOPIC_OCCUPANCY, TOPIC_PLAN};
+use occ_recorder::{
+    TOPIC_COST, TOPIC_FREESPACE, TOPIC_LATENCY, TOPIC_METRICS, TOPIC_OCCUPANCY, TOPIC_PLAN,
+};
 use occ_tests::{STAGE_BINARIES, bin, require_stage_binaries, shm_files};
 
 /// Longest any single `occ` command may take before the test kills it and fails.
@@ -658,48 +660,126 @@ fn assert_same_recordings(a: &Recording, b: &Recording) {
     }
 }
 
-#[test]
-fn a_killed_ingest_resumes_after_its_last_sweep_and_the_recording_is_unchanged() {
+/// A lock-step replay of a 12 s log in which `node` (binary `occ-<node>`) is SIGKILLed
+/// 0.7 s after the graph is ready, and a clean run of the same log.
+struct KilledRun {
+    clean: Recording,
+    killed: Recording,
+    done: Finished,
+    report: serde_json::Value,
+    sweeps: usize,
+}
+
+fn lockstep_with_a_kill(node: &str) -> KilledRun {
     require_stage_binaries();
     let dir = tempfile::tempdir().unwrap();
     let log = simulate_for(dir.path(), "resume.mcap", 12);
     let sweeps = sweep_times(&log).len();
-    let (_, clean, _) = lockstep_replay(dir.path(), &log, "resume_clean", None);
+    let (_, clean, _) = lockstep_replay(dir.path(), &log, &format!("{node}_clean"), None);
     assert_eq!(count(&clean, TOPIC_PLAN), sweeps, "one plan per sweep");
 
-    let g = GraphFile::replay("resume", "realtime", dir.path().join("resume_killed.mcap"));
+    let g = GraphFile::replay(
+        &format!("{node}_killed"),
+        "realtime",
+        dir.path().join(format!("{node}_killed.mcap")),
+    );
     let (mut occ, json) = start_replay(dir.path(), &g, &log, &["--pace", "lockstep"], false);
     let stages = occ.wait_ready();
     std::thread::sleep(Duration::from_millis(700));
-    let ingest = stages["occ-ingest"];
+    let binary = format!("occ-{node}");
+    let pid = stages[binary.as_str()];
     assert!(
-        !ended(ingest, "occ-ingest"),
-        "ingest finished before it could be killed"
+        !ended(pid, &binary),
+        "{binary} finished before it could be killed"
     );
-    signal(ingest, libc::SIGKILL);
+    signal(pid, libc::SIGKILL);
     let done = occ.finish();
-    done.assert_success("the lock-step replay with a killed ingest");
+    done.assert_success(&format!("the lock-step replay with a killed {node}"));
     assert_no_shm(&g.prefix);
     let report = read_report(&json);
     assert!(
-        stage_field(&report, "ingest", "restarts") >= 1,
-        "no restart of ingest: {report}"
+        stage_field(&report, node, "restarts") >= 1,
+        "no restart of {node}: {report}"
+    );
+    KilledRun {
+        clean,
+        killed: read_recording(&g.recording),
+        done,
+        report,
+        sweeps,
+    }
+}
+
+/// Kills `node` in the middle of a lock-step replay: its restart resumes (`resumed` is in
+/// the log), no credit waits out its timeout, and the recording is the clean run's.
+fn assert_exact_restart(node: &str, resumed: &str) {
+    let run = lockstep_with_a_kill(node);
+    let stderr = &run.done.stderr;
+    assert!(
+        !stderr.contains("no credit in time"),
+        "the restarted {node} left a credit to its timeout:\n{stderr}"
     );
     assert!(
-        !done.stderr.contains("no credit in time"),
-        "the resumed ingest waited out a credit:\n{}",
-        done.stderr
+        stderr.contains(resumed),
+        "the restart of {node} did not resume:\n{stderr}"
     );
-    assert!(
-        done.stderr
-            .contains("resumes after the last sweep published"),
-        "the restart did not resume:\n{}",
-        done.stderr
-    );
-    let killed = read_recording(&g.recording);
+    for chain in entries(&run.report, "chains") {
+        assert_eq!(chain["drops"], 0, "a chain lost sweeps: {chain}");
+    }
     // nothing lost, nothing sent twice: the recording is the clean run's
-    assert_eq!(count(&killed, TOPIC_PLAN), sweeps, "one plan per sweep");
-    assert_same_recordings(&clean, &killed);
+    assert_eq!(
+        count(&run.killed, TOPIC_PLAN),
+        run.sweeps,
+        "one plan per sweep"
+    );
+    assert_same_recordings(&run.clean, &run.killed);
+}
+
+#[test]
+fn a_killed_ingest_resumes_after_its_last_sweep_and_the_recording_is_unchanged() {
+    assert_exact_restart("ingest", "resumes after the last sweep published");
+}
+
+#[test]
+fn a_killed_voxelizer_rebuilds_its_history_and_the_recording_is_unchanged() {
+    assert_exact_restart("voxelizer", "resumes after the last input finished");
+}
+
+#[test]
+fn a_killed_forecaster_gets_its_input_again_and_the_recording_is_unchanged() {
+    assert_exact_restart("forecaster", "resumes after the last input finished");
+}
+
+#[test]
+fn a_killed_scorer_gets_its_input_again_and_the_recording_is_unchanged() {
+    assert_exact_restart("scorer", "resumes after the last input finished");
+}
+
+#[test]
+fn a_killed_critic_loses_its_window_loudly_and_nothing_else() {
+    let run = lockstep_with_a_kill("critic");
+    let stderr = &run.done.stderr;
+    assert!(
+        stderr.contains("resumes after the last input finished")
+            && stderr.contains("the evaluations the previous process still held are lost"),
+        "the critic's restart did not say what it lost:\n{stderr}"
+    );
+    assert!(
+        !stderr.contains("no credit in time"),
+        "the restarted critic left a credit to its timeout:\n{stderr}"
+    );
+    // the planning chain is untouched: forecasts and plans are the clean run's
+    for topic in [TOPIC_OCCUPANCY, TOPIC_COST, TOPIC_PLAN] {
+        assert_eq!(run.killed[topic], run.clean[topic], "{topic} differs");
+    }
+    // the window held at the kill is not evaluated: fewer metrics and freespace grids
+    for topic in [TOPIC_METRICS, TOPIC_FREESPACE] {
+        let (clean, killed) = (count(&run.clean, topic), count(&run.killed, topic));
+        assert!(
+            killed < clean,
+            "{topic}: {killed} messages after the kill, {clean} in the clean run"
+        );
+    }
 }
 
 #[test]

@@ -421,6 +421,9 @@ pub struct CriticSummary {
     pub pending: usize,
     /// Train mode: the mean loss over the evaluations with a gradient (`None` before any).
     pub mean_loss: Option<f64>,
+    /// The sweep ids of the first and the last forecast evaluated: what the means cover
+    /// (after a restart, only what this process evaluated).
+    pub covers: Option<(u64, u64)>,
 }
 
 impl CriticSummary {
@@ -470,6 +473,8 @@ impl CriticSummary {
             pending = self.pending,
             gradients = c.gradients,
             mean_loss = self.mean_loss.unwrap_or(f64::NAN),
+            covers_first_sweep_id = self.covers.map(|c| c.0),
+            covers_last_sweep_id = self.covers.map(|c| c.1),
             "critic summary (mean over horizons)"
         );
     }
@@ -544,6 +549,8 @@ pub struct OnlineCritic {
     /// every older forecast is resolved too.
     outbox: VecDeque<Outcome>,
     loss_sum: f64,
+    /// The first and the last evaluated forecast's sweep id.
+    covers: Option<(u64, u64)>,
     evaluator: ForecastEvaluator,
     ff_evaluator: FreespaceEvaluator,
     rays: Vec<Rays>,
@@ -585,6 +592,7 @@ impl OnlineCritic {
             metrics_every: config.metrics_every,
             outbox: VecDeque::new(),
             loss_sum: 0.0,
+            covers: None,
             evaluator: ForecastEvaluator::new(),
             ff_evaluator: FreespaceEvaluator::new(),
             rays: Vec::new(),
@@ -883,6 +891,11 @@ impl OnlineCritic {
                     match self.evaluate(&f, present) {
                         Ok(ev) => {
                             self.counters.evaluated += 1;
+                            let id = ev.forecast.sweep_id;
+                            self.covers =
+                                Some(self.covers.map_or((id, id), |(first, last)| {
+                                    (first.min(id), last.max(id))
+                                }));
                             if let Some(g) = &ev.gradient {
                                 self.counters.gradients += 1;
                                 self.loss_sum += g.loss;
@@ -972,6 +985,7 @@ impl OnlineCritic {
             report: self.run.report(),
             counters: self.counters,
             pending: self.pending.len(),
+            covers: self.covers,
             mean_loss: (self.counters.gradients > 0)
                 .then(|| self.loss_sum / self.counters.gradients as f64),
         }

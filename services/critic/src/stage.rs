@@ -181,6 +181,15 @@ impl Stage for CriticStage {
     type Args = CriticArgs;
 
     fn init(ctx: &mut StageContext, args: CriticArgs) -> Result<Self, StageError> {
+        if let Some(after) = ctx.args().resume_after_sweep {
+            // The window is not carried over: the forecasts the previous process held for
+            // their futures (up to the longest horizon's worth) are not evaluated, and this
+            // process's summary covers only what it evaluates (`occ eval` counts the loss).
+            tracing::warn!(
+                after_sweep_id = after,
+                "restarted: the evaluations the previous process still held are lost; the summary covers later forecasts only"
+            );
+        }
         if args.max_points == 0 || args.max_points as u64 > MAX_POINTS_LIMIT {
             return Err(StageError::config(
                 "--max-points",
@@ -220,13 +229,15 @@ impl Stage for CriticStage {
 
         let hash = ctx.args().graph_hash.clone();
         let (subs, depth) = (args.subscribers, args.queue_depth);
+        let (sweep_history, grid_history) = (ctx.args().sweep_history(), ctx.args().grid_history());
         let edge = |message: MessageType, service: &str| {
-            grid_edge_spec(message, service, &grid, &hash, subs, depth)
+            grid_edge_spec(message, service, &grid, &hash, subs, depth).with_history(grid_history)
         };
         let freespace_spec = edge(MessageType::Freespace, &args.freespace);
         let metrics_spec = edge(MessageType::Metrics, &args.metrics);
         let forecast_spec = edge(MessageType::Forecast, &args.forecast);
-        let sweep_spec = sweep_spec_depth(&args.sweep, args.max_points, &hash, subs, depth);
+        let sweep_spec = sweep_spec_depth(&args.sweep, args.max_points, &hash, subs, depth)
+            .with_history(sweep_history);
         let freespace = ctx.transport().publisher::<TensorHeader>(&freespace_spec)?;
         let metrics = ctx.transport().publisher::<TensorHeader>(&metrics_spec)?;
         let grad_occ = match &args.grad_occ {
@@ -271,6 +282,14 @@ impl Stage for CriticStage {
             metrics_sequence: 0,
             grad_sequence: 0,
         })
+    }
+    fn connect_outputs(&self) -> Result<(), StageError> {
+        self.freespace.update_connections()?;
+        self.metrics.update_connections()?;
+        if let Some(grad) = &self.grad_occ {
+            grad.update_connections()?;
+        }
+        Ok(())
     }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
@@ -345,6 +364,9 @@ impl CriticStage {
             evaluated = summary.counters.evaluated,
             discarded = summary.counters.discarded(),
             gradients = summary.counters.gradients,
+            covers_first_sweep_id = summary.covers.map(|c| c.0),
+            covers_last_sweep_id = summary.covers.map(|c| c.1),
+            resumed_after_sweep = ctx.args().resume_after_sweep,
             "end of log: final metrics published"
         );
         Ok(Step::Done)

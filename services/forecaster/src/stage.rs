@@ -127,7 +127,8 @@ impl Stage for ForecasterStage {
             &hash,
             args.subscribers,
             args.queue_depth,
-        );
+        )
+        .with_history(ctx.args().grid_history());
         let out_spec = grid_edge_spec(
             MessageType::Forecast,
             &args.forecast,
@@ -135,7 +136,8 @@ impl Stage for ForecasterStage {
             &hash,
             args.subscribers,
             args.queue_depth,
-        );
+        )
+        .with_history(ctx.args().grid_history());
         let output = ctx.transport().publisher::<TensorHeader>(&out_spec)?;
         let input = ctx.transport().subscriber::<TensorHeader>(&in_spec)?;
         let input_id = ctx.input();
@@ -165,6 +167,10 @@ impl Stage for ForecasterStage {
             out_len: 2 * t * l * w,
             sequence: 0,
         })
+    }
+    fn connect_outputs(&self) -> Result<(), StageError> {
+        self.output.update_connections()?;
+        Ok(())
     }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {

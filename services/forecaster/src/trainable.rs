@@ -192,7 +192,8 @@ impl TrainableBackend {
             (&args.grad_cost, MessageType::GradCost, args.cost_weight),
         ] {
             if let Some(service) = service {
-                let spec = grid_edge_spec(message, service, grid, &hash, subscribers, depth);
+                let spec = grid_edge_spec(message, service, grid, &hash, subscribers, depth)
+                    .with_history(ctx.args().grid_history());
                 let subscriber = ctx.transport().subscriber::<TensorHeader>(&spec)?;
                 grads.push(GradInput {
                     occupancy: message == MessageType::GradOcc,

@@ -520,7 +520,8 @@ impl Stage for IngestStage {
             &ctx.args().graph_hash,
             args.subscribers,
             args.queue_depth,
-        );
+        )
+        .with_history(ctx.args().sweep_history());
         let publisher = ctx.transport().publisher::<SweepHeader>(&spec)?;
         let credits = Credits::open(ctx, &args)?;
         if let Some(c) = &credits {
@@ -545,6 +546,10 @@ impl Stage for IngestStage {
             resumed: args.resume_sweep_id.is_some(),
             dropped_points_total: 0,
         })
+    }
+    fn connect_outputs(&self) -> Result<(), StageError> {
+        self.publisher.update_connections()?;
+        Ok(())
     }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {

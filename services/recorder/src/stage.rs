@@ -524,8 +524,10 @@ impl Stage for RecorderStage {
                 "the primary input is required",
             ));
         }
+        let grid_history = ctx.args().grid_history();
         let spec = |m, name: &str| {
             grid_edge_spec(m, name, &grid, &hash, args.subscribers, args.queue_depth)
+                .with_history(grid_history)
         };
         // the primary input first: its InputId(0) names the lineage stamps
         let forecast = ctx

@@ -487,6 +487,11 @@ impl Scorer {
         self.pose_history
     }
 
+    /// Whether the pose of sweep `sweep_id` is held.
+    pub fn has_pose(&self, sweep_id: u64) -> bool {
+        self.poses.contains_key(&sweep_id)
+    }
+
     /// The newest sweep id whose pose is held.
     pub fn newest_pose(&self) -> Option<u64> {
         self.poses.last_key_value().map(|(&id, _)| id)

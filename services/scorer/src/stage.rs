@@ -39,6 +39,7 @@ use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::Duration;
 
+use occ_clock::Stopwatch;
 use occ_geom::Grid;
 use occ_graph::{DEFAULT_MAX_POINTS, MessageType};
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
@@ -57,6 +58,11 @@ use crate::{
 /// Longest wait for a forecast in one step: short, so that the sweep queue (two deep) is
 /// drained often even while no forecast comes.
 const FORECAST_WAIT: Duration = Duration::from_millis(20);
+
+/// Lock-step: longest wait for the pose of a forecast's sweep (after a restart, the sweep
+/// edge's history may come after the forecast edge's); well inside the hang timeout, since
+/// no heartbeat goes out meanwhile.
+const LOCKSTEP_POSE_WAIT: Duration = Duration::from_millis(300);
 
 /// Planning failures (and, in train mode, frames without a gradient) are logged at WARN the
 /// first time and then once every this many.
@@ -395,8 +401,19 @@ impl ScorerStage {
     /// waiting forecasts (their future is gone with the old history), and an END_OF_LOG sweep
     /// is noted so that forecasts needing later sweeps are given up.
     fn drain_sweeps(&mut self, ctx: &mut StageContext) -> Result<usize, StageError> {
+        self.drain_sweeps_within(ctx, Duration::ZERO)
+    }
+
+    /// [`Self::drain_sweeps`], waiting at most `first_wait` for the first sweep.
+    fn drain_sweeps_within(
+        &mut self,
+        ctx: &mut StageContext,
+        first_wait: Duration,
+    ) -> Result<usize, StageError> {
         let mut drained = 0;
-        while let Some(sample) = ctx.receive(&self.sweep, self.sweep_id, Duration::ZERO)? {
+        let mut wait = first_wait;
+        while let Some(sample) = ctx.receive(&self.sweep, self.sweep_id, wait)? {
+            wait = Duration::ZERO;
             let header = *sample.header();
             drop(sample);
             let id = header.frame.sweep_id;
@@ -489,13 +506,16 @@ impl Stage for ScorerStage {
         })?;
         let hash = ctx.args().graph_hash.clone();
         let depth = args.queue_depth;
+        let (sweep_history, grid_history) = (ctx.args().sweep_history(), ctx.args().grid_history());
         let spec = |message: MessageType, service: &str| {
             grid_edge_spec(message, service, &grid, &hash, args.subscribers, depth)
+                .with_history(grid_history)
         };
         let forecast_spec = spec(MessageType::Forecast, &args.forecast);
         let plan_spec = spec(MessageType::Plan, &args.plan);
         let input_spec =
-            sweep_spec_depth(&args.sweep, args.max_points, &hash, args.subscribers, depth);
+            sweep_spec_depth(&args.sweep, args.max_points, &hash, args.subscribers, depth)
+                .with_history(sweep_history);
         let output = ctx.transport().publisher::<TensorHeader>(&plan_spec)?;
         let [t, l, w] = grid.forecast_shape();
         let train = match &args.grad_cost {
@@ -562,6 +582,13 @@ impl Stage for ScorerStage {
             negated: Vec::new(),
         })
     }
+    fn connect_outputs(&self) -> Result<(), StageError> {
+        self.output.update_connections()?;
+        if let Some(train) = &self.train {
+            train.output.update_connections()?;
+        }
+        Ok(())
+    }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
         // A step that took a sweep (or sent a waiting forecast's gradient) does not wait for
@@ -583,6 +610,22 @@ impl Stage for ScorerStage {
         self.drain_sweeps(ctx)?;
         let header = *sample.header();
         let sweep_id = header.frame.sweep_id;
+        if ctx.args().sweep_history() > 0 && !self.scorer.has_pose(sweep_id) {
+            // Lock-step: ingest sent this sweep before its forecast could exist. After a
+            // restart of this node the two edges' histories come in either order: wait
+            // (bounded) for the pose, so that the plan is the one the predecessor would
+            // have made.
+            let watch = Stopwatch::start();
+            while !self.scorer.has_pose(sweep_id) && watch.elapsed() < LOCKSTEP_POSE_WAIT {
+                self.drain_sweeps_within(ctx, LOCKSTEP_POSE_WAIT / 10)?;
+            }
+            if !self.scorer.has_pose(sweep_id) {
+                tracing::warn!(
+                    sweep_id,
+                    "lock-step: the forecast's sweep did not come; planned without its pose"
+                );
+            }
+        }
         if !self.warned_grid && header.grid_from_sensor != self.grid_from_sensor {
             self.warned_grid = true;
             tracing::warn!(

@@ -798,3 +798,11 @@ fn a_flat_cost_plans_the_prior_and_ties_never_go_to_a_random_draw() {
         })
     ));
 }
+
+#[test]
+fn the_sweep_edge_history_holds_the_poses_of_the_ego_state() {
+    // a restarted scorer rebuilds its ego state from the sweep edge's history
+    assert_eq!(occ_stage::edges::EGO_STATE_SWEEPS, crate::scorer::EGO_POSES);
+    let grid = Grid::profile(occ_geom::Profile::Cpu);
+    assert!(occ_stage::edges::restart_history_sweeps(&grid) >= crate::scorer::EGO_POSES);
+}

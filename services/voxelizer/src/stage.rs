@@ -7,8 +7,10 @@
 //! with a [`TensorHeader`]: dtype, shape, the grid's `grid_from_sensor`, and the lineage
 //! (`sweep_id`, `sensor_time_ns`, `ingest_mono_ns`, flags) of the sweep. The flag
 //! [`FrameFlags::PARTIAL_HISTORY`] is added while the history is not yet full. After the sweep
-//! flagged [`FrameFlags::END_OF_LOG`] the stage is done. A sweep with the id of the newest one
-//! taken (a restarted ingest that sent it again) is ignored and counted as discarded.
+//! flagged [`FrameFlags::END_OF_LOG`] the stage is done. A sweep already voxelized
+//! ([`Incoming::Replay`]: the newest one again from a restarted ingest, or after this node's
+//! own restart the sweeps its predecessor stacked, from the sweep edge's history) is not
+//! published again and counted as discarded; after a restart it rebuilds the history.
 
 use std::time::Duration;
 
@@ -18,7 +20,7 @@ use occ_msg::{DType, FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader, T
 use occ_stage::edges::{
     DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, grid_edge_spec, sweep_spec_depth,
 };
-use occ_stage::{InputId, Stage, StageContext, StageError, Step};
+use occ_stage::{Incoming, InputId, Stage, StageContext, StageError, Step};
 use occ_transport::{Publisher, ServiceSpec, Subscriber};
 
 use crate::Voxelizer;
@@ -81,8 +83,6 @@ pub struct VoxelizerStage {
     grid_from_sensor: [f32; 12],
     sequence: u64,
     points: Vec<[f32; 3]>,
-    /// The id of the newest sweep taken: the same id again is a repeat, ignored.
-    newest_sweep_id: Option<u64>,
 }
 
 impl Stage for VoxelizerStage {
@@ -97,7 +97,8 @@ impl Stage for VoxelizerStage {
             &hash,
             args.subscribers,
             args.queue_depth,
-        );
+        )
+        .with_history(ctx.args().sweep_history());
         let output_spec = grid_edge_spec(
             MessageType::BevInput,
             &args.bev_input,
@@ -105,7 +106,8 @@ impl Stage for VoxelizerStage {
             &hash,
             args.subscribers,
             args.queue_depth,
-        );
+        )
+        .with_history(ctx.args().grid_history());
         let output = ctx.transport().publisher::<TensorHeader>(&output_spec)?;
         let input = ctx.transport().subscriber::<SweepHeader>(&input_spec)?;
         let input_id = ctx.input();
@@ -122,14 +124,19 @@ impl Stage for VoxelizerStage {
             grid_from_sensor,
             sequence: 0,
             points: Vec::new(),
-            newest_sweep_id: None,
         })
+    }
+    fn connect_outputs(&self) -> Result<(), StageError> {
+        self.output.update_connections()?;
+        Ok(())
     }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
         let timeout = ctx.wait_budget().min(Duration::from_millis(100));
-        let Some(sample) = ctx.receive(&self.input, self.input_id, timeout)? else {
-            return Ok(Step::Idle);
+        let (sample, replay) = match ctx.receive_or_replay(&self.input, self.input_id, timeout)? {
+            Some(Incoming::New(sample)) => (sample, false),
+            Some(Incoming::Replay(sample)) => (sample, true),
+            None => return Ok(Step::Idle),
         };
         let header = *sample.header();
         let rows = sample.payload_f32()?;
@@ -143,17 +150,30 @@ impl Stage for VoxelizerStage {
         // the sweep's memory goes back to ingest before the output is produced
         drop(sample);
         let sweep_id = header.frame.sweep_id;
-        if self.newest_sweep_id == Some(sweep_id) {
-            // A restarted ingest resumes after the last sweep it stamped; one it sent but
-            // had not stamped yet when it died comes again, and is voxelized once.
-            tracing::warn!(
-                sweep_id,
-                "the newest sweep came again (a restarted source); ignored"
-            );
-            ctx.record_discarded(1);
-            return Ok(Step::Continue);
+        if replay {
+            // A sweep this node already voxelized: after a restart the sweep edge's history
+            // brings back the sweeps the predecessor stacked, which rebuild the same history
+            // (nothing is published); a repeat of the newest sweep (a restarted ingest that
+            // sent it again) is voxelized once.
+            let newer = self.voxelizer.present().is_none_or(|(id, _)| sweep_id > id);
+            let restored = newer
+                && self
+                    .voxelizer
+                    .push(
+                        sweep_id,
+                        header.frame.sensor_time_ns,
+                        pose_of(&header),
+                        &self.points,
+                    )
+                    .is_ok();
+            if restored {
+                tracing::info!(sweep_id, "history restored from a sweep already voxelized");
+            } else {
+                tracing::info!(sweep_id, "a sweep already voxelized came again; ignored");
+                ctx.record_discarded(1);
+            }
+            return Ok(Step::Idle);
         }
-        self.newest_sweep_id = Some(sweep_id);
         if let Err(e) = self.voxelizer.push(
             sweep_id,
             header.frame.sensor_time_ns,

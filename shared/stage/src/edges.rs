@@ -8,6 +8,19 @@ use occ_transport::{Overflow, QosSpec, ServiceSpec};
 /// consumers in the full graph (voxelizer, critic, scorer), plus one for a tool or a test.
 pub const DEFAULT_EDGE_SUBSCRIBERS: usize = 4;
 
+/// Poses the scorer's ego state is estimated from (occ-scorer's `EGO_POSES`): a restarted
+/// scorer needs them again.
+pub const EGO_STATE_SWEEPS: usize = 3;
+
+/// The sweep history of a lock-step graph on `grid` (`--restart-history`): what a restarted
+/// consumer of the sweep edge needs again to carry on exactly as its predecessor would have,
+/// the sweeps the voxelizer stacks (`(history - 1) * history_stride + 1`: 9 on the `cpu`
+/// profile) or the scorer's [`EGO_STATE_SWEEPS`], whichever is more.
+pub fn restart_history_sweeps(grid: &occ_geom::Grid) -> usize {
+    let c = grid.config();
+    (c.history.saturating_sub(1) * c.history_stride + 1).max(EGO_STATE_SWEEPS)
+}
+
 /// The QoS of a graph edge with at most `subscribers` subscribers: one publisher, a two-deep
 /// queue per subscriber, no history, one loan, one borrow, the oldest sample overwritten when a
 /// queue is full (real time: the newest data wins). Producer and consumers of an edge must

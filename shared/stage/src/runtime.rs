@@ -78,6 +78,9 @@ impl From<StageExit> for ExitCode {
     }
 }
 
+/// Most samples `--restart-history` accepts (each costs one sample of shared memory per edge).
+pub const MAX_RESTART_HISTORY: usize = 64;
+
 /// Which clock the stage gets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ValueEnum)]
 pub enum ClockMode {
@@ -110,6 +113,17 @@ pub struct StageArgs {
     /// iceoryx2 root path for node and service files (default: iceoryx2's own).
     #[arg(long)]
     pub iceoryx_root: Option<PathBuf>,
+    /// A restart: the previous process of this node finished every primary input up to
+    /// this sweep id, so those that come again (from the producer's history) are skipped
+    /// and counted as discarded. The supervisor passes it from the node's last stamp.
+    #[arg(long)]
+    pub resume_after_sweep: Option<u64>,
+    /// Lock-step: every edge keeps its newest samples for a consumer that restarts, the
+    /// sweep edges this many and the grid edges one (0: no history). The supervisor passes
+    /// it in lock-step, where a restarted stage must get again the input its predecessor
+    /// died with ([`crate::edges::restart_history_sweeps`]).
+    #[arg(long, default_value_t = 0)]
+    pub restart_history: usize,
 }
 
 impl StageArgs {
@@ -122,7 +136,19 @@ impl StageArgs {
             heartbeat_ms: 100,
             clock: ClockMode::Monotonic,
             iceoryx_root: None,
+            resume_after_sweep: None,
+            restart_history: 0,
         }
+    }
+
+    /// The history of every sweep edge (`--restart-history`).
+    pub fn sweep_history(&self) -> usize {
+        self.restart_history
+    }
+
+    /// The history of every grid edge: one sample with `--restart-history`, else none.
+    pub fn grid_history(&self) -> usize {
+        usize::from(self.restart_history > 0)
     }
 
     /// The transport configuration these arguments name.
@@ -143,6 +169,12 @@ impl StageArgs {
         }
         if self.prefix.is_empty() {
             return Err(StageError::config("--prefix", "must be non-empty"));
+        }
+        if self.restart_history > MAX_RESTART_HISTORY {
+            return Err(StageError::config(
+                "--restart-history",
+                format!("{} is above {MAX_RESTART_HISTORY}", self.restart_history),
+            ));
         }
         if self.heartbeat_ms == 0 || self.heartbeat_ms > 60_000 {
             return Err(StageError::config(
@@ -190,6 +222,14 @@ pub trait Stage: Sized {
     /// One unit of work: wait (bounded) for input, produce output.
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError>;
 
+    /// Connects late subscribers to this stage's publishers
+    /// ([`occ_transport::Publisher::update_connections`]), so that a restarted consumer gets
+    /// the producer's history even while this stage has nothing to send (lock-step). The
+    /// runtime calls it with every heartbeat; the default does nothing.
+    fn connect_outputs(&self) -> Result<(), StageError> {
+        Ok(())
+    }
+
     /// Release resources, flush outputs. The default does nothing.
     fn stop(&mut self, ctx: &mut StageContext) -> Result<(), StageError> {
         let _ = ctx;
@@ -216,6 +256,37 @@ pub struct StageContext {
     step_input_mono_ns: Option<i64>,
     /// The lineage of this step's stamp: the primary input's frame and its receive time.
     step_lineage: Option<(FrameHeader, i64)>,
+    /// The newest primary input taken (its `sweep_id`), or `--resume-after-sweep`: a primary
+    /// sample at or below it that comes again is skipped (see [`Self::receive`]).
+    primary_watermark: Option<PrimaryWatermark>,
+}
+
+/// A sample from [`StageContext::receive_or_replay`].
+#[derive(Debug)]
+pub enum Incoming<H: WireHeader> {
+    /// Work to do: recorded as this step's input.
+    New(Received<H>),
+    /// A primary input that this node already finished (before a restart, or a repeat).
+    Replay(Received<H>),
+}
+
+/// What [`StageContext::receive`] skips on the primary input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum PrimaryWatermark {
+    /// A restart: every sweep id up to this one was done by the previous process.
+    ResumeAfter(u64),
+    /// The newest primary sample's sweep id: the same id again is a repeat.
+    Newest(u64),
+}
+
+impl PrimaryWatermark {
+    /// Whether a primary sample of `sweep_id` was already done.
+    fn covers(self, sweep_id: u64) -> bool {
+        match self {
+            Self::ResumeAfter(last) => sweep_id <= last,
+            Self::Newest(newest) => sweep_id == newest,
+        }
+    }
 }
 
 impl StageContext {
@@ -229,6 +300,7 @@ impl StageContext {
                 (Arc::new(log.clone()), Some(log))
             }
         };
+        let primary_watermark = args.resume_after_sweep.map(PrimaryWatermark::ResumeAfter);
         let heartbeat_period_ns = i64::try_from(args.heartbeat_ms)
             .unwrap_or(i64::MAX / 1_000_000)
             .saturating_mul(1_000_000);
@@ -245,6 +317,7 @@ impl StageContext {
             next_heartbeat_mono_ns: 0,
             step_input_mono_ns: None,
             step_lineage: None,
+            primary_watermark,
         })
     }
 
@@ -359,20 +432,60 @@ impl StageContext {
     /// Wait for the next sample on `subscriber`, for at most `timeout` and at most the
     /// [`Self::wait_budget`], and record it as `input` ([`Self::record_input`]). `Ok(None)` on
     /// timeout, a stop request, or a signal that interrupted the wait.
+    ///
+    /// On the primary input (the first registered) a sample that was already done is
+    /// skipped, counted as discarded, and `Ok(None)` returned ([`Self::receive_or_replay`]
+    /// says which).
     pub fn receive<H: WireHeader>(
         &mut self,
         subscriber: &Subscriber<H>,
         input: InputId,
         timeout: Duration,
     ) -> Result<Option<Received<H>>, StageError> {
+        match self.receive_or_replay(subscriber, input, timeout)? {
+            Some(Incoming::New(sample)) => Ok(Some(sample)),
+            Some(Incoming::Replay(sample)) => {
+                tracing::info!(
+                    service = subscriber.service(),
+                    sweep_id = sample.header().frame().sweep_id,
+                    "a primary input already done came again; skipped"
+                );
+                self.stats.record_discarded(1);
+                Ok(None)
+            }
+            None => Ok(None),
+        }
+    }
+
+    /// [`Self::receive`] for a stage that keeps state across samples (the voxelizer's
+    /// history): a primary sample that was already done comes as [`Incoming::Replay`], not
+    /// recorded (no stamp, no statistics), for the stage to rebuild its state from. Already
+    /// done: the newest primary sweep id again (a restarted producer sends its last output
+    /// once more), and after a restart (`--resume-after-sweep N`) every sweep id up to `N`
+    /// (the producer's history hands the new process what its predecessor finished).
+    pub fn receive_or_replay<H: WireHeader>(
+        &mut self,
+        subscriber: &Subscriber<H>,
+        input: InputId,
+        timeout: Duration,
+    ) -> Result<Option<Incoming<H>>, StageError> {
         if self.stop_requested() {
             return Ok(None);
         }
         match subscriber.receive_timeout(timeout.min(self.wait_budget())) {
             Ok(Some(sample)) => {
                 let frame = *sample.header().frame();
+                if input == InputId(0) {
+                    if self
+                        .primary_watermark
+                        .is_some_and(|mark| mark.covers(frame.sweep_id))
+                    {
+                        return Ok(Some(Incoming::Replay(sample)));
+                    }
+                    self.primary_watermark = Some(PrimaryWatermark::Newest(frame.sweep_id));
+                }
                 self.record_input(input, &frame);
-                Ok(Some(sample))
+                Ok(Some(Incoming::New(sample)))
             }
             Ok(None) | Err(TransportError::Interrupted { .. }) => Ok(None),
             Err(e) => Err(e.into()),
@@ -662,6 +775,10 @@ fn process_loop<S: Stage>(
         }
         if ctx.mono_now_ns() >= ctx.next_heartbeat_mono_ns {
             ctx.publish_status(StageState::Running)?;
+            if let Err(e) = stage.connect_outputs() {
+                // a subscriber that died mid-connection; the next heartbeat tries again
+                tracing::debug!(error = %e, "connecting late subscribers failed");
+            }
         }
         ctx.step_input_mono_ns = None;
         ctx.step_lineage = None;

@@ -336,6 +336,8 @@ fn statistics_count_processed_inputs_and_sequence_gap_drops() {
         publisher
             .publish_with(0, |h, _| {
                 h.sequence = seq;
+                // every frame of a graph derives from its own sweep (a repeated id is skipped)
+                h.sweep_id = seq;
                 h.sensor_time_ns = 1_000 + seq as i64;
                 h.publish_mono_ns = occ_clock::Clock::now_ns(&clock);
                 h.flags = if last { FrameFlags::END_OF_LOG } else { 0 };
@@ -355,6 +357,53 @@ fn statistics_count_processed_inputs_and_sequence_gap_drops() {
     assert!(status.queue_wait_max_ns >= status.queue_wait_p50_ns);
     assert_eq!(status.clock_ns, 1_007, "the log clock follows the inputs");
 
+    terminate(&child);
+    assert_eq!(wait_exit(&mut child, &graph), 0, "{}", graph.log());
+    drop(publisher);
+    drop(watcher);
+    drop(transport);
+    graph.finish();
+}
+
+#[test]
+fn a_restarted_stage_skips_the_inputs_it_finished_and_a_repeat_of_the_newest() {
+    let graph = Graph::new("resume");
+    let transport = graph.transport("driver");
+    let mut watcher = graph.watcher(&transport, "toy");
+    // the previous process of this node finished sweeps up to 3
+    let mut child = graph.spawn("toy", &["--resume-after-sweep", "3"]);
+    watcher
+        .wait_ready(WAIT)
+        .unwrap()
+        .unwrap_or_else(|| panic!("never ready\n{}", graph.log()));
+    let publisher = transport
+        .publisher::<FrameHeader>(&input_spec("toy"))
+        .unwrap();
+    // 2 and 3 again (a producer's history), 4 and 5 new, 5 once more (a repeat)
+    let sweeps = [2u64, 3, 4, 5, 5];
+    for (seq, &sweep_id) in sweeps.iter().enumerate() {
+        publisher
+            .publish_with(0, |h, _| {
+                h.sequence = seq as u64;
+                h.sweep_id = sweep_id;
+            })
+            .unwrap();
+        // one at a time: the queue is two deep
+        std::thread::sleep(Duration::from_millis(30));
+    }
+    let status = watcher
+        .wait_for(WAIT, |s| s.processed + s.discarded >= sweeps.len() as u64)
+        .unwrap()
+        .unwrap_or_else(|| panic!("not all taken\n{}", graph.log()));
+    assert_eq!(status.processed, 2, "sweeps 4 and 5");
+    assert_eq!(status.discarded, 3, "sweeps 2 and 3, and 5 again");
+    assert!(
+        graph
+            .log()
+            .contains("a primary input already done came again"),
+        "{}",
+        graph.log()
+    );
     terminate(&child);
     assert_eq!(wait_exit(&mut child, &graph), 0, "{}", graph.log());
     drop(publisher);

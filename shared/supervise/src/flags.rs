@@ -124,6 +124,17 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
             }
         }
     }
+    let lockstep = graph
+        .nodes()
+        .iter()
+        .filter_map(|n| n.ingest.as_ref())
+        .any(|i| i.pace == Pace::Lockstep);
+    if lockstep {
+        // every edge keeps what a restarted consumer needs again, so a restart in lock-step
+        // loses nothing (ARCHITECTURE.md, "A restarted stage gets its input again")
+        let history = occ_stage::edges::restart_history_sweeps(graph.grid());
+        flags.push(("--restart-history".into(), history.to_string()));
+    }
     if graph.mode() == occ_graph::Mode::Train {
         // ingest runs `lead` sweeps ahead so that the critic and the scorer hold a frame's
         // future when its forecast arrives; every queue is deep enough for that lead
@@ -200,6 +211,22 @@ name = "tool"
 kind = "recorder"
 inputs = [{ service = "bev", message = "bev_input" }]
 "#;
+
+    #[test]
+    fn lockstep_edges_keep_what_a_restarted_stage_needs_and_real_time_ones_nothing() {
+        let g = graph(GRAPH);
+        // the cpu profile stacks 5 sweeps 2 apart: 9 sweeps
+        for node in ["ingest", "voxelizer", "tool"] {
+            let flags = stage_flags(&g, g.node(node).expect("node")).join(" ");
+            assert!(flags.contains("--restart-history 9"), "{node}: {flags}");
+        }
+        let mut realtime = g.clone();
+        realtime.set_ingest_pace(Pace::Realtime);
+        for node in ["ingest", "voxelizer", "tool"] {
+            let flags = stage_flags(&realtime, realtime.node(node).expect("node")).join(" ");
+            assert!(!flags.contains("--restart-history"), "{node}: {flags}");
+        }
+    }
 
     #[test]
     fn default_binaries_get_their_settings_and_args_override() {

@@ -148,9 +148,10 @@ struct Slot {
     last_exit: Option<ExitInfo>,
     stop_escalation: Option<StopEscalation>,
     last_status: Option<StageStatus>,
-    /// An ingest node run from occ's own binary: the last sweep it stamped (what it
-    /// published), passed to its restart as `--resume-after-ns` / `--resume-sweep-id`.
-    last_published: Option<occ_msg::FrameHeader>,
+    /// The newest frame the node stamped: for ingest the last sweep it published (its
+    /// restart gets `--resume-after-ns` / `--resume-sweep-id`), for every other node the
+    /// newest primary input it finished (its restart gets `--resume-after-sweep`).
+    last_stamped: Option<occ_msg::FrameHeader>,
     /// Whether `binary` is occ's own stage binary (the derived flags are its own).
     own_binary: bool,
 }
@@ -229,7 +230,7 @@ impl Supervisor {
                         Vec::new()
                     },
                     own_binary,
-                    last_published: None,
+                    last_stamped: None,
                     child: None,
                     watcher: None,
                     state: StageRunState::Pending,
@@ -339,12 +340,11 @@ impl Supervisor {
                 match sub.try_receive() {
                     Ok(Some(sample)) => {
                         let s = *sample.header();
-                        if slot.node.kind == occ_graph::NodeKind::Ingest
-                            && slot
-                                .last_published
-                                .is_none_or(|f| s.frame.sweep_id >= f.sweep_id)
+                        if slot
+                            .last_stamped
+                            .is_none_or(|f| s.frame.sweep_id >= f.sweep_id)
                         {
-                            slot.last_published = Some(s.frame);
+                            slot.last_stamped = Some(s.frame);
                         }
                         self.latency.record(&Stamp {
                             stage: &slot.node.name,
@@ -639,17 +639,22 @@ impl Supervisor {
         }
         c.args(&slot.flags).args(&node.args).stdin(Stdio::null());
         // A restarted ingest resumes after the last sweep it published (occ-ingest's
-        // `--resume-after-ns`); the first start, and a binary not occ's, get nothing.
+        // `--resume-after-ns`), any other stage after the last primary input it finished
+        // (`--resume-after-sweep`); the first start, and a binary not occ's, get nothing.
         if slot.restarts > 0
             && slot.own_binary
-            && node.kind == occ_graph::NodeKind::Ingest
-            && let Some(last) = slot.last_published
+            && let Some(last) = slot.last_stamped
         {
-            tracing::warn!(node = %node.name, after_sweep_id = last.sweep_id, "the restart resumes after the last sweep published");
-            c.arg("--resume-after-ns")
-                .arg(last.sensor_time_ns.to_string())
-                .arg("--resume-sweep-id")
-                .arg(last.sweep_id.saturating_add(1).to_string());
+            if node.kind == occ_graph::NodeKind::Ingest {
+                tracing::warn!(node = %node.name, after_sweep_id = last.sweep_id, "the restart resumes after the last sweep published");
+                c.arg("--resume-after-ns")
+                    .arg(last.sensor_time_ns.to_string())
+                    .arg("--resume-sweep-id")
+                    .arg(last.sweep_id.saturating_add(1).to_string());
+            } else {
+                tracing::warn!(node = %node.name, after_sweep_id = last.sweep_id, "the restart resumes after the last input finished");
+                c.arg("--resume-after-sweep").arg(last.sweep_id.to_string());
+            }
         }
         if let Some(filter) = &self.stage_log {
             c.env("RUST_LOG", filter);

@@ -6,6 +6,7 @@ use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher as IcePublisher;
 use iceoryx2::port::subscriber::Subscriber as IceSubscriber;
+use iceoryx2::port::update_connections::UpdateConnections as _;
 use iceoryx2::prelude::{
     Alignment, AllocationStrategy, AttributeVerifier, BackpressureStrategy, PortFactory as _,
     ServiceName, ipc,
@@ -447,6 +448,16 @@ impl<H: WireHeader> Publisher<H> {
     /// The service name.
     pub fn service(&self) -> &str {
         &self.service
+    }
+
+    /// Connects subscribers that joined since the last send and hands each its history (the
+    /// service's last [`crate::QosSpec::history`] samples). A send does this by itself; a
+    /// publisher with nothing to send (a lock-step stage waiting for its next input) calls it
+    /// so that a restarted subscriber gets the sample it lost.
+    pub fn update_connections(&self) -> Result<(), TransportError> {
+        self.publisher
+            .update_connections()
+            .map_err(|e| ice_err(&self.service, "update connections", e))
     }
 
     /// The largest payload this service carries, in bytes.

@@ -119,6 +119,18 @@ impl ServiceSpec {
         }
     }
 
+    /// The same service with a history of `history` samples for late-joining subscribers;
+    /// each queue is then at least that deep (iceoryx2 hands a new subscriber no more history
+    /// than its queue holds). `history` 0 leaves the spec as it is.
+    #[must_use]
+    pub fn with_history(mut self, history: usize) -> Self {
+        if history > 0 {
+            self.qos.history = history;
+            self.qos.buffer = self.qos.buffer.max(history);
+        }
+        self
+    }
+
     /// The attributes (key, value) the creator sets and every opener requires.
     pub fn attributes<H: WireHeader>(&self) -> Vec<(&'static str, String)> {
         vec![

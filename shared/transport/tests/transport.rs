@@ -655,3 +655,40 @@ fn the_management_file_is_made_private_and_another_users_is_refused() {
     occ_transport::remove_graph_remnants(&config).expect("cleanup");
     assert!(!file.exists(), "{}", file.display());
 }
+
+#[test]
+fn a_late_subscriber_gets_the_history_once_the_publisher_updates_its_connections() {
+    let (config, _remnants) = graph("history");
+    let qos = QosSpec {
+        subscribers: 2,
+        ..QosSpec::default()
+    };
+    let spec = ServiceSpec::tensor("occ/test/history", DType::U8, &[64], "g1", qos).with_history(3);
+    assert_eq!(
+        (spec.qos.history, spec.qos.buffer),
+        (3, 3),
+        "the queue holds the history"
+    );
+    let transport = Transport::new(&config, "history").unwrap();
+    let publisher = transport.publisher::<TensorHeader>(&spec).unwrap();
+    for seq in 0..5 {
+        let mut loan = publisher.loan(64).unwrap();
+        *loan.header_mut() = tensor_header(seq, DType::U8, &[64]);
+        loan.payload_mut().fill(seq as u8);
+        loan.send().unwrap();
+    }
+    // a subscriber that joins after the sends (a restarted stage) gets nothing until the
+    // publisher, with nothing new to send, updates its connections
+    let late = transport.subscriber::<TensorHeader>(&spec).unwrap();
+    assert!(late.try_receive().unwrap().is_none());
+    publisher.update_connections().unwrap();
+    let mut got = Vec::new();
+    while let Some(sample) = late.try_receive().unwrap() {
+        got.push((sample.header().frame.sequence, sample.payload()[0]));
+    }
+    assert_eq!(
+        got,
+        vec![(2, 2), (3, 3), (4, 4)],
+        "the last three, oldest first"
+    );
+}
