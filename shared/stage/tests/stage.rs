@@ -315,25 +315,55 @@ fn bad_arguments_are_configuration_errors() {
     graph.finish();
 }
 
-#[test]
-fn statistics_count_processed_inputs_and_sequence_gap_drops() {
-    let graph = Graph::new("stats");
+/// A toy stage started with `args`, ready, with a driver's publisher on its input. Fields
+/// are dropped in order: the publisher and the watcher before the transport that made them.
+struct DrivenToy {
+    publisher: occ_transport::Publisher<FrameHeader>,
+    watcher: StatusWatcher,
+    child: Child,
+    transport: Transport,
+}
+
+fn drive_toy(graph: &Graph, args: &[&str]) -> DrivenToy {
     let transport = graph.transport("driver");
     let mut watcher = graph.watcher(&transport, "toy");
-    let mut child = graph.spawn("toy", &["--clock", "log"]);
+    let child = graph.spawn("toy", args);
     watcher
         .wait_ready(WAIT)
         .unwrap()
         .unwrap_or_else(|| panic!("never ready\n{}", graph.log()));
-
     let publisher = transport
         .publisher::<FrameHeader>(&input_spec("toy"))
         .unwrap();
+    DrivenToy {
+        publisher,
+        watcher,
+        child,
+        transport,
+    }
+}
+
+impl DrivenToy {
+    /// SIGTERM, a clean exit, and the graph's clean-up.
+    fn finish(mut self, graph: Graph) {
+        terminate(&self.child);
+        assert_eq!(wait_exit(&mut self.child, &graph), 0, "{}", graph.log());
+        drop(self.publisher);
+        drop(self.watcher);
+        drop(self.transport);
+        graph.finish();
+    }
+}
+
+#[test]
+fn statistics_count_processed_inputs_and_sequence_gap_drops() {
+    let graph = Graph::new("stats");
+    let mut toy = drive_toy(&graph, &["--clock", "log"]);
     let clock = SystemMonotonicClock;
     let sequences = [0u64, 1, 2, 5, 6, 7];
     for (i, &seq) in sequences.iter().enumerate() {
         let last = i + 1 == sequences.len();
-        publisher
+        toy.publisher
             .publish_with(0, |h, _| {
                 h.sequence = seq;
                 // every frame of a graph derives from its own sweep (a repeated id is skipped)
@@ -344,7 +374,8 @@ fn statistics_count_processed_inputs_and_sequence_gap_drops() {
             })
             .unwrap();
     }
-    let status = watcher
+    let status = toy
+        .watcher
         .wait_for(WAIT, |s| s.processed >= sequences.len() as u64)
         .unwrap()
         .unwrap_or_else(|| panic!("not all processed\n{}", graph.log()));
@@ -357,32 +388,18 @@ fn statistics_count_processed_inputs_and_sequence_gap_drops() {
     assert!(status.queue_wait_max_ns >= status.queue_wait_p50_ns);
     assert_eq!(status.clock_ns, 1_007, "the log clock follows the inputs");
 
-    terminate(&child);
-    assert_eq!(wait_exit(&mut child, &graph), 0, "{}", graph.log());
-    drop(publisher);
-    drop(watcher);
-    drop(transport);
-    graph.finish();
+    toy.finish(graph);
 }
 
 #[test]
 fn a_restarted_stage_skips_the_inputs_it_finished_and_a_repeat_of_the_newest() {
     let graph = Graph::new("resume");
-    let transport = graph.transport("driver");
-    let mut watcher = graph.watcher(&transport, "toy");
     // the previous process of this node finished sweeps up to 3
-    let mut child = graph.spawn("toy", &["--resume-after-sweep", "3"]);
-    watcher
-        .wait_ready(WAIT)
-        .unwrap()
-        .unwrap_or_else(|| panic!("never ready\n{}", graph.log()));
-    let publisher = transport
-        .publisher::<FrameHeader>(&input_spec("toy"))
-        .unwrap();
+    let mut toy = drive_toy(&graph, &["--resume-after-sweep", "3"]);
     // 2 and 3 again (a producer's history), 4 and 5 new, 5 once more (a repeat)
     let sweeps = [2u64, 3, 4, 5, 5];
     for (seq, &sweep_id) in sweeps.iter().enumerate() {
-        publisher
+        toy.publisher
             .publish_with(0, |h, _| {
                 h.sequence = seq as u64;
                 h.sweep_id = sweep_id;
@@ -391,7 +408,8 @@ fn a_restarted_stage_skips_the_inputs_it_finished_and_a_repeat_of_the_newest() {
         // one at a time: the queue is two deep
         std::thread::sleep(Duration::from_millis(30));
     }
-    let status = watcher
+    let status = toy
+        .watcher
         .wait_for(WAIT, |s| s.processed + s.discarded >= sweeps.len() as u64)
         .unwrap()
         .unwrap_or_else(|| panic!("not all taken\n{}", graph.log()));
@@ -404,12 +422,7 @@ fn a_restarted_stage_skips_the_inputs_it_finished_and_a_repeat_of_the_newest() {
         "{}",
         graph.log()
     );
-    terminate(&child);
-    assert_eq!(wait_exit(&mut child, &graph), 0, "{}", graph.log());
-    drop(publisher);
-    drop(watcher);
-    drop(transport);
-    graph.finish();
+    toy.finish(graph);
 }
 
 #[test]
