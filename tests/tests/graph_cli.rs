@@ -865,29 +865,30 @@ fn killing_the_supervisor_leaves_no_orphan() {
     assert_no_shm(&g.prefix);
 }
 
-#[test]
-fn a_killed_stage_is_restarted_and_the_graph_continues() {
+/// Kills `node` 0.5 s into a real-time replay of a 4 s log: the stage restarts, the graph
+/// goes on to the last sweep, and every sweep has a plan or is counted as a drop.
+fn assert_realtime_restart(node: &str) {
     require_stage_binaries();
     let dir = tempfile::tempdir().unwrap();
     let log = simulate(dir.path());
     let times = sweep_times(&log);
     let recording = dir.path().join("crash.mcap");
-    let g = GraphFile::replay("crash", "realtime", recording.clone());
+    let g = GraphFile::replay(&format!("crash_{node}"), "realtime", recording.clone());
     let (mut occ, json) = start_replay(dir.path(), &g, &log, &[], false);
     let stages = occ.wait_ready();
     std::thread::sleep(Duration::from_millis(500));
-    signal(stages["occ-voxelizer"], libc::SIGKILL);
+    signal(stages[format!("occ-{node}").as_str()], libc::SIGKILL);
     // Ingest published sweep k no earlier than k sweep periods after occ started, so every
     // sweep later than this offset was published after the kill.
     let killed_after_ns = i64::try_from(occ.watch.elapsed().as_nanos()).unwrap();
     let done = occ.finish();
-    done.assert_success("the replay with a killed voxelizer");
+    done.assert_success(&format!("the replay with a killed {node}"));
     assert_no_shm(&g.prefix);
 
     let report = read_report(&json);
     assert!(
-        stage_field(&report, "voxelizer", "restarts") >= 1,
-        "no restart of the voxelizer: {report}"
+        stage_field(&report, node, "restarts") >= 1,
+        "no restart of the {node}: {report}"
     );
     let rec = read_recording(&recording);
     let t0 = times[0];
@@ -918,6 +919,46 @@ fn a_killed_stage_is_restarted_and_the_graph_continues() {
         plan_times.len()
     );
     assert_eq!(plan_times.last(), Some(&last), "the last sweep has a plan");
+    // what the kill lost is counted: every sweep has a plan or is a drop of the chain
+    let chain = entries(&report, "chains")
+        .iter()
+        .find(|c| c["name"] == "sweep_to_plan")
+        .unwrap_or_else(|| panic!("no sweep_to_plan chain in {report}"));
+    let (planned, dropped) = (
+        chain["samples"].as_u64().unwrap(),
+        chain["drops"].as_u64().unwrap(),
+    );
+    assert_eq!(
+        planned as usize,
+        plan_times.len(),
+        "the chain's samples are the recorded plans: {chain}"
+    );
+    assert_eq!(
+        (planned + dropped) as usize,
+        times.len(),
+        "{planned} plans and {dropped} drops for {} sweeps: {chain}",
+        times.len()
+    );
+}
+
+#[test]
+fn a_killed_stage_is_restarted_and_the_graph_continues() {
+    assert_realtime_restart("voxelizer");
+}
+
+#[test]
+fn a_killed_forecaster_in_real_time_loses_only_counted_sweeps() {
+    assert_realtime_restart("forecaster");
+}
+
+#[test]
+fn a_killed_scorer_in_real_time_loses_only_counted_sweeps() {
+    assert_realtime_restart("scorer");
+}
+
+#[test]
+fn a_killed_ingest_in_real_time_loses_only_counted_sweeps() {
+    assert_realtime_restart("ingest");
 }
 
 #[test]
