@@ -11,9 +11,10 @@
 #      and `occ eval` of the calibrated model (`VARIANT_cal`) on both splits.
 # Usage: scripts/train_shipped.sh OUT_DIR [EPOCHS] [LOG_SECONDS] [TRAIN_LOGS_PER_SCENARIO] [VARIANTS]
 # Needs the release binaries (`cargo build --release`; OCC_BIN overrides target/release).
-# The models committed in deploy/models/ are: cpu.onnx = OUT_DIR/prior/model.onnx, and
-# ours.onnx, ff.onnx, il.onnx = OUT_DIR/{ours,ff,il}/model.onnx; cpu_cal.onnx and
-# ours_cal.onnx are OUT_DIR/{prior,ours}/model_cal.onnx.
+# The models committed in deploy/models/ from this script (2026-12-17, 2 epochs) are:
+# cpu.onnx = OUT_DIR/prior/model.onnx, il.onnx = OUT_DIR/il/model.onnx and cpu_cal.onnx =
+# OUT_DIR/prior/model_cal.onnx. ours.onnx, ours_cal.onnx and ff.onnx were retrained on
+# 2026-12-20 with scripts/train_by_epoch.sh (5 epochs, chosen on validation; RESULTS.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:?usage: scripts/train_shipped.sh OUT_DIR [EPOCHS] [LOG_SECONDS] [TRAIN_LOGS_PER_SCENARIO] [VARIANTS]}

@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Trains one variant epoch by epoch with the shipped recipe (deploy/train.toml, the same
+# training logs as scripts/train_shipped.sh), and after every epoch evaluates the model on
+# the validation logs and calibrates its thresholds there (`occ calibrate`), so that the
+# number of epochs is chosen on validation only. Writes OUT_DIR/VARIANT_e<K>.onnx,
+# VARIANT_e<K>_cal.onnx, eval_val_VARIANT_e<K>.json and a line per epoch in
+# OUT_DIR/VARIANT_epochs.txt (uncalibrated mean BCE, F1, AP, abs-rel; calibrated mean F1).
+# Usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS]
+#   VARIANT: ours, ff or il. The shipped ours.onnx and ff.onnx (RESULTS.md, 2026-12-20) are
+#   `scripts/train_by_epoch.sh runs/epochs ours 5` and `... ff 5`, epoch 5 of each.
+# Needs the release binaries (`cargo build --release`; OCC_BIN overrides target/release).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+out=${1:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS]}
+variant=${2:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS]}
+max_epochs=${3:-5}
+seconds=${4:-20}
+occ="${OCC_BIN:-target/release}/occ"
+mkdir -p "$out/logs"
+
+sim() { # scenario seed prefix -> path
+    local log="$out/logs/$3_$1_$2.mcap"
+    [ -f "$log" ] || "$occ" sim --scenario "$1" --seed "$2" --duration "$seconds" --out "$log" >&2
+    echo "$log"
+}
+train_logs=()
+for k in 0 1 2; do
+    for s in 0 1 2; do
+        scenario=$(echo urban highway parking | cut -d' ' -f$((s + 1)))
+        train_logs+=(--log "$(sim "$scenario" $((101 + 3 * k + s)) train)")
+    done
+done
+val_logs=("$(sim urban 201 val)" "$(sim highway 202 val)" "$(sim parking 203 val)")
+
+graph="$out/train_$variant.toml"
+sed -e "s/^backend = \"trainable\"/backend = \"trainable\"\nvariant = \"$variant\"/" \
+    -e "s/prefix = \"occ_train_\"/prefix = \"occ_train_${variant}_epochs_\"/" \
+    -e "s#recordings/train.mcap#$out/$variant/train.mcap#" deploy/train.toml > "$graph"
+for e in $(seq 1 "$max_epochs"); do
+    model="$out/${variant}_e$e.onnx"
+    if [ ! -f "$model" ]; then
+        resume=()
+        [ "$e" -gt 1 ] && resume=(--resume)
+        "$occ" train "$graph" "${train_logs[@]}" --out "$out/$variant" --epochs 1 "${resume[@]}" \
+            > "$out/${variant}_train_e$e.txt"
+        cp "$out/$variant/model.onnx" "$model"
+    fi
+    json="$out/eval_val_${variant}_e$e.json"
+    [ -f "$json" ] || "$occ" eval deploy/replay.toml --model "$model" "${val_logs[@]}" \
+        --json "$json" > "$out/eval_val_${variant}_e$e.txt"
+    "$occ" calibrate --model "$model" --eval "$json" --out "$out/${variant}_e${e}_cal.onnx" \
+        > "$out/calibrate_${variant}_e$e.txt"
+    means=$(grep -a '^ *mean' "$out/eval_val_${variant}_e$e.txt" | head -1)
+    cal_f1=$(awk '$1 ~ /^[0-9.]+$/ && NF == 5 {s += $5; n++} END {if (n) printf "%.3f", s / n}' \
+        "$out/calibrate_${variant}_e$e.txt")
+    echo "epoch $e: $means; calibrated mean f1 $cal_f1" | tee -a "$out/${variant}_epochs.txt"
+done
