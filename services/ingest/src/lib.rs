@@ -24,7 +24,8 @@
 //!   from the last sweep the killed process stamped): sweeps at or before sensor time `T` are
 //!   skipped, the first one published is sweep `N`, and in lock-step the credits start as if
 //!   every earlier sweep were done. Nothing is skipped; only a sweep that the dead process
-//!   sent but had not yet stamped comes again, and the voxelizer ignores that repeat.
+//!   sent but had not yet stamped comes again, and every stage skips a repeat of its
+//!   newest primary input (occ-stage's `StageContext::receive`).
 //!
 //! Reading (decompressing a log, raycasting the simulator) runs on a source thread that hands
 //! sweeps over through a bounded channel, so the stage loop keeps its heartbeats.

@@ -114,8 +114,9 @@ pub struct StageArgs {
     #[arg(long)]
     pub iceoryx_root: Option<PathBuf>,
     /// A restart: the previous process of this node finished every primary input up to
-    /// this sweep id, so those that come again (from the producer's history) are skipped
-    /// and counted as discarded. The supervisor passes it from the node's last stamp.
+    /// this sweep id, so those that come again (from the producer's history) are replays
+    /// ([`Incoming::Replay`]: skipped and counted as discarded, or used to rebuild state).
+    /// The supervisor passes it from the node's last stamp.
     #[arg(long)]
     pub resume_after_sweep: Option<u64>,
     /// Lock-step: every edge keeps its newest samples for a consumer that restarts, the
