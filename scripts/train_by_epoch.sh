@@ -9,6 +9,7 @@
 #   VARIANT: ours, ff or il. The shipped ours.onnx and ff.onnx (RESULTS.md, 2026-12-20) are
 #   `scripts/train_by_epoch.sh runs/epochs ours 5` and `... ff 5`, epoch 5 of each.
 # Needs the release binaries (`cargo build --release`; OCC_BIN overrides target/release).
+# The logs are scripts/shipped_logs.sh's (the test logs are made too, never evaluated here).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS]}
@@ -16,21 +17,9 @@ variant=${2:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_
 max_epochs=${3:-5}
 seconds=${4:-20}
 occ="${OCC_BIN:-target/release}/occ"
-mkdir -p "$out/logs"
-
-sim() { # scenario seed prefix -> path
-    local log="$out/logs/$3_$1_$2.mcap"
-    [ -f "$log" ] || "$occ" sim --scenario "$1" --seed "$2" --duration "$seconds" --out "$log" >&2
-    echo "$log"
-}
-train_logs=()
-for k in 0 1 2; do
-    for s in 0 1 2; do
-        scenario=$(echo urban highway parking | cut -d' ' -f$((s + 1)))
-        train_logs+=(--log "$(sim "$scenario" $((101 + 3 * k + s)) train)")
-    done
-done
-val_logs=("$(sim urban 201 val)" "$(sim highway 202 val)" "$(sim parking 203 val)")
+per_scenario=3
+# shellcheck source=scripts/shipped_logs.sh
+source scripts/shipped_logs.sh
 
 graph="$out/train_$variant.toml"
 sed -e "s/^backend = \"trainable\"/backend = \"trainable\"\nvariant = \"$variant\"/" \

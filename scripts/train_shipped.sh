@@ -24,24 +24,8 @@ per_scenario=${4:-3}
 variants=${5:-ours prior ff il}
 bin=${OCC_BIN:-target/release}
 occ="$bin/occ"
-mkdir -p "$out/logs"
-
-sim() { # scenario seed prefix -> path
-    local log="$out/logs/$3_$1_$2.mcap"
-    [ -f "$log" ] || "$occ" sim --scenario "$1" --seed "$2" --duration "$seconds" --out "$log" >&2
-    echo "$log"
-}
-
-# Training: seeds 101, 102, ... interleaved over the scenarios, so every epoch sees all three.
-train_logs=()
-for k in $(seq 0 $((per_scenario - 1))); do
-    for s in 0 1 2; do
-        scenario=$(echo urban highway parking | cut -d' ' -f$((s + 1)))
-        train_logs+=(--log "$(sim "$scenario" $((101 + 3 * k + s)) train)")
-    done
-done
-val_logs=("$(sim urban 201 val)" "$(sim highway 202 val)" "$(sim parking 203 val)")
-test_logs=("$(sim urban 301 test)" "$(sim highway 302 test)" "$(sim parking 303 test)")
+# shellcheck source=scripts/shipped_logs.sh
+source scripts/shipped_logs.sh
 
 # The variant is the train graph's [node.forecaster] variant; `prior` is `ours` with occ's
 # present-occupancy prior (the forecaster's --present-prior).

@@ -150,23 +150,21 @@ impl Stage for VoxelizerStage {
         // the sweep's memory goes back to ingest before the output is produced
         drop(sample);
         let sweep_id = header.frame.sweep_id;
+        // A sweep this node already voxelized (a replay): after a restart the sweep edge's
+        // history brings back the sweeps the predecessor stacked, which rebuild the same
+        // history (nothing is published); a repeat of the newest sweep (a restarted ingest
+        // that sent it again) is voxelized once.
+        let newer = self.voxelizer.present().is_none_or(|(id, _)| sweep_id > id);
+        let pushed = (!replay || newer).then(|| {
+            self.voxelizer.push(
+                sweep_id,
+                header.frame.sensor_time_ns,
+                pose_of(&header),
+                &self.points,
+            )
+        });
         if replay {
-            // A sweep this node already voxelized: after a restart the sweep edge's history
-            // brings back the sweeps the predecessor stacked, which rebuild the same history
-            // (nothing is published); a repeat of the newest sweep (a restarted ingest that
-            // sent it again) is voxelized once.
-            let newer = self.voxelizer.present().is_none_or(|(id, _)| sweep_id > id);
-            let restored = newer
-                && self
-                    .voxelizer
-                    .push(
-                        sweep_id,
-                        header.frame.sensor_time_ns,
-                        pose_of(&header),
-                        &self.points,
-                    )
-                    .is_ok();
-            if restored {
+            if matches!(pushed, Some(Ok(_))) {
                 tracing::info!(sweep_id, "history restored from a sweep already voxelized");
             } else {
                 tracing::info!(sweep_id, "a sweep already voxelized came again; ignored");
@@ -174,12 +172,7 @@ impl Stage for VoxelizerStage {
             }
             return Ok(Step::Idle);
         }
-        if let Err(e) = self.voxelizer.push(
-            sweep_id,
-            header.frame.sensor_time_ns,
-            pose_of(&header),
-            &self.points,
-        ) {
+        if let Some(Err(e)) = pushed {
             tracing::warn!(sweep_id, error = %e, "sweep skipped");
             return Ok(Step::Continue);
         }
