@@ -140,6 +140,20 @@ fn persistence_eval(
     (f, report)
 }
 
+/// `occ train GRAPH --log LOG --out OUT EXTRA...` in `dir`.
+fn occ_train(dir: &Path, graph: &Path, log: &Path, out: &Path, extra: &[&str]) -> Finished {
+    let mut args = vec![
+        "train",
+        graph.to_str().unwrap(),
+        "--log",
+        log.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    occ(dir, &args)
+}
+
 /// Messages per topic of an MCAP file.
 fn topic_counts(path: &Path) -> std::collections::BTreeMap<String, usize> {
     let bytes = std::fs::read(path).unwrap();
@@ -252,6 +266,21 @@ fn eval_reports_the_papers_metrics_with_figures_and_a_recording() {
     assert_eq!(counts["/occ/forecast/occupancy"], 40, "{counts:?}");
     assert_eq!(counts["/occ/freespace"], 10, "{counts:?}");
     assert_eq!(counts["/occ/plan"], 40, "{counts:?}");
+
+    // the planner's prior weight: the scorer's default, else `--prior-weight`
+    assert_eq!(r["prior_weight_per_m"], 10.0, "{r}");
+    assert!(f.stdout.contains("prior weight 10"), "{}", f.stdout);
+    let (f, r) = persistence_eval(d, &g, &log, &["--prior-weight", "0"]);
+    assert_ok(&f, "occ eval --prior-weight 0");
+    let r = r.unwrap();
+    assert_eq!(r["prior_weight_per_m"], 0.0, "{r}");
+    assert!(f.stdout.contains("prior weight 0"), "{}", f.stdout);
+    let (f, _) = persistence_eval(d, &g, &log, &["--prior-weight=-1"]);
+    assert!(
+        !f.ok && f.stderr.contains("--prior-weight -1"),
+        "{}",
+        f.stderr
+    );
 }
 
 #[test]
@@ -497,6 +526,56 @@ fn a_model_whose_shapes_do_not_fit_the_graph_is_refused_with_both_shapes() {
     );
 }
 
+/// The trainer forwards the next frame while the critic and the scorer work on the last
+/// one (`--in-flight 2`, the default). No Adam step falls between, so the training ends
+/// with exactly the weights of the sequential order (`--in-flight 1`).
+#[test]
+fn training_ahead_ends_with_the_weights_of_the_sequential_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // 45 sweeps: 15 frames with a 3 s future, so the batch of 8 steps once in the log
+    let log = simulate(d, "4.5", "5");
+    let ahead = graph(d, "train.toml", "ahead");
+    let text = std::fs::read_to_string(&ahead).unwrap();
+    let args = r#"args = ["--accumulate", "8","#;
+    assert!(
+        text.contains(args),
+        "the forecaster's args in deploy/train.toml"
+    );
+    let sequential = d.join("train_sequential.toml");
+    std::fs::write(
+        &sequential,
+        text.replace(args, r#"args = ["--in-flight", "1", "--accumulate", "8","#)
+            .replace("prefix = \"occt_ahead_", "prefix = \"occt_seq_"),
+    )
+    .unwrap();
+    let run = |g: &Path, out: &str| {
+        let out = d.join(out);
+        assert_ok(&occ_train(d, g, &log, &out, &[]), "occ train");
+        let records: Vec<serde_json::Value> = std::fs::read_to_string(out.join("train.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        (std::fs::read(out.join("model.onnx")).unwrap(), records)
+    };
+    let (model_ahead, records_ahead) = run(&ahead, "ahead");
+    let (model_seq, records_seq) = run(&sequential, "sequential");
+    assert_eq!(records_ahead.len(), 15, "one line per trained frame");
+    assert_eq!(records_seq.len(), 15);
+    let ahead_count = records_ahead.iter().filter(|r| r["ahead"] == true).count();
+    assert!(
+        ahead_count >= 10,
+        "{ahead_count} of 15 frames forwarded ahead"
+    );
+    assert!(records_seq.iter().all(|r| r["ahead"] == false));
+    for (a, s) in records_ahead.iter().zip(&records_seq) {
+        assert_eq!(a["sweep_id"], s["sweep_id"]);
+        assert_eq!(a["raw_losses"], s["raw_losses"], "sweep {}", a["sweep_id"]);
+    }
+    assert!(model_ahead == model_seq, "the exported models differ");
+}
+
 #[test]
 fn train_resumes_refuses_a_corrupt_checkpoint_and_exports_a_model_that_eval_runs() {
     let dir = tempfile::tempdir().unwrap();
@@ -505,18 +584,7 @@ fn train_resumes_refuses_a_corrupt_checkpoint_and_exports_a_model_that_eval_runs
     let log = simulate(d, "3.5", "3");
     let g = graph(d, "train.toml", "train");
     let out = d.join("run");
-    let train = |extra: &[&str]| {
-        let mut args = vec![
-            "train",
-            g.to_str().unwrap(),
-            "--log",
-            log.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        occ(d, &args)
-    };
+    let train = |extra: &[&str]| occ_train(d, &g, &log, &out, extra);
     let f = train(&[]);
     assert_ok(&f, "occ train");
     let lines = |p: &Path| std::fs::read_to_string(p).unwrap().lines().count();
@@ -551,6 +619,17 @@ fn train_resumes_refuses_a_corrupt_checkpoint_and_exports_a_model_that_eval_runs
     let f = train(&["--resume"]);
     assert_ok(&f, "occ train --resume");
     assert_eq!(lines(&log_file), 10, "the resumed run appends to the log");
+    // the resumed run is the next epoch, so the learning-rate schedule goes on
+    let epochs: Vec<u64> = std::fs::read_to_string(&log_file)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["epoch"]
+                .as_u64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(epochs, [0, 0, 0, 0, 0, 1, 1, 1, 1, 1]);
 
     // the exported model runs in the eval graph; its metadata says it is `ours`
     let json = d.join("eval.json");

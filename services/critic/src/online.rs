@@ -62,6 +62,12 @@ use crate::loss::{FreespaceEvaluator, Gradient, LossVariant, freespace_bce};
 /// lead of the sweeps over the forecasts.
 pub const DEFAULT_MARGIN_SWEEPS: usize = 10;
 
+/// Rays a horizon is evaluated on at most, by default ([`CriticConfig::max_rays`]): as
+/// many as abs-rel renders ([`occ_raycast::evaluate::MAX_CONTOUR_RAYS`]). A 32-beam sweep
+/// has fewer, so its evaluation is whole; a 64-beam one (about 129k points) is strided by
+/// 4, a 128-beam one (about 244k) by 8.
+pub const DEFAULT_MAX_RAYS: usize = occ_raycast::evaluate::MAX_CONTOUR_RAYS;
+
 /// Values per row of a metrics message: bce, f1, ap, abs_rel
 /// (`occ_graph::METRICS_PER_HORIZON`), then the F1 curve (`occ_metrics::F1_CURVE_OFFSETS_LOGIT`).
 pub const METRICS_VALUES: usize = occ_graph::METRICS_VALUES_PER_HORIZON;
@@ -104,6 +110,12 @@ pub struct CriticConfig {
     /// gradient and nothing else: the gradient does not need the metrics, and they cost
     /// about half of an evaluation. Ignored outside train mode.
     pub metrics_every: u64,
+    /// Points of a future sweep kept for its rays at most, evenly strided in the sweep's
+    /// order after the ground segmentation (0: all). The real-time critic's default
+    /// ([`DEFAULT_MAX_RAYS`]) keeps up with a dense sensor on the CPU the planning chain
+    /// leaves; in lock-step every ray is taken. The dropped points are counted
+    /// ([`CriticCounters::points_strided_out`]).
+    pub max_rays: usize,
 }
 
 impl CriticConfig {
@@ -116,6 +128,7 @@ impl CriticConfig {
             variant: LossVariant::Ours,
             gradients: false,
             metrics_every: 1,
+            max_rays: 0,
         }
     }
 }
@@ -286,6 +299,8 @@ pub struct CriticCounters {
     pub points_non_finite: u64,
     /// Points dropped because they lie on the ego vehicle.
     pub points_on_ego: u64,
+    /// Points left out of a dense sweep's rays by [`CriticConfig::max_rays`].
+    pub points_strided_out: u64,
     /// Forecasts accepted.
     pub forecasts: u64,
     /// Forecasts refused (dtype, shape, payload, non-finite logits).
@@ -344,6 +359,8 @@ pub struct SweepStats {
     pub non_finite: usize,
     /// Dropped: on the ego vehicle.
     pub on_ego: usize,
+    /// Left out by the ray cap ([`CriticConfig::max_rays`]).
+    pub strided_out: usize,
     /// The sweep id was the newest one already: nothing stored.
     pub duplicate: bool,
     /// The sensor's height above the ground its segmentation used, metres.
@@ -475,6 +492,7 @@ impl CriticSummary {
             mean_loss = self.mean_loss.unwrap_or(f64::NAN),
             covers_first_sweep_id = self.covers.map(|c| c.0),
             covers_last_sweep_id = self.covers.map(|c| c.1),
+            points_strided_out = c.points_strided_out,
             "critic summary (mean over horizons)"
         );
     }
@@ -545,6 +563,7 @@ pub struct OnlineCritic {
     variant: LossVariant,
     gradients: bool,
     metrics_every: u64,
+    max_rays: usize,
     /// Train mode: forecasts resolved (evaluated or not), in sweep id order, held until
     /// every older forecast is resolved too.
     outbox: VecDeque<Outcome>,
@@ -590,6 +609,7 @@ impl OnlineCritic {
             variant: config.variant,
             gradients: config.gradients,
             metrics_every: config.metrics_every,
+            max_rays: config.max_rays,
             outbox: VecDeque::new(),
             loss_sum: 0.0,
             covers: None,
@@ -714,11 +734,17 @@ impl OnlineCritic {
         self.segmenter.set_sensor_height_m(height_m)?;
         stats.sensor_height_m = height_m;
         let ground_stats = self.segmenter.segment(&kept, &mut ground);
+        stats.strided_out = stride_to(self.max_rays, &mut kept, &mut ground);
         stats.kept = kept.len();
-        stats.ground = ground_stats.ground_points;
+        stats.ground = if stats.strided_out == 0 {
+            ground_stats.ground_points
+        } else {
+            ground.iter().filter(|&&g| g).count()
+        };
         self.counters.sweeps += 1;
         self.counters.points_non_finite += stats.non_finite as u64;
         self.counters.points_on_ego += stats.on_ego as u64;
+        self.counters.points_strided_out += stats.strided_out as u64;
         self.sweeps.push_back(StoredSweep {
             sweep_id,
             time_ns: header.frame.sensor_time_ns,
@@ -1192,6 +1218,25 @@ impl OnlineCritic {
             elapsed_ns: u64::try_from(watch.elapsed().as_nanos()).unwrap_or(u64::MAX),
         })
     }
+}
+
+/// Keeps every `stride`-th point (and its ground label), the stride the smallest that
+/// leaves at most `max` (0: all kept). Returns how many were left out.
+fn stride_to(max: usize, points: &mut Vec<[f32; 3]>, ground: &mut Vec<bool>) -> usize {
+    let n = points.len();
+    if max == 0 || n <= max || ground.len() != n {
+        return 0;
+    }
+    let stride = n.div_ceil(max);
+    let mut kept = 0;
+    for i in (0..n).step_by(stride) {
+        points[kept] = points[i];
+        ground[kept] = ground[i];
+        kept += 1;
+    }
+    points.truncate(kept);
+    ground.truncate(kept);
+    n - kept
 }
 
 /// Finds the sweep of each horizon for the forecast of `sweep_id` (module documentation),

@@ -62,7 +62,8 @@ use occ_transport::{Publisher, Subscriber};
 
 use crate::loss::LossVariant;
 use crate::online::{
-    CriticConfig, DEFAULT_MARGIN_SWEEPS, Evaluation, METRICS_VALUES, OnlineCritic, Outcome,
+    CriticConfig, DEFAULT_MARGIN_SWEEPS, DEFAULT_MAX_RAYS, Evaluation, METRICS_VALUES,
+    OnlineCritic, Outcome,
 };
 
 /// Most sweeps taken from the queue in one drain, so that a step stays bounded (a deeper
@@ -127,6 +128,11 @@ pub struct CriticArgs {
     /// take the loss and its gradient alone.
     #[arg(long, default_value_t = 1)]
     pub metrics_every: u64,
+    /// Rays a horizon is evaluated on at most, evenly strided over the future sweep (0:
+    /// every ray). The default keeps a real-time critic up with a dense sensor; the
+    /// supervisor passes 0 in lock-step (`occ eval`, `occ train`).
+    #[arg(long, default_value_t = DEFAULT_MAX_RAYS)]
+    pub max_rays: usize,
 }
 
 impl CriticArgs {
@@ -147,6 +153,7 @@ impl CriticArgs {
             threads: 1,
             margin_sweeps: DEFAULT_MARGIN_SWEEPS,
             metrics_every: 1,
+            max_rays: DEFAULT_MAX_RAYS,
         }
     }
 }
@@ -225,6 +232,7 @@ impl Stage for CriticStage {
         config.variant = variant;
         config.gradients = args.grad_occ.is_some();
         config.metrics_every = args.metrics_every;
+        config.max_rays = args.max_rays;
         let critic = OnlineCritic::new(config).map_err(|e| StageError::config("--profile", e))?;
 
         let hash = ctx.args().graph_hash.clone();
@@ -264,6 +272,11 @@ impl Stage for CriticStage {
             queue_depth = depth,
             threads = args.threads,
             window_sweeps = critic.window_sweeps(),
+            max_rays = if args.max_rays == 0 {
+                "every ray".to_string()
+            } else {
+                format!("{} a horizon, evenly strided", args.max_rays)
+            },
             "critic ready"
         );
         Ok(Self {

@@ -468,3 +468,51 @@ fn bad_points_and_bad_forecasts_are_skipped_and_counted() {
     assert_eq!(c.counters().evaluation_failures, 1);
     assert_eq!(c.summary().report, before.report);
 }
+
+/// The ray cap (`CriticConfig::max_rays`): a cap above the sweep's size changes nothing,
+/// bit for bit; a cap below it keeps every k-th point, counts the rest, and the metrics of
+/// persistence stay near those on every ray. (Strided by 4, this 32-beam sweep is sparser
+/// than any sweep the default cap leaves: persistence's F1 moves by about 4 points.)
+#[test]
+fn the_ray_cap_strides_a_dense_sweep_and_counts_what_it_left_out() {
+    let run = |max_rays: usize| {
+        let mut config = CriticConfig::new(grid());
+        config.max_rays = max_rays;
+        let mut c = OnlineCritic::new(config).unwrap();
+        for k in 0..5 {
+            push_sim_sweep(&mut c, k);
+        }
+        push_forecast(&mut c, 0, &persistence(0));
+        let e = c.evaluate_ready().pop().unwrap();
+        (e, *c.counters())
+    };
+    let points: usize = (0..5).map(|k| sim()[k].points_sensor.len()).sum();
+    let (all, all_counters) = run(0);
+    assert_eq!(all_counters.points_strided_out, 0);
+    let (above, above_counters) = run(1 << 20);
+    assert_eq!(above_counters.points_strided_out, 0);
+    assert_eq!(
+        rows_bits(&above),
+        rows_bits(&all),
+        "a cap above the sweep changes nothing"
+    );
+    assert_eq!(above.freespace, all.freespace);
+
+    let max_rays = sim()[0].points_sensor.len() / 3;
+    let (capped, capped_counters) = run(max_rays);
+    let left_out = capped_counters.points_strided_out as usize;
+    assert!(
+        left_out > points / 2 && left_out < points,
+        "{left_out} of {points} points left out"
+    );
+    // the ground truth changes both ways: cells the left-out rays crossed go unseen, and
+    // a left-out obstacle return no longer stops the rays through its cell
+    assert_ne!(capped.freespace, all.freespace);
+    for (h, (c, a)) in capped.metrics.iter().zip(&all.metrics).enumerate() {
+        let (c, a) = (c.traversed, a.traversed);
+        assert!(
+            (c.f1 - a.f1).abs() < 0.1 && (c.ap - a.ap).abs() < 0.1,
+            "horizon {h}: capped {c:?} against every ray {a:?}"
+        );
+    }
+}

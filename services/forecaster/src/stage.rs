@@ -23,6 +23,10 @@ use occ_transport::{Publisher, Subscriber};
 use crate::trainable::{TrainArgs, TrainableBackend};
 use crate::{Backend, OnnxForecaster, Persistence};
 
+/// How long a trainer with a frame in flight waits for the next input before it looks for
+/// the gradients again.
+const AHEAD_INPUT_WAIT: Duration = Duration::from_millis(2);
+
 /// Which backend the stage runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum BackendKind {
@@ -174,23 +178,27 @@ impl Stage for ForecasterStage {
     }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
+        let mut timeout = ctx.wait_budget().min(Duration::from_millis(100));
         if let Some(trainer) = &mut self.trainable
             && trainer.is_awaiting()
         {
-            return match trainer.poll_gradients(ctx)? {
-                Some(frame) => {
-                    ctx.set_lineage(&frame);
-                    if frame.flags & FrameFlags::END_OF_LOG != 0 {
-                        trainer.finish(true)?;
-                        tracing::info!(sweep_id = frame.sweep_id, "end of log");
-                        return Ok(Step::Done);
-                    }
-                    Ok(Step::Continue)
+            // Block for the gradients only when there is nothing else to do; else look,
+            // and wait for the next input briefly, so that the gradients are seen soon.
+            let block = !trainer.can_take_input();
+            if let Some(frame) = trainer.poll_gradients(ctx, block)? {
+                ctx.set_lineage(&frame);
+                if frame.flags & FrameFlags::END_OF_LOG != 0 {
+                    trainer.finish(true)?;
+                    tracing::info!(sweep_id = frame.sweep_id, "end of log");
+                    return Ok(Step::Done);
                 }
-                None => Ok(Step::Idle),
-            };
+                return Ok(Step::Continue);
+            }
+            if block {
+                return Ok(Step::Idle);
+            }
+            timeout = timeout.min(AHEAD_INPUT_WAIT);
         }
-        let timeout = ctx.wait_budget().min(Duration::from_millis(100));
         let Some(sample) = ctx.receive(&self.input, self.input_id, timeout)? else {
             return Ok(Step::Idle);
         };

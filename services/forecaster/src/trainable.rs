@@ -4,7 +4,10 @@
 //! the forecast is published, and the stage waits for the frame's gradients, one message
 //! each on `--grad-occ` (the critic: d loss / d occupancy logits) and `--grad-cost` (the
 //! scorer: d loss / d residual cost), whichever of the two the graph wires (variant `il`
-//! has no critic gradient). They are scaled by `--occ-weight` / `--cost-weight`, injected
+//! has no critic gradient). While it waits it forwards the next frame (`--in-flight 2`,
+//! the default), unless the awaited frames' backwards could fill the batch: no Adam step
+//! falls between a forward and the backwards before it, so the weights are those of the
+//! sequential order ([`occ_model::Trainer::can_forward_ahead`]). They are scaled by `--occ-weight` / `--cost-weight`, injected
 //! ([`occ_model::Trainer::backward`], gradient accumulation over `--accumulate` frames, then
 //! an Adam step at the scheduled learning rate of `--epoch`), and the frame is done: its
 //! lineage stamp is what lets lock-step ingest publish further. A gradient flagged
@@ -17,6 +20,7 @@
 //! `--export-onnx` (occ-onnx, batch norm folded). `--model CKPT` resumes a checkpoint;
 //! without it the weights start from the seeded initialisation, and the log says so.
 
+use std::collections::VecDeque;
 use std::io::Write as _;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -79,6 +83,11 @@ pub struct TrainArgs {
     /// training: a checkpoint resumes only into the config it was saved with.
     #[arg(long)]
     pub present_prior: bool,
+    /// Frames forwarded and awaiting their gradients at most: 2 forwards the next frame
+    /// while the critic and the scorer work on the last one (the same weights as 1, the
+    /// sequential order).
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u64).range(1..=2))]
+    pub in_flight: u64,
 }
 
 fn parse_variant(name: &str) -> Result<occ_model::Variant, String> {
@@ -104,19 +113,30 @@ struct Awaiting {
     frame: FrameHeader,
     /// Milliseconds of the forward (input conversion, network, read-back).
     forward_ms: f64,
-    /// Started when the forecast was handed to the stage for publishing.
-    since_forward: Stopwatch,
+    /// Seconds the stage has blocked waiting for this frame's gradients (with nothing
+    /// else it could do).
+    waited_s: f64,
+    /// Whether it was forwarded while an earlier frame awaited its gradients.
+    ahead: bool,
 }
 
-/// Where one trained sample's time went, milliseconds (in `--train-log`): the forward;
-/// the wait from handing the forecast over to the last gradient's arrival (publishing, the
-/// critic's and the scorer's work, the hand-offs); the backward (with the Adam step when
-/// the batch is full).
-#[derive(Debug, Clone, Copy)]
-struct Timing {
+/// One trained sample's line in `--train-log`.
+///
+/// Where its time went, milliseconds: the forward; the wait, the time the stage blocked
+/// for the frame's gradients with nothing else to do (the critic's and the scorer's work
+/// and the hand-offs, less what the next frame's forward covered); the backward (with the
+/// Adam step when the batch is full). Whether the frame was forwarded ahead, while an
+/// earlier one awaited its gradients.
+#[derive(Debug, Clone)]
+struct SampleLog {
+    sweep_id: u64,
+    sample: u64,
+    losses: Vec<Option<f32>>,
+    raw_losses: Vec<Option<f32>>,
+    loss: f32,
     forward_ms: f64,
     wait_ms: f64,
-    backward_ms: f64,
+    ahead: bool,
 }
 
 /// The trainer inside the forecaster stage.
@@ -124,7 +144,9 @@ pub struct TrainableBackend {
     trainer: Trainer,
     grid: Grid,
     grads: Vec<GradInput>,
-    awaiting: Option<Awaiting>,
+    /// The frames forwarded and awaiting their gradients, oldest first (the trainer's
+    /// queue of forwards, in the same order).
+    awaiting: VecDeque<Awaiting>,
     input_f32: Vec<f32>,
     args: TrainArgs,
     trained: u64,
@@ -222,7 +244,7 @@ impl TrainableBackend {
             trainer,
             grid: grid.clone(),
             grads,
-            awaiting: None,
+            awaiting: VecDeque::new(),
             input_f32: Vec::new(),
             args: args.clone(),
             trained: 0,
@@ -231,9 +253,21 @@ impl TrainableBackend {
         })
     }
 
-    /// Whether a frame's gradients are awaited (no new input may be taken).
+    /// Whether a frame's gradients are awaited.
     pub fn is_awaiting(&self) -> bool {
-        self.awaiting.is_some()
+        !self.awaiting.is_empty()
+    }
+
+    /// Whether the next input may be forwarded now: fewer than `--in-flight` frames
+    /// await their gradients, none of them is the log's last, and no Adam step can fall
+    /// between their backwards and the new forward.
+    pub fn can_take_input(&self) -> bool {
+        usize::try_from(self.args.in_flight).is_ok_and(|n| self.awaiting.len() < n)
+            && self
+                .awaiting
+                .back()
+                .is_none_or(|a| a.frame.flags & FrameFlags::END_OF_LOG == 0)
+            && self.trainer.can_forward_ahead()
     }
 
     /// Forward of one BEV input into the two heads; the frame is then awaited.
@@ -266,30 +300,55 @@ impl TrainableBackend {
         }
         logits.copy_from_slice(&occ);
         residual.copy_from_slice(&cost);
-        self.awaiting = Some(Awaiting {
+        let ahead = !self.awaiting.is_empty();
+        self.awaiting.push_back(Awaiting {
             frame,
             forward_ms: watch.elapsed_s() * 1e3,
-            since_forward: Stopwatch::start(),
+            waited_s: 0.0,
+            ahead,
         });
-        for g in &mut self.grads {
-            g.got = None;
-        }
         Ok(())
     }
 
-    /// Waits (bounded) for the awaited frame's gradients; when all came, back-propagates
-    /// them and returns the frame (whose stamp the stage then publishes).
+    /// Looks for the oldest awaited frame's gradients, waiting for them (bounded) when
+    /// `block`; when all came, back-propagates them and returns the frame (whose stamp the
+    /// stage then publishes).
     pub fn poll_gradients(
         &mut self,
         ctx: &mut StageContext,
+        block: bool,
     ) -> Result<Option<FrameHeader>, StageError> {
-        let Some(awaiting) = self.awaiting else {
+        let watch = Stopwatch::start();
+        let polled = self.receive_gradients(ctx, block);
+        if let Some(front) = self.awaiting.front_mut() {
+            front.waited_s += watch.elapsed_s();
+        }
+        if !polled? {
             return Ok(None);
+        }
+        let Some(awaiting) = self.awaiting.pop_front() else {
+            return Ok(None);
+        };
+        self.apply_gradients(awaiting).map(Some)
+    }
+
+    /// Receives what came of the oldest awaited frame's gradients; true when all are in.
+    fn receive_gradients(
+        &mut self,
+        ctx: &mut StageContext,
+        block: bool,
+    ) -> Result<bool, StageError> {
+        let Some(awaiting) = self.awaiting.front() else {
+            return Ok(false);
         };
         let want = awaiting.frame.sweep_id;
         for g in &mut self.grads {
             while g.got.is_none() {
-                let timeout = ctx.wait_budget().min(Duration::from_millis(50));
+                let timeout = if block {
+                    ctx.wait_budget().min(Duration::from_millis(50))
+                } else {
+                    Duration::ZERO
+                };
                 let Some(sample) = ctx.receive(&g.subscriber, g.id, timeout)? else {
                     break;
                 };
@@ -319,11 +378,17 @@ impl TrainableBackend {
                 }
             }
             if g.got.is_none() {
-                return Ok(None);
+                return Ok(false);
             }
         }
-        self.awaiting = None;
-        let wait_ms = awaiting.since_forward.elapsed_s() * 1e3;
+        Ok(true)
+    }
+
+    /// Back-propagates the gradients received for `awaiting` (the trainer's oldest
+    /// forward) and logs the sample; a frame without any gradient is skipped.
+    fn apply_gradients(&mut self, awaiting: Awaiting) -> Result<FrameHeader, StageError> {
+        let want = awaiting.frame.sweep_id;
+        let wait_ms = awaiting.waited_s * 1e3;
         let cells = self.grid.horizons() * self.grid.cells();
         let mut grad_occ = vec![0.0f32; cells];
         let mut grad_cost = vec![0.0f32; cells];
@@ -360,56 +425,64 @@ impl TrainableBackend {
             }
         }
         if !any {
+            self.trainer.drop_oldest();
             self.skipped += 1;
             tracing::debug!(sweep_id = want, "no gradient for this frame: skipped");
-            return Ok(Some(awaiting.frame));
+            return Ok(awaiting.frame);
         }
         let watch = Stopwatch::start();
-        let stepped = self
+        let backward = self
             .trainer
             .backward(&grad_occ, &grad_cost)
             .map_err(|e| StageError::runtime("backward", e))?;
+        let backward_ms = watch.elapsed_s() * 1e3;
         self.trained += 1;
-        let loss: f32 = losses.iter().flatten().sum();
-        let timing = Timing {
+        let sample = SampleLog {
+            sweep_id: want,
+            sample: self.trained,
+            loss: losses.iter().flatten().sum(),
+            losses,
+            raw_losses,
             forward_ms: awaiting.forward_ms,
             wait_ms,
-            backward_ms: watch.elapsed_s() * 1e3,
+            ahead: awaiting.ahead,
         };
         self.log_line(
-            want,
-            [&losses, &raw_losses],
-            loss,
-            matches!(stepped, occ_model::Backward::Stepped),
-            timing,
+            &sample,
+            matches!(backward, occ_model::Backward::Stepped),
+            backward_ms,
         )?;
-        Ok(Some(awaiting.frame))
+        Ok(awaiting.frame)
     }
 
     fn log_line(
         &self,
-        sweep_id: u64,
-        [losses, raw_losses]: [&[Option<f32>]; 2],
-        loss: f32,
+        sample: &SampleLog,
         stepped: bool,
-        timing: Timing,
+        backward_ms: f64,
     ) -> Result<(), StageError> {
         let Some(path) = &self.args.train_log else {
             return Ok(());
         };
         let fmt = |v: Option<f32>| v.map_or_else(|| "null".to_string(), |l| format!("{l}"));
         let line = format!(
-            "{{\"epoch\":{},\"sample\":{},\"sweep_id\":{},\"loss\":{},\"losses\":[{}],\"raw_losses\":[{}],\"lr\":{},\"steps\":{},\"stepped\":{},\"forward_ms\":{:.2},\"wait_ms\":{:.2},\"backward_ms\":{:.2}}}\n",
+            "{{\"epoch\":{},\"sample\":{},\"sweep_id\":{},\"loss\":{},\"losses\":[{}],\"raw_losses\":[{}],\"lr\":{},\"steps\":{},\"stepped\":{},\"forward_ms\":{:.2},\"wait_ms\":{:.2},\"backward_ms\":{:.2},\"ahead\":{}}}\n",
             self.args.epoch,
-            self.trained,
-            sweep_id,
-            if loss.is_finite() {
-                format!("{loss}")
+            sample.sample,
+            sample.sweep_id,
+            if sample.loss.is_finite() {
+                format!("{}", sample.loss)
             } else {
                 "null".to_string()
             },
-            losses.iter().map(|l| fmt(*l)).collect::<Vec<_>>().join(","),
-            raw_losses
+            sample
+                .losses
+                .iter()
+                .map(|l| fmt(*l))
+                .collect::<Vec<_>>()
+                .join(","),
+            sample
+                .raw_losses
                 .iter()
                 .map(|l| fmt(*l))
                 .collect::<Vec<_>>()
@@ -417,9 +490,10 @@ impl TrainableBackend {
             self.trainer.lr(),
             self.trainer.steps(),
             stepped,
-            timing.forward_ms,
-            timing.wait_ms,
-            timing.backward_ms
+            sample.forward_ms,
+            sample.wait_ms,
+            backward_ms,
+            sample.ahead
         );
         let mut file = std::fs::OpenOptions::new()
             .create(true)

@@ -187,6 +187,12 @@ pub struct EvalArgs {
     /// The sweeps to draw (ids, comma-separated; default: three evaluated forecasts per log).
     #[arg(long, value_delimiter = ',')]
     pub frames: Option<Vec<u64>>,
+    /// The planner's weight of its prior toward the current speed and curvature (the
+    /// scorer's `--prior-weight`, cost per metre per waypoint), for a model whose weight
+    /// was chosen on validation (RESULTS.md). Default: the graph file's scorer `args`,
+    /// else the scorer's default.
+    #[arg(long)]
+    pub prior_weight: Option<f64>,
     /// Keep the recording (forecasts and ground-truth freespace as foxglove.Grid, plans,
     /// metrics) here; with several logs, FILE_<k>.mcap per log.
     #[arg(long)]

@@ -84,6 +84,52 @@ fn model_choice(args: &EvalArgs) -> anyhow::Result<ModelChoice> {
     })
 }
 
+/// Sets `--prior-weight` on every scorer node of `graph` when `weight` is given, and
+/// returns the weight the scorers run with where a flag names it (`None`: their default).
+fn set_prior_weight(
+    graph: &mut occ_graph::Graph,
+    weight: Option<f64>,
+) -> anyhow::Result<Option<f64>> {
+    const FLAG: &str = "--prior-weight";
+    let scorers: Vec<String> = graph
+        .nodes()
+        .iter()
+        .filter(|n| n.kind == NodeKind::Scorer)
+        .map(|n| n.name.clone())
+        .collect();
+    if let Some(w) = weight {
+        anyhow::ensure!(
+            w.is_finite() && w >= 0.0,
+            "--prior-weight {w}: a weight must be finite and at least 0"
+        );
+        for name in &scorers {
+            graph.set_node_flag(name, FLAG, &w.to_string());
+        }
+        return Ok(Some(w));
+    }
+    // the graph file's own setting, `--prior-weight W` or `--prior-weight=W`
+    let named = graph
+        .nodes()
+        .iter()
+        .filter(|n| n.kind == NodeKind::Scorer)
+        .find_map(|n| {
+            n.args
+                .iter()
+                .enumerate()
+                .find_map(|(i, a)| match a.strip_prefix(FLAG) {
+                    Some("") => n.args.get(i + 1).cloned(),
+                    Some(rest) => rest.strip_prefix('=').map(str::to_string),
+                    None => None,
+                })
+        });
+    named
+        .map(|v| {
+            v.parse::<f64>()
+                .with_context(|| format!("the scorer's {FLAG} {v:?} in the graph file"))
+        })
+        .transpose()
+}
+
 /// The variant an ONNX model says it is (`occ.variant` in its metadata), if any.
 pub(crate) fn stored_variant(path: &Path) -> anyhow::Result<Option<Variant>> {
     Ok(occ_onnx::read_metadata(path)?
@@ -449,6 +495,9 @@ pub struct EvalReport {
     pub model: String,
     /// How the head was read: `ours`/`il` occupancy, `ff` freespace.
     pub variant: String,
+    /// The planner's prior weight (`--prior-weight`, else the graph file's scorer `args`,
+    /// else the scorer's default).
+    pub prior_weight_per_m: f64,
     /// The logs, in order.
     pub logs: Vec<String>,
     /// Forecasts the critic evaluated (all logs).
@@ -522,13 +571,14 @@ impl EvalReport {
         }
         let m = |k: &str| f(self.mean.get(k).copied().flatten());
         s.push_str(&format!(
-            "{:>10}  {:>7}  {:>7}  {:>7}  {:>7}\n\nplanning (ALGORITHMS.md §7), {} plans\n{}",
+            "{:>10}  {:>7}  {:>7}  {:>7}  {:>7}\n\nplanning (ALGORITHMS.md §7), {} plans, prior weight {}\n{}",
             "mean",
             m("bce"),
             m("f1"),
             m("ap"),
             m("abs_rel"),
             self.planning.samples + self.planning_rows.expert_off_grid,
+            self.prior_weight_per_m,
             self.planning_rows.table()
         ));
         s.push_str(&self.runs_table());
@@ -611,6 +661,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         readers.push(reader);
     }
     crate::graph_run::fit_max_points(&mut base, &readers);
+    let prior_weight_per_m = set_prior_weight(&mut base, args.prior_weight)?;
     let grid = base.grid().clone();
     let horizons_ms: Vec<u32> = grid
         .config()
@@ -736,6 +787,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         graph: args.graph.display().to_string(),
         model: model.label.clone(),
         variant: model.variant.name().to_string(),
+        prior_weight_per_m: prior_weight_per_m.unwrap_or(occ_plan::PRIOR_WEIGHT_PER_M),
         logs: logs.iter().map(|l| l.display().to_string()).collect(),
         forecasts_evaluated: evaluated,
         forecasts_lost: runs.iter().map(|r| r.forecasts_lost).sum(),

@@ -104,6 +104,21 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     if !args.resume {
         let _ = std::fs::remove_file(&files.log);
     }
+    // A resumed training goes on with the epoch after the last one in its log, so that the
+    // learning-rate schedule continues (an epoch stopped part-way counts as done).
+    let first_epoch = if args.resume {
+        last_record(&files.log, &mut 0, &mut 0)
+            .and_then(|r| r.get("epoch").and_then(serde_json::Value::as_u64))
+            .map_or(0, |e| e + 1)
+    } else {
+        0
+    };
+    if first_epoch > 0 {
+        tracing::info!(
+            first_epoch,
+            "resuming: epoch numbers continue from the training log"
+        );
+    }
     let total: u64 = sweeps.iter().sum::<u64>() * u64::from(args.epochs);
     let progress = output::progress_bar(total, "samples");
     let clock: Arc<dyn Clock> = Arc::new(SystemMonotonicClock::new());
@@ -117,12 +132,13 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     let mut last_loss = None;
     let runs = args.logs.len() * args.epochs as usize;
     let mut run = 0usize;
-    for epoch in 0..args.epochs {
+    for epoch in (0..u64::from(args.epochs)).map(|e| first_epoch + e) {
         for (log, &log_sweeps) in args.logs.iter().zip(&sweeps) {
             run += 1;
             progress.set_prefix(format!(
-                "epoch {}/{} log {}",
+                "epoch {} ({}/{}) log {}",
                 epoch + 1,
+                epoch - first_epoch + 1,
                 args.epochs,
                 log.display()
             ));

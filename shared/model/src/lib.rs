@@ -89,7 +89,7 @@ pub enum ModelError {
         expected: usize,
     },
     /// `backward` was called with no forward whose outputs it could differentiate.
-    #[error("backward without a preceding forward (each forward allows one backward)")]
+    #[error("backward without a queued forward (each forward allows one backward)")]
     NoForward,
     /// A training config value is out of range.
     #[error("invalid train config: {0}")]

@@ -2,6 +2,7 @@
 //! their losses with respect to the network's outputs and send it; the trainer
 //! back-propagates it through the network.
 
+use std::collections::VecDeque;
 use std::fmt;
 use std::path::Path;
 
@@ -90,6 +91,14 @@ pub enum Backward {
 /// summed over `accumulate` samples and their mean is applied by one Adam step (done by
 /// `backward` when the batch is full; [`Trainer::step`] flushes a partial batch).
 ///
+/// Forwards queue: each `backward` differentiates the oldest forward not yet
+/// differentiated. A forward made before the backwards of earlier samples gives the same
+/// weights in the end as the sequential order, as long as no Adam step falls between them
+/// ([`Trainer::can_forward_ahead`] says when).
+/// (A backward on its own thread beside the next forward was tried: on the two cores of
+/// the development machine both ran about 1.8 times slower, and training was slower;
+/// BENCHMARKS.md.)
+///
 /// Batch norm runs in training mode with the statistics of the one sample in the forward
 /// (over its H x W cells), and updates its running statistics once per sample.
 pub struct Trainer {
@@ -97,7 +106,8 @@ pub struct Trainer {
     optim: ModuleOptimizer,
     accum: GradientsAccumulator<ForecastNet>,
     pending: usize,
-    last: Option<(Tensor<4>, Tensor<4>)>,
+    /// The outputs (and their graphs) of the forwards not yet differentiated, oldest first.
+    queued: VecDeque<(Tensor<4>, Tensor<4>)>,
     config: TrainConfig,
     epoch: usize,
     steps: u64,
@@ -147,7 +157,7 @@ impl Trainer {
             optim,
             accum: GradientsAccumulator::new(),
             pending: 0,
-            last: None,
+            queued: VecDeque::new(),
             config,
             epoch,
             steps,
@@ -155,8 +165,8 @@ impl Trainer {
     }
 
     /// Forward of one sample `[C, H, W]` (row-major) in training mode; returns the outputs
-    /// `(occupancy_logits, residual_cost)`, each `[horizons, H, W]`, and keeps them for
-    /// [`Trainer::backward`] (a second forward replaces them).
+    /// `(occupancy_logits, residual_cost)`, each `[horizons, H, W]`, and queues them for
+    /// a [`Trainer::backward`].
     ///
     /// # Errors
     /// [`ModelError::InputLen`] / [`ModelError::InputShape`] on a bad input.
@@ -166,40 +176,64 @@ impl Trainer {
         height: usize,
         width: usize,
     ) -> Result<(Vec<f32>, Vec<f32>), ModelError> {
-        self.last = None;
         let x = self.net.input_tensor(input, height, width)?;
         let (occ, cost) = self.net.forward(x);
         let out = (tensor_to_vec(occ.clone())?, tensor_to_vec(cost.clone())?);
-        self.last = Some((occ, cost));
+        self.queued.push_back((occ, cost));
         Ok(out)
     }
 
+    /// Forwards made and not yet differentiated (nor dropped).
+    #[must_use]
+    pub fn queued(&self) -> usize {
+        self.queued.len()
+    }
+
+    /// Whether a forward now computes what it would after the backwards of every queued
+    /// forward: true when those backwards cannot fill the batch, so no Adam step changes
+    /// the weights between them and the new forward. (Batch norm's running statistics
+    /// follow the forwards' order, which stays the same.)
+    #[must_use]
+    pub fn can_forward_ahead(&self) -> bool {
+        self.queued.is_empty() || self.pending + self.queued.len() < self.config.accumulate
+    }
+
+    /// Drops the oldest queued forward without differentiating it (a sample without
+    /// gradients). Returns false if none was queued.
+    pub fn drop_oldest(&mut self) -> bool {
+        self.queued.pop_front().is_some()
+    }
+
     /// Back-propagates the injected gradients `dL/d occupancy_logits` and
-    /// `dL/d residual_cost` (each `[horizons, H, W]`, like the outputs of the last
-    /// [`Trainer::forward`]) and adds the parameter gradients to the batch. The surrogate
+    /// `dL/d residual_cost` (each `[horizons, H, W]`, like the outputs of the oldest
+    /// queued [`Trainer::forward`]) and adds the parameter gradients to the batch. The surrogate
     /// loss `sum(occ * grad_occ) + sum(cost * grad_cost)` has exactly these output
     /// gradients. When `accumulate` samples are in, applies an Adam step.
     ///
     /// # Errors
-    /// [`ModelError::NoForward`] without a forward since the last backward,
-    /// [`ModelError::GradLen`] on a wrong size (the forward is then consumed too).
+    /// [`ModelError::NoForward`] without a queued forward, [`ModelError::GradLen`] on a
+    /// wrong size (the forward is then consumed too).
     pub fn backward(
         &mut self,
         grad_occ: &[f32],
         grad_cost: &[f32],
     ) -> Result<Backward, ModelError> {
         let grads = self.param_grads(grad_occ, grad_cost)?;
+        Ok(self.add_to_batch(grads))
+    }
+
+    fn add_to_batch(&mut self, grads: GradientsParams) -> Backward {
         self.accum.accumulate(&self.net, grads);
         self.pending += 1;
         if self.pending >= self.config.accumulate {
             self.step();
-            return Ok(Backward::Stepped);
+            return Backward::Stepped;
         }
-        Ok(Backward::Accumulated(self.pending))
+        Backward::Accumulated(self.pending)
     }
 
-    /// The parameter gradients of the injected output gradients for the last forward,
-    /// without adding them to the batch (what [`Trainer::backward`] accumulates).
+    /// The parameter gradients of the injected output gradients for the oldest queued
+    /// forward, without adding them to the batch (what [`Trainer::backward`] accumulates).
     ///
     /// # Errors
     /// As [`Trainer::backward`].
@@ -208,7 +242,7 @@ impl Trainer {
         grad_occ: &[f32],
         grad_cost: &[f32],
     ) -> Result<GradientsParams, ModelError> {
-        let (occ, cost) = self.last.take().ok_or(ModelError::NoForward)?;
+        let (occ, cost) = self.queued.pop_front().ok_or(ModelError::NoForward)?;
         let g_occ = grad_tensor(&occ, grad_occ, OCCUPANCY_OUTPUT)?;
         let g_cost = grad_tensor(&cost, grad_cost, COST_OUTPUT)?;
         let surrogate = occ.mul(g_occ).sum().add(cost.mul(g_cost).sum());

@@ -354,6 +354,88 @@ fn accumulation_averages_and_lr_schedule() {
     }
 }
 
+/// Forwarding ahead (the next sample's forward before the last one's backward) ends with
+/// the weights, batch-norm statistics and Adam state of the sequential order, as long as
+/// `can_forward_ahead` allows it; a dropped forward (a sample without gradients) is skipped.
+#[test]
+fn forwarding_ahead_trains_exactly_as_the_sequential_order() {
+    let c = tiny();
+    let accumulate = 3;
+    let inputs: Vec<Vec<f32>> = (0..7)
+        .map(|k| {
+            noise(c.in_channels * H * W, 100 + k)
+                .into_iter()
+                .map(|v| if v > 0.3 { 1.0 } else { 0.0 })
+                .collect()
+        })
+        .collect();
+    // Sample 2 has no gradient (its future never came): forwarded, then dropped.
+    let has_grad = |k: usize| k != 2;
+    let grad = |k: usize, occ: &[f32], cost: &[f32]| {
+        let t = noise(occ.len(), 200 + k as u64);
+        (mse(occ, &t).1, mse(cost, &t).1)
+    };
+    let backward = |t: &mut Trainer, k: usize, occ: &[f32], cost: &[f32]| {
+        if has_grad(k) {
+            let (g1, g2) = grad(k, occ, cost);
+            t.backward(&g1, &g2).unwrap();
+        } else {
+            assert!(t.drop_oldest());
+        }
+    };
+
+    let mut sequential = Trainer::new(&c, train_config(1e-2, accumulate)).unwrap();
+    for (k, input) in inputs.iter().enumerate() {
+        let (occ, cost) = sequential.forward(input, H, W).unwrap();
+        backward(&mut sequential, k, &occ, &cost);
+    }
+
+    let mut ahead = Trainer::new(&c, train_config(1e-2, accumulate)).unwrap();
+    let mut queue = std::collections::VecDeque::new();
+    let mut next = 0;
+    let mut overlapped = 0;
+    while next < inputs.len() || !queue.is_empty() {
+        // Forward as far ahead as allowed (at most two in flight, as the stage does).
+        while next < inputs.len() && queue.len() < 2 && ahead.can_forward_ahead() {
+            overlapped += usize::from(!queue.is_empty());
+            queue.push_back((next, ahead.forward(&inputs[next], H, W).unwrap()));
+            next += 1;
+        }
+        assert_eq!(ahead.queued(), queue.len());
+        let (k, (occ, cost)) = queue.pop_front().unwrap();
+        backward(&mut ahead, k, &occ, &cost);
+    }
+    assert!(overlapped >= 2, "only {overlapped} forwards went ahead");
+    assert_eq!(ahead.steps(), sequential.steps());
+    assert_eq!(ahead.pending(), sequential.pending());
+    // Every parameter and buffer (batch norm's running statistics included), bit for bit.
+    // (in visiting order: the two trainers' parameter ids differ)
+    let (a, b) = (params(ahead.net()), params(sequential.net()));
+    assert_eq!(a.len(), b.len());
+    for (k, (a, b)) in a.iter().zip(&b).enumerate() {
+        assert_eq!(a.2, b.2, "parameter {k}");
+    }
+    // The running statistics, through the inference network that uses them.
+    assert_eq!(
+        ahead.eval_net().infer(&inputs[0], H, W).unwrap(),
+        sequential.eval_net().infer(&inputs[0], H, W).unwrap()
+    );
+    // A forward ahead across an Adam step is refused: with one sample pending and two more
+    // queued, their backwards fill the batch of 3.
+    let mut t = Trainer::new(&c, train_config(1e-2, accumulate)).unwrap();
+    let (occ, cost) = t.forward(&inputs[0], H, W).unwrap();
+    backward(&mut t, 0, &occ, &cost);
+    assert!(t.can_forward_ahead());
+    t.forward(&inputs[1], H, W).unwrap();
+    assert!(t.can_forward_ahead(), "1 pending + 1 queued < 3");
+    t.forward(&inputs[3], H, W).unwrap();
+    assert!(
+        !t.can_forward_ahead(),
+        "1 pending + 2 queued fill the batch"
+    );
+    assert!(t.drop_oldest() && t.drop_oldest() && !t.drop_oldest());
+}
+
 /// Two Adam steps on a fixed sample: non-trivial weights, BN statistics and Adam moments.
 fn trained(c: &ModelConfig) -> Trainer {
     let mut trainer = Trainer::new(c, train_config(1e-2, 1)).unwrap();

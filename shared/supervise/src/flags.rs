@@ -11,7 +11,9 @@
 //! The forecaster's `variant` goes to the forecaster (`--variant`), to the critic when the
 //! head is read as freespace (`ff`: `--variant ff`), to the scorer whenever it is not `ours`
 //! (FF plans on its negated freespace head, IL on its learned cost alone), and `il` leaves the
-//! critic's gradient edge unwired (neither `--grad-occ` flag is passed).
+//! critic's gradient edge unwired (neither `--grad-occ` flag is passed). In lock-step the
+//! critic evaluates every ray of a future sweep (`--max-rays 0`); in real time it keeps its
+//! default cap, so that it keeps up with a dense sensor.
 //! The recorder gets the graph file (`--graph-file`), to store it in the
 //! recording. The node's `args` come last, and a flag they already name is not generated,
 //! so a graph file can override any derived setting. Other binaries (tools, test doubles)
@@ -134,6 +136,10 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
         // loses nothing (ARCHITECTURE.md, "A restarted stage gets its input again")
         let history = occ_stage::edges::restart_history_sweeps(graph.grid());
         flags.push(("--restart-history".into(), history.to_string()));
+        if node.kind == NodeKind::Critic {
+            // nothing waits for the critic's pace here: the metrics take every ray
+            flags.push(("--max-rays".into(), "0".into()));
+        }
     }
     if graph.mode() == occ_graph::Mode::Train {
         // ingest runs `lead` sweeps ahead so that the critic and the scorer hold a frame's
@@ -211,6 +217,18 @@ name = "tool"
 kind = "recorder"
 inputs = [{ service = "bev", message = "bev_input" }]
 "#;
+
+    #[test]
+    fn the_critic_takes_every_ray_in_lockstep_and_its_cap_in_real_time() {
+        let text = include_str!("../../../deploy/replay.toml");
+        let mut g = occ_graph::parse(std::path::Path::new("replay.toml"), text).expect("parses");
+        let critic = |g: &Graph| stage_flags(g, g.node("critic").expect("critic")).join(" ");
+        assert!(!critic(&g).contains("--max-rays"), "{}", critic(&g));
+        g.set_ingest_pace(Pace::Lockstep);
+        assert!(critic(&g).contains("--max-rays 0"), "{}", critic(&g));
+        let scorer = stage_flags(&g, g.node("scorer").expect("scorer")).join(" ");
+        assert!(!scorer.contains("--max-rays"), "{scorer}");
+    }
 
     #[test]
     fn lockstep_edges_keep_what_a_restarted_stage_needs_and_real_time_ones_nothing() {
