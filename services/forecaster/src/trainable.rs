@@ -7,7 +7,8 @@
 //! has no critic gradient). While it waits it forwards the next frame (`--in-flight 2`,
 //! the default), unless the awaited frames' backwards could fill the batch: no Adam step
 //! falls between a forward and the backwards before it, so the weights are those of the
-//! sequential order ([`occ_model::Trainer::can_forward_ahead`]). They are scaled by `--occ-weight` / `--cost-weight`, injected
+//! sequential order ([`occ_model::Trainer::can_forward_ahead`]). The gradients are scaled
+//! by `--occ-weight` / `--cost-weight`, injected
 //! ([`occ_model::Trainer::backward`], gradient accumulation over `--accumulate` frames, then
 //! an Adam step at the scheduled learning rate of `--epoch`), and the frame is done: its
 //! lineage stamp is what lets lock-step ingest publish further. A gradient flagged
