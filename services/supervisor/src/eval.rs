@@ -112,16 +112,7 @@ fn set_prior_weight(
         .nodes()
         .iter()
         .filter(|n| n.kind == NodeKind::Scorer)
-        .find_map(|n| {
-            n.args
-                .iter()
-                .enumerate()
-                .find_map(|(i, a)| match a.strip_prefix(FLAG) {
-                    Some("") => n.args.get(i + 1).cloned(),
-                    Some(rest) => rest.strip_prefix('=').map(str::to_string),
-                    None => None,
-                })
-        });
+        .find_map(|n| n.flag_value(FLAG));
     named
         .map(|v| {
             v.parse::<f64>()
