@@ -20,6 +20,6 @@ pub use loss::{FreespaceEvaluator, Gradient, LossVariant, freespace_bce};
 pub use online::{
     CriticConfig, CriticCounters, CriticError, CriticSummary, DEFAULT_MARGIN_SWEEPS,
     DEFAULT_MAX_RAYS, DiscardReason, Evaluation, METRICS_VALUES, OnlineCritic, Outcome, SweepStats,
-    Unevaluable, Unevaluated, metrics_row, pose_of, report_row,
+    THIN_BEHIND_SWEEPS, Unevaluable, Unevaluated, metrics_row, pose_of, report_row,
 };
 pub use stage::{CriticArgs, CriticStage, MAX_QUEUE_DEPTH};

@@ -62,11 +62,20 @@ use crate::loss::{FreespaceEvaluator, Gradient, LossVariant, freespace_bce};
 /// lead of the sweeps over the forecasts.
 pub const DEFAULT_MARGIN_SWEEPS: usize = 10;
 
-/// Rays a horizon is evaluated on at most, by default ([`CriticConfig::max_rays`]): as
-/// many as abs-rel renders ([`occ_raycast::evaluate::MAX_CONTOUR_RAYS`]). A 32-beam sweep
-/// has fewer, so its evaluation is whole; a 64-beam one (about 129k points) is strided by
-/// 4, a 128-beam one (about 244k) by 8.
-pub const DEFAULT_MAX_RAYS: usize = occ_raycast::evaluate::MAX_CONTOUR_RAYS;
+/// Rays a horizon is evaluated on at most, by default ([`CriticConfig::max_rays`]): what
+/// keeps the real-time critic up with a 64-beam sensor on the CPU the planning chain leaves
+/// on two cores (BENCHMARKS.md, "The critic's ray cap"). A 32-beam sweep (about 31k points)
+/// is strided by 2, a 64-beam one (about 129k) by 8, a 128-beam one (about 241k) by 15.
+/// Measured on a 64-beam log in lock-step, the cap moves the mean F1 by 0.5 points and the
+/// mean AP by 0.2; 32,768 rays did not keep up.
+pub const DEFAULT_MAX_RAYS: usize = 16_384;
+
+/// A real-time critic (a ray cap set) that is behind thins its rays: an evaluation that
+/// starts this many sweeps or more after its last future sweep arrived takes every 2nd ray of
+/// each future sweep, and at twice this many every 4th. A backlog of evaluations then drains
+/// instead of growing until forecasts are dropped; each thinned evaluation is counted
+/// ([`CriticCounters::evaluated_thinned`]). In lock-step (no cap) nothing is thinned.
+pub const THIN_BEHIND_SWEEPS: u64 = 2;
 
 /// Values per row of a metrics message: bce, f1, ap, abs_rel
 /// (`occ_graph::METRICS_PER_HORIZON`), then the F1 curve (`occ_metrics::F1_CURVE_OFFSETS_LOGIT`).
@@ -111,7 +120,7 @@ pub struct CriticConfig {
     /// about half of an evaluation. Ignored outside train mode.
     pub metrics_every: u64,
     /// Points of a future sweep kept for its rays at most, evenly strided in the sweep's
-    /// order after the ground segmentation (0: all). The real-time critic's default
+    /// order before the ground segmentation (0: all). The real-time critic's default
     /// ([`DEFAULT_MAX_RAYS`]) keeps up with a dense sensor on the CPU the planning chain
     /// leaves; in lock-step every ray is taken. The dropped points are counted
     /// ([`CriticCounters::points_strided_out`]).
@@ -309,6 +318,9 @@ pub struct CriticCounters {
     pub forecasts_duplicate: u64,
     /// Forecasts evaluated.
     pub evaluated: u64,
+    /// Evaluations on a thinned set of rays because the real-time critic was behind
+    /// ([`THIN_BEHIND_SWEEPS`]).
+    pub evaluated_thinned: u64,
     /// Forecasts whose evaluation failed (an empty future sweep, a kernel error).
     pub evaluation_failures: u64,
     /// Forecasts dropped: present sweep never arrived.
@@ -493,6 +505,7 @@ impl CriticSummary {
             covers_first_sweep_id = self.covers.map(|c| c.0),
             covers_last_sweep_id = self.covers.map(|c| c.1),
             points_strided_out = c.points_strided_out,
+            evaluated_thinned = c.evaluated_thinned,
             "critic summary (mean over horizons)"
         );
     }
@@ -578,6 +591,9 @@ pub struct OnlineCritic {
     counters: CriticCounters,
     spare_points: Vec<Vec<[f32; 3]>>,
     spare_ground: Vec<Vec<bool>>,
+    /// A thinned evaluation's points and labels of one future sweep ([`Self::thinning`]).
+    thin_points: Vec<[f32; 3]>,
+    thin_ground: Vec<bool>,
     spare_logits: Vec<Vec<f32>>,
     spare_freespace: Vec<Vec<i8>>,
     spare_grad: Vec<Vec<f32>>,
@@ -622,6 +638,8 @@ impl OnlineCritic {
             counters: CriticCounters::default(),
             spare_points: Vec::new(),
             spare_ground: Vec::new(),
+            thin_points: Vec::new(),
+            thin_ground: Vec::new(),
             spare_logits: Vec::new(),
             spare_freespace: Vec::new(),
             spare_grad: Vec::new(),
@@ -728,19 +746,15 @@ impl OnlineCritic {
             }
         }
         let mut ground = self.spare_ground.pop().unwrap_or_default();
+        // The ray cap strides first: the segmentation's cost grows with the points too.
+        stats.strided_out = stride_to(self.max_rays, &mut kept);
         // the mounting ingest resolved, else this sweep's own estimate (one rule for all)
         let said_m = f64::from(header.sensor_height_m);
         let height_m = occ_ground::resolve_sensor_height_m((said_m > 0.0).then_some(said_m), &kept);
         self.segmenter.set_sensor_height_m(height_m)?;
         stats.sensor_height_m = height_m;
-        let ground_stats = self.segmenter.segment(&kept, &mut ground);
-        stats.strided_out = stride_to(self.max_rays, &mut kept, &mut ground);
+        stats.ground = self.segmenter.segment(&kept, &mut ground).ground_points;
         stats.kept = kept.len();
-        stats.ground = if stats.strided_out == 0 {
-            ground_stats.ground_points
-        } else {
-            ground.iter().filter(|&&g| g).count()
-        };
         self.counters.sweeps += 1;
         self.counters.points_non_finite += stats.non_finite as u64;
         self.counters.points_on_ego += stats.on_ego as u64;
@@ -1108,6 +1122,31 @@ impl OnlineCritic {
     }
 
     /// Evaluates `f` against the sweeps in `self.horizon_idx`, `present` its present sweep.
+    /// The stride of the rays this evaluation takes ([`THIN_BEHIND_SWEEPS`]): 1 in lock-step
+    /// and while the critic keeps up.
+    fn thinning(&self) -> usize {
+        if self.max_rays == 0 {
+            return 1;
+        }
+        let last_future = self
+            .horizon_idx
+            .iter()
+            .filter_map(|&i| self.sweeps.get(i))
+            .map(|s| s.sweep_id)
+            .max();
+        let behind = match (self.newest_sweep_id, last_future) {
+            (Some(newest), Some(last)) => newest.saturating_sub(last),
+            _ => 0,
+        };
+        if behind >= 2 * THIN_BEHIND_SWEEPS {
+            4
+        } else if behind >= THIN_BEHIND_SWEEPS {
+            2
+        } else {
+            1
+        }
+    }
+
     fn evaluate(&mut self, f: &PendingForecast, present: usize) -> Result<Evaluation, CriticError> {
         let watch = Stopwatch::start();
         let sweep_id = f.frame.sweep_id;
@@ -1122,6 +1161,10 @@ impl OnlineCritic {
             }
         };
         self.rays.resize_with(horizons, Rays::new);
+        let thin = self.thinning();
+        if thin > 1 {
+            self.counters.evaluated_thinned += 1;
+        }
         let mut horizon_sweep_ids = Vec::with_capacity(horizons);
         for (horizon, (&i, rays)) in self.horizon_idx.iter().zip(&mut self.rays).enumerate() {
             let Some(s) = self.sweeps.get(i) else {
@@ -1131,12 +1174,27 @@ impl OnlineCritic {
                 });
             };
             let present_from_future = ref_from_sweep(&world_from_present, &s.world_from_sensor);
-            build_rays(&self.grid, &s.points, &s.ground, &present_from_future, rays).map_err(
-                |e| CriticError::Evaluate {
-                    sweep_id,
-                    source: EvaluateError::Raycast(e),
-                },
-            )?;
+            let built = if thin > 1 {
+                self.thin_points.clear();
+                self.thin_points
+                    .extend(s.points.iter().step_by(thin).copied());
+                self.thin_ground.clear();
+                self.thin_ground
+                    .extend(s.ground.iter().step_by(thin).copied());
+                build_rays(
+                    &self.grid,
+                    &self.thin_points,
+                    &self.thin_ground,
+                    &present_from_future,
+                    rays,
+                )
+            } else {
+                build_rays(&self.grid, &s.points, &s.ground, &present_from_future, rays)
+            };
+            built.map_err(|e| CriticError::Evaluate {
+                sweep_id,
+                source: EvaluateError::Raycast(e),
+            })?;
             if rays.is_empty() {
                 return Err(CriticError::NoRays {
                     sweep_id,
@@ -1220,22 +1278,20 @@ impl OnlineCritic {
     }
 }
 
-/// Keeps every `stride`-th point (and its ground label), the stride the smallest that
-/// leaves at most `max` (0: all kept). Returns how many were left out.
-fn stride_to(max: usize, points: &mut Vec<[f32; 3]>, ground: &mut Vec<bool>) -> usize {
+/// Keeps every `stride`-th point, the stride the smallest that leaves at most `max` (0: all
+/// kept). Returns how many were left out.
+fn stride_to(max: usize, points: &mut Vec<[f32; 3]>) -> usize {
     let n = points.len();
-    if max == 0 || n <= max || ground.len() != n {
+    if max == 0 || n <= max {
         return 0;
     }
     let stride = n.div_ceil(max);
     let mut kept = 0;
     for i in (0..n).step_by(stride) {
         points[kept] = points[i];
-        ground[kept] = ground[i];
         kept += 1;
     }
     points.truncate(kept);
-    ground.truncate(kept);
     n - kept
 }
 

@@ -47,8 +47,10 @@
 //! horizon had no sample); then the stage is done. The summary is logged at INFO when the
 //! stage stops.
 //!
-//! The kernels run on a rayon pool of `--threads` threads (default 1: on the 2-core `cpu`
-//! profile the critic shares the machine with the forecaster).
+//! The kernels run on a rayon pool of `--threads` threads (default 1: in lock-step on the
+//! 2-core `cpu` profile the critic shares the machine with the forecaster; a real-time
+//! critic in `SCHED_IDLE` gets one a core from the supervisor, since it takes only idle
+//! CPU time).
 
 use std::time::Duration;
 
@@ -118,7 +120,8 @@ pub struct CriticArgs {
     /// raycast) or ff (freespace logits, no raycast).
     #[arg(long, default_value = "ours")]
     pub variant: String,
-    /// Threads of the raycast kernels.
+    /// Threads of the raycast kernels (the supervisor passes one a core to a real-time
+    /// critic in `SCHED_IDLE`).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
     /// Sweeps kept beyond the longest horizon (room for late forecasts).
@@ -366,7 +369,9 @@ impl CriticStage {
         ctx: &mut StageContext,
         header: &TensorHeader,
     ) -> Result<Step, StageError> {
-        self.publish_ready(ctx, usize::MAX)?;
+        // One at a time, each published as soon as it is done: a burst of them would
+        // overflow the sinks' two-deep queues, where the oldest is overwritten.
+        while self.publish_ready(ctx, 1)? > 0 {}
         let summary = self.critic.finish();
         // train mode: the forecasts dropped at the end get their NO_GRADIENT messages
         let left = self.critic.take_outcomes();
@@ -375,6 +380,7 @@ impl CriticStage {
         tracing::info!(
             sweep_id = header.frame.sweep_id,
             evaluated = summary.counters.evaluated,
+            evaluated_thinned = summary.counters.evaluated_thinned,
             discarded = summary.counters.discarded(),
             gradients = summary.counters.gradients,
             covers_first_sweep_id = summary.covers.map(|c| c.0),

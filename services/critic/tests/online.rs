@@ -9,7 +9,9 @@
 
 use std::sync::OnceLock;
 
-use occ_critic::{CriticConfig, CriticError, Evaluation, METRICS_VALUES, OnlineCritic};
+use occ_critic::{
+    CriticConfig, CriticError, Evaluation, METRICS_VALUES, OnlineCritic, THIN_BEHIND_SWEEPS,
+};
 use occ_geom::{Grid, GridConfig};
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
 use occ_raycast::{FREE, OCCUPIED};
@@ -514,5 +516,45 @@ fn the_ray_cap_strides_a_dense_sweep_and_counts_what_it_left_out() {
             (c.f1 - a.f1).abs() < 0.1 && (c.ap - a.ap).abs() < 0.1,
             "horizon {h}: capped {c:?} against every ray {a:?}"
         );
+    }
+}
+
+/// A real-time critic (a ray cap set) that is behind thins its rays, and counts it; in
+/// lock-step (no cap) the same backlog is evaluated on every ray.
+#[test]
+fn a_real_time_critic_that_is_behind_thins_its_rays_and_counts_it() {
+    let run = |max_rays: usize, extra_sweeps: usize| {
+        let mut config = CriticConfig::new(grid());
+        config.max_rays = max_rays;
+        let mut c = OnlineCritic::new(config).unwrap();
+        for k in 0..5 {
+            push_sim_sweep(&mut c, k);
+        }
+        push_forecast(&mut c, 0, &persistence(0));
+        // sweeps that came while the critic was busy: it is `extra_sweeps` behind
+        for k in 5..5 + extra_sweeps {
+            push_sim_sweep(&mut c, k);
+        }
+        let e = c.evaluate_ready().pop().unwrap();
+        (e, *c.counters())
+    };
+    let cap = 1 << 20;
+    let (on_time, on_time_counters) = run(cap, 1);
+    assert_eq!(on_time_counters.evaluated_thinned, 0);
+    let (every_ray, lockstep_counters) = run(0, 2 * THIN_BEHIND_SWEEPS as usize);
+    assert_eq!(lockstep_counters.evaluated_thinned, 0);
+    assert_eq!(every_ray.freespace, on_time.freespace);
+    for behind in [THIN_BEHIND_SWEEPS, 2 * THIN_BEHIND_SWEEPS] {
+        let (thinned, counters) = run(cap, behind as usize);
+        assert_eq!(counters.evaluated, 1);
+        assert_eq!(counters.evaluated_thinned, 1, "{behind} sweeps behind");
+        assert_ne!(thinned.freespace, on_time.freespace);
+        for (h, (t, a)) in thinned.metrics.iter().zip(&on_time.metrics).enumerate() {
+            let (t, a) = (t.traversed, a.traversed);
+            assert!(
+                (t.f1 - a.f1).abs() < 0.1 && (t.ap - a.ap).abs() < 0.1,
+                "horizon {h}, {behind} behind: thinned {t:?} against every ray {a:?}"
+            );
+        }
     }
 }

@@ -65,8 +65,9 @@ pub fn print_recording_metrics(path: &Path) -> anyhow::Result<()> {
 
 /// The critic's metrics per horizon: the mean over every evaluation the recording holds,
 /// checked against the critic's own run summary when there is one. A critic that was
-/// restarted sums only the evaluations since its restart, so its summary then covers part
-/// of the run, and the table says so.
+/// restarted sums only the evaluations since its restart, and a metrics message lost on
+/// its way to the recorder (a counted drop there) is missing from the mean; the table then
+/// says that the two differ.
 fn metrics_table(path: &Path, messages: &[ForecastMetrics]) -> String {
     let evaluations: Vec<&ForecastMetrics> = messages.iter().filter(|m| !m.summary).collect();
     let summary = messages.iter().rfind(|m| m.summary);
@@ -81,7 +82,7 @@ fn metrics_table(path: &Path, messages: &[ForecastMetrics]) -> String {
                         .any(|&(x, y)| x.is_finite() != y.is_finite() || (x - y).abs() > 1e-4)
                 });
             if differs {
-                "the critic's own run summary differs: it covers only the evaluations since its last restart".to_string()
+                "the critic's own run summary differs: it covers only the evaluations since its last restart, or some of its metrics did not reach the recording (the recorder's drops)".to_string()
             } else {
                 "the critic's own run summary agrees".to_string()
             }

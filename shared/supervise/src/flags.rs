@@ -19,7 +19,7 @@
 //! so a graph file can override any derived setting. Other binaries (tools, test doubles)
 //! get only the common arguments and their `args`.
 
-use occ_graph::{Backend, Graph, MessageType, Node, NodeKind, Pace, Variant};
+use occ_graph::{Backend, CpuPriority, Graph, MessageType, Node, NodeKind, Pace, Variant};
 
 /// The flag of a message type's service: `--bev-input` for `bev_input`.
 pub fn service_flag(message: MessageType) -> String {
@@ -42,6 +42,17 @@ pub const TRAIN_CREDIT_TIMEOUT_MS: u64 = 600_000;
 /// How many sweeps ingest runs ahead of the trainer in train mode: the longest horizon.
 pub fn train_lead_sweeps(graph: &Graph) -> usize {
     graph.grid().horizon_sweeps().last().copied().unwrap_or(0)
+}
+
+/// Most threads a real-time critic in `SCHED_IDLE` gets: one a core, at most 8.
+const MAX_IDLE_CRITIC_THREADS: usize = 8;
+
+/// The real-time idle critic's `--threads`: the cores this process may run on, at most
+/// [`MAX_IDLE_CRITIC_THREADS`].
+fn idle_critic_threads() -> usize {
+    std::thread::available_parallelism()
+        .map_or(1, std::num::NonZeroUsize::get)
+        .clamp(1, MAX_IDLE_CRITIC_THREADS)
 }
 
 /// The derived flags of `node` in `graph`, without the node's own `args` (see the module
@@ -140,6 +151,11 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
             // nothing waits for the critic's pace here: the metrics take every ray
             flags.push(("--max-rays".into(), "0".into()));
         }
+    } else if node.kind == NodeKind::Critic && node.cpu_priority == CpuPriority::Idle {
+        // In SCHED_IDLE it takes only the CPU the chain leaves, on any core: one thread
+        // a core, so that it can use each core's idle time (ARCHITECTURE.md, "Who gets the
+        // CPU").
+        flags.push(("--threads".into(), idle_critic_threads().to_string()));
     }
     if graph.mode() == occ_graph::Mode::Train {
         // ingest runs `lead` sweeps ahead so that the critic and the scorer hold a frame's
@@ -219,13 +235,17 @@ inputs = [{ service = "bev", message = "bev_input" }]
 "#;
 
     #[test]
-    fn the_critic_takes_every_ray_in_lockstep_and_its_cap_in_real_time() {
+    fn the_critic_takes_every_ray_in_lockstep_and_its_cap_and_every_core_in_real_time() {
         let text = include_str!("../../../deploy/replay.toml");
         let mut g = occ_graph::parse(std::path::Path::new("replay.toml"), text).expect("parses");
         let critic = |g: &Graph| stage_flags(g, g.node("critic").expect("critic")).join(" ");
         assert!(!critic(&g).contains("--max-rays"), "{}", critic(&g));
+        // in SCHED_IDLE (replay.toml says so) one thread a core
+        let threads = format!("--threads {}", idle_critic_threads());
+        assert!(critic(&g).contains(&threads), "{}", critic(&g));
         g.set_ingest_pace(Pace::Lockstep);
         assert!(critic(&g).contains("--max-rays 0"), "{}", critic(&g));
+        assert!(!critic(&g).contains("--threads"), "{}", critic(&g));
         let scorer = stage_flags(&g, g.node("scorer").expect("scorer")).join(" ");
         assert!(!scorer.contains("--max-rays"), "{scorer}");
     }

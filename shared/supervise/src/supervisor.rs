@@ -376,6 +376,7 @@ impl Supervisor {
             if let Some(status) = &slot.last_status {
                 self.latency
                     .set_discarded(&slot.node.name, status.discarded);
+                self.latency.set_status_drops(&slot.node.name, status.drops);
             }
         }
         if self.transport.is_some() {

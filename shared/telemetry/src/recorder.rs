@@ -130,6 +130,8 @@ struct StageState {
     handoff_ns: Vec<i64>,
     inputs: HashMap<String, InputState>,
     drops: u64,
+    /// The stage's own count of its input gaps, every input (from its status).
+    status_drops: u64,
     restarts: u64,
     discarded: u64,
 }
@@ -217,6 +219,18 @@ impl LatencyRecorder {
         let slot = self.stage_slot(stage);
         if let Some(state) = self.stages.get_mut(slot) {
             state.discarded = discarded;
+        }
+    }
+
+    /// Set the stage's own count of sequence gaps over all its inputs (from its status).
+    /// Stamps name only a step's primary input, so a lost sample of another input (the
+    /// critic's sweeps, the recorder's metrics) shows only there. The report gives the
+    /// larger of the two counts: a restarted process counts from zero again, while the
+    /// stamps' gaps span the restart.
+    pub fn set_status_drops(&mut self, stage: &str, drops: u64) {
+        let slot = self.stage_slot(stage);
+        if let Some(state) = self.stages.get_mut(slot) {
+            state.status_drops = drops;
         }
     }
 
@@ -437,7 +451,7 @@ impl LatencyRecorder {
                     mean_ms: summary.mean_ms,
                     handoff_p50_ms: handoff.p50_ms,
                     handoff_p99_ms: handoff.p99_ms,
-                    drops: stage.drops,
+                    drops: stage.drops.max(stage.status_drops),
                     discarded: stage.discarded,
                     restarts: stage.restarts,
                 }

@@ -63,7 +63,8 @@ pub struct StageReport {
     /// 99th-percentile hand-off into the stage, ms.
     #[serde(default)]
     pub handoff_p99_ms: Option<f64>,
-    /// Input samples lost (sequence gaps, summed over inputs).
+    /// Input samples lost: sequence gaps, summed over every input (the larger of the
+    /// stage's own count and its primary input's gaps in the stamps, which span restarts).
     pub drops: u64,
     /// Items of input the stage dropped itself and counted, from its status (ingest: points
     /// beyond a sweep's `max_points`).

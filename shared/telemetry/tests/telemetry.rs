@@ -259,6 +259,38 @@ fn stage_drops_from_sequence_gaps_per_input() {
 }
 
 #[test]
+fn a_stages_own_count_shows_the_gaps_of_inputs_the_stamps_do_not_name() {
+    let mut rec = recorder(100);
+    // the primary input's stamps: 0 1 3 -> 1 drop
+    for (i, seq) in [0u64, 1, 3].into_iter().enumerate() {
+        let t = i as i64 * 10 * MS;
+        rec.record(&stamp(
+            "sink",
+            Some("forecast"),
+            header(seq, i as u64),
+            t,
+            t + MS,
+        ));
+    }
+    rec.record(&stamp("other", Some("forecast"), header(0, 0), 0, MS));
+    rec.record(&stamp("other", Some("forecast"), header(4, 1), 0, MS));
+    // the sink's status counts 3 over every input (a metrics message lost as well)
+    rec.set_status_drops("sink", 3);
+    // a restarted process counts from zero: the stamps' 3 gaps stay
+    rec.set_status_drops("other", 0);
+    let report = rec.report_final();
+    let drops = |name: &str| {
+        report
+            .stages
+            .iter()
+            .find(|s| s.name == name)
+            .map(|s| s.drops)
+    };
+    assert_eq!(drops("sink"), Some(3));
+    assert_eq!(drops("other"), Some(3));
+}
+
+#[test]
 fn invalid_configuration_is_rejected() {
     let dup = LatencyRecorder::new(
         vec![
