@@ -72,10 +72,14 @@ pub const DEFAULT_MAX_RAYS: usize = 16_384;
 
 /// A real-time critic (a ray cap set) that is behind thins its rays: an evaluation that
 /// starts this many sweeps or more after its last future sweep arrived takes every 2nd ray of
-/// each future sweep, and at twice this many every 4th. A backlog of evaluations then drains
-/// instead of growing until forecasts are dropped; each thinned evaluation is counted
-/// ([`CriticCounters::evaluated_thinned`]). In lock-step (no cap) nothing is thinned.
+/// each future sweep, at twice this many every 4th, and so on, to every [`MAX_THIN`]-th. A
+/// backlog of evaluations then drains instead of growing until forecasts are dropped; each
+/// thinned evaluation is counted ([`CriticCounters::evaluated_thinned`]). In lock-step (no
+/// cap) nothing is thinned.
 pub const THIN_BEHIND_SWEEPS: u64 = 2;
+
+/// The widest stride a thinned evaluation takes ([`THIN_BEHIND_SWEEPS`]).
+pub const MAX_THIN: usize = 16;
 
 /// Values per row of a metrics message: bce, f1, ap, abs_rel
 /// (`occ_graph::METRICS_PER_HORIZON`), then the F1 curve (`occ_metrics::F1_CURVE_OFFSETS_LOGIT`).
@@ -398,6 +402,8 @@ pub struct Evaluation {
     pub gradient: Option<Gradient>,
     /// Wall time of the evaluation (rays, kernels, metrics), nanoseconds.
     pub elapsed_ns: u64,
+    /// Taken on a thinned set of rays ([`THIN_BEHIND_SWEEPS`]).
+    pub thinned: bool,
 }
 
 impl Evaluation {
@@ -1138,12 +1144,10 @@ impl OnlineCritic {
             (Some(newest), Some(last)) => newest.saturating_sub(last),
             _ => 0,
         };
-        if behind >= 2 * THIN_BEHIND_SWEEPS {
-            4
-        } else if behind >= THIN_BEHIND_SWEEPS {
-            2
-        } else {
-            1
+        // 2-3 sweeps behind: every 2nd ray; 4-7: every 4th; 8-15: every 8th; then 16th
+        match behind / THIN_BEHIND_SWEEPS {
+            0 => 1,
+            k => (2 << k.ilog2()).min(MAX_THIN),
         }
     }
 
@@ -1274,6 +1278,7 @@ impl OnlineCritic {
             freespace,
             gradient,
             elapsed_ns: u64::try_from(watch.elapsed().as_nanos()).unwrap_or(u64::MAX),
+            thinned: thin > 1,
         })
     }
 }

@@ -184,6 +184,9 @@ pub struct CriticStage {
     metrics_shape: [usize; 2],
     freespace_sequence: u64,
     metrics_sequence: u64,
+    /// A ray cap is set (`--max-rays` above 0): the real-time critic, whose intake goes
+    /// before its evaluations. In lock-step the supervisor passes 0.
+    real_time: bool,
     grad_sequence: u64,
 }
 
@@ -296,6 +299,7 @@ impl Stage for CriticStage {
             metrics_shape: [t, METRICS_VALUES],
             freespace_sequence: 0,
             metrics_sequence: 0,
+            real_time: args.max_rays > 0,
             grad_sequence: 0,
         })
     }
@@ -320,6 +324,12 @@ impl Stage for CriticStage {
             self.drain_sweeps(ctx)?;
             if header.frame.flags & FrameFlags::END_OF_LOG != 0 {
                 return self.finish(ctx, header);
+            }
+            // Real time (a ray cap set): the intake goes first, so that a slow step leaves
+            // no forecast in the queue to be overwritten; the evaluations follow in the
+            // steps between two forecasts, and a backlog thins its rays.
+            if self.real_time {
+                return Ok(Step::Continue);
             }
         }
         // one evaluation per step, so that heartbeats go out in between
@@ -497,6 +507,9 @@ impl CriticStage {
                     let mut frame = evaluation.forecast;
                     // only the final summary carries END_OF_LOG
                     frame.flags &= !FrameFlags::END_OF_LOG;
+                    if evaluation.thinned {
+                        frame.flags |= FrameFlags::THINNED_RAYS;
+                    }
                     // a train-mode evaluation that took the loss alone has no metrics
                     if !evaluation.metrics.is_empty() {
                         self.publish_freespace(ctx, &frame, &evaluation)?;

@@ -541,13 +541,19 @@ fn a_real_time_critic_that_is_behind_thins_its_rays_and_counts_it() {
     let cap = 1 << 20;
     let (on_time, on_time_counters) = run(cap, 1);
     assert_eq!(on_time_counters.evaluated_thinned, 0);
+    assert!(!on_time.thinned);
     let (every_ray, lockstep_counters) = run(0, 2 * THIN_BEHIND_SWEEPS as usize);
     assert_eq!(lockstep_counters.evaluated_thinned, 0);
     assert_eq!(every_ray.freespace, on_time.freespace);
-    for behind in [THIN_BEHIND_SWEEPS, 2 * THIN_BEHIND_SWEEPS] {
+    for behind in [
+        THIN_BEHIND_SWEEPS,
+        2 * THIN_BEHIND_SWEEPS,
+        3 * THIN_BEHIND_SWEEPS,
+    ] {
         let (thinned, counters) = run(cap, behind as usize);
         assert_eq!(counters.evaluated, 1);
         assert_eq!(counters.evaluated_thinned, 1, "{behind} sweeps behind");
+        assert!(thinned.thinned);
         assert_ne!(thinned.freespace, on_time.freespace);
         for (h, (t, a)) in thinned.metrics.iter().zip(&on_time.metrics).enumerate() {
             let (t, a) = (t.traversed, a.traversed);

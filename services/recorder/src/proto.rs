@@ -61,6 +61,9 @@ pub struct ForecastMetrics {
     /// One entry per horizon.
     #[prost(message, repeated, tag = "4")]
     pub horizons: Vec<HorizonMetrics>,
+    /// Evaluated on a thinned set of rays (the real-time critic was behind).
+    #[prost(bool, tag = "5")]
+    pub thinned: bool,
 }
 
 /// `occ.PlanLatency`: the latency of one plan, from host-monotonic stamps.
@@ -133,6 +136,7 @@ pub const FORECAST_METRICS_FIELDS: &[FieldDef] = &[
         repeated: true,
         message: Some("HorizonMetrics"),
     },
+    scalar("thinned", 5, Type::Bool),
 ];
 
 /// `occ.PlanLatency` fields.
@@ -428,6 +432,7 @@ mod tests {
                 abs_rel: 0.125,
                 f1_curve: vec![0.25, 0.5],
             }],
+            thinned: true,
         };
         let bytes = m.encode_to_vec();
         assert_eq!(ForecastMetrics::decode(bytes.as_slice()).unwrap(), m);

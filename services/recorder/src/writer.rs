@@ -787,6 +787,7 @@ impl RecordingWriter {
             sensor_time_ns: header.frame.sensor_time_ns,
             summary,
             horizons,
+            thinned: header.frame.flags & FrameFlags::THINNED_RAYS != 0,
         };
         self.write(CH_METRICS, header.frame.sensor_time_ns, &message)?;
         self.counts.metrics += 1;

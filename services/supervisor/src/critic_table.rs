@@ -88,8 +88,14 @@ fn metrics_table(path: &Path, messages: &[ForecastMetrics]) -> String {
             }
         }
     };
+    let thinned = evaluations.iter().filter(|m| m.thinned).count();
+    let thinned = if thinned == 0 {
+        String::new()
+    } else {
+        format!(" ({thinned} of them on thinned rays: the critic was behind)")
+    };
     let mut out = format!(
-        "\nonline critic (label-free, from {}): {} forecasts evaluated; mean over the recorded evaluations; {check}",
+        "\nonline critic (label-free, from {}): {} forecasts evaluated{thinned}; mean over the recorded evaluations; {check}",
         path.display(),
         evaluations.len()
     );
@@ -131,6 +137,7 @@ mod tests {
                 abs_rel: f32::NAN,
                 f1_curve: Vec::new(),
             }],
+            thinned: false,
         }
     }
 
@@ -143,7 +150,7 @@ mod tests {
             forecast(1, 0.7, true),
         ];
         let t = metrics_table(p, &whole);
-        assert!(t.contains("2 forecasts evaluated"), "{t}");
+        assert!(t.contains("2 forecasts evaluated;"), "{t}");
         assert!(t.contains("summary agrees"), "{t}");
         assert!(t.contains("0.700"), "{t}");
         // a restarted critic summed only the last evaluation
@@ -157,6 +164,14 @@ mod tests {
         assert!(t.contains("0.700"), "the table is the mean of both: {t}");
         let t = metrics_table(p, &partial[..2]);
         assert!(t.contains("no run summary"), "{t}");
+        // evaluations the real-time critic thinned are counted
+        let mut thinned = whole.clone();
+        thinned[1].thinned = true;
+        let t = metrics_table(p, &thinned);
+        assert!(
+            t.contains("2 forecasts evaluated (1 of them on thinned rays"),
+            "{t}"
+        );
         assert!(metrics_table(p, &[]).contains("no forecast was evaluated"));
     }
 }

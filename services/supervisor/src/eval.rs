@@ -1060,6 +1060,7 @@ mod tests {
                 sensor_time_ns: 0,
                 summary: false,
                 horizons: vec![row(f1), row(f32::NAN)],
+                thinned: false,
             });
         }
         let f1 = t.means(1);

@@ -97,6 +97,9 @@ impl FrameFlags {
     /// A frame whose `reserved` field carries the sensor's height above the ground as `f32`
     /// bits ([`FrameHeader::set_sensor_height_m`]); never together with `HAS_LOSS`.
     pub const HAS_SENSOR_HEIGHT: u32 = 1 << 4;
+    /// A critic output (freespace, metrics) evaluated on a thinned set of rays: the
+    /// real-time critic was behind (`occ_critic::THIN_BEHIND_SWEEPS`).
+    pub const THINNED_RAYS: u32 = 1 << 5;
 }
 
 /// Element type of a tensor payload.

@@ -81,9 +81,16 @@ pub fn sweep_spec_depth(
     )
 }
 
+/// The critic's outputs (freespace, metrics) queue at least this many samples per
+/// subscriber. They come in bursts, not at the sweep rate: the evaluations that a stall held
+/// back, and those left at the end of the log, go out one right after the other, and a
+/// two-deep queue would overwrite the oldest before the recorder takes it.
+pub const CRITIC_OUTPUT_QUEUE_DEPTH: usize = 8;
+
 /// The service of a grid-shaped edge: message type `message` on `grid`
-/// ([`MessageType::tensor_spec`]), [`edge_qos_depth`]. Every producer and consumer of the edge
-/// builds it the same way.
+/// ([`MessageType::tensor_spec`]), [`edge_qos_depth`] (for the critic's outputs at least
+/// [`CRITIC_OUTPUT_QUEUE_DEPTH`] deep). Every producer and consumer of the edge builds it the
+/// same way.
 pub fn grid_edge_spec(
     message: MessageType,
     service: &str,
@@ -92,6 +99,10 @@ pub fn grid_edge_spec(
     subscribers: usize,
     depth: usize,
 ) -> ServiceSpec {
+    let depth = match message {
+        MessageType::Freespace | MessageType::Metrics => depth.max(CRITIC_OUTPUT_QUEUE_DEPTH),
+        _ => depth,
+    };
     let tensor = message.tensor_spec(grid, 0);
     ServiceSpec::tensor(
         service,
@@ -127,5 +138,27 @@ pub fn stage_grid(
             .with_ego_box(b)
             .map_err(|e| crate::StageError::config("--ego-box", e)),
         None => Ok(grid),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_critics_outputs_queue_deeper_than_the_other_grid_edges() {
+        let grid = occ_geom::Grid::profile(occ_geom::Profile::Cpu);
+        let depth = |m: MessageType, depth: usize| {
+            grid_edge_spec(m, m.name(), &grid, "h", 2, depth).qos.buffer
+        };
+        for m in [MessageType::Freespace, MessageType::Metrics] {
+            assert_eq!(depth(m, DEFAULT_QUEUE_DEPTH), CRITIC_OUTPUT_QUEUE_DEPTH);
+            // a deeper queue (training's lead) stays
+            assert_eq!(depth(m, 20), 20);
+        }
+        assert_eq!(
+            depth(MessageType::Forecast, DEFAULT_QUEUE_DEPTH),
+            DEFAULT_QUEUE_DEPTH
+        );
     }
 }
