@@ -663,3 +663,68 @@ fn train_resumes_refuses_a_corrupt_checkpoint_and_exports_a_model_that_eval_runs
     );
     assert_eq!(lines(&log_file), 10, "nothing was trained");
 }
+
+/// A 128-beam sensor (about 241k points a sweep) through the real binaries: `occ eval`
+/// evaluates every forecast that has a future, on every ray, without a restart (one
+/// evaluation outlasts the hang timeout, and the critic heartbeats meanwhile); `occ train`
+/// trains on it; `occ demo --lidar os128` runs it in real time and its critic evaluates.
+#[test]
+fn a_128_beam_log_runs_through_eval_train_and_the_demo() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let log = d.join("os128.mcap");
+    let sim = [
+        "sim",
+        "--duration",
+        "3.5",
+        "--seed",
+        "6",
+        "--lidar",
+        "os128",
+        "--out",
+        log.to_str().unwrap(),
+    ];
+    assert_ok(&occ(d, &sim), "occ sim --lidar os128");
+    // 35 sweeps: the first 5 forecasts have their 3 s future
+    let (f, report) = persistence_eval(d, &graph(d, "replay.toml", "dense"), &log, &[]);
+    assert_ok(&f, "occ eval of a 128-beam log");
+    let r = report.expect("a report");
+    let run = &r["runs"][0];
+    assert_eq!(run["forecasts_expected"], 5, "{r}");
+    assert_eq!(run["forecasts_evaluated"], 5, "{r}");
+    assert_eq!(run["restarts"], 0, "{r}");
+    assert!(r["mean"]["f1"].as_f64().unwrap() > 0.6, "{r}");
+
+    let out = d.join("run");
+    let f = occ_train(d, &graph(d, "train.toml", "densetrain"), &log, &out, &[]);
+    assert_ok(&f, "occ train on a 128-beam log");
+    let trained = std::fs::read_to_string(out.join("train.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert_eq!(trained, 5, "one line per trained frame");
+
+    let demo = d.join("demo");
+    let f = occ(
+        d,
+        &[
+            "demo",
+            "--lidar",
+            "os128",
+            "--duration",
+            "4",
+            "--model",
+            "persistence",
+            "--out",
+            demo.to_str().unwrap(),
+        ],
+    );
+    assert_ok(&f, "occ demo --lidar os128");
+    let evaluated: usize = f
+        .stdout
+        .split_once(" forecasts evaluated")
+        .and_then(|(before, _)| before.rsplit(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no critic table:\n{}", f.stdout));
+    assert!((1..=10).contains(&evaluated), "{}", f.stdout);
+}

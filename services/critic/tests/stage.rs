@@ -234,7 +234,8 @@ fn stage_publishes_freespace_and_metrics_with_lineage_and_ends_with_a_summary() 
         assert_eq!(h.frame.sequence, seq as u64);
         assert_eq!(h.frame.sensor_time_ns, sent.sensor_time_ns);
         assert_eq!(h.frame.ingest_mono_ns, sent.ingest_mono_ns);
-        assert_eq!(h.frame.flags, sent.flags);
+        // a real-time critic that fell behind the test's pace may thin its rays (flagged)
+        assert_eq!(h.frame.flags & !FrameFlags::THINNED_RAYS, sent.flags);
         assert!(h.frame.publish_mono_ns > 0);
         assert_eq!(h.dtype(), Some(DType::I8));
         assert_eq!(h.dims(), &[t as u64, l as u64, w as u64]);
