@@ -450,10 +450,13 @@ impl CriticStage {
         };
         let header = *sample.header();
         let pushed = match sample.payload_f32() {
-            Ok(rows) => self
-                .critic
-                .push_sweep(&header, rows)
-                .map_err(|e| e.to_string()),
+            Ok(rows) => {
+                // the segmentation of a dense sweep, and a drain of several of them, must
+                // not silence the heartbeats either
+                let critic = &mut self.critic;
+                ctx.busy(|| critic.push_sweep(&header, rows))?
+                    .map_err(|e| e.to_string())
+            }
             Err(e) => Err(e.to_string()),
         };
         // the sweep's memory goes back to ingest before any evaluation
