@@ -728,3 +728,60 @@ fn a_128_beam_log_runs_through_eval_train_and_the_demo() {
         .unwrap_or_else(|| panic!("no critic table:\n{}", f.stdout));
     assert!((1..=10).contains(&evaluated), "{}", f.stdout);
 }
+
+/// A critic killed while `occ train` runs: the restarted one lost what it held and lacks the
+/// sweeps that ingest sent ahead before it started. The trainer skips a frame whose
+/// gradient was lost (a later frame's came first) and trains on; the frames the new critic
+/// cannot evaluate get their planning gradient alone. The run ends with a checkpoint and
+/// names the restart.
+#[test]
+fn training_skips_and_counts_the_frames_a_restarted_critic_lost() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let log = simulate(d, "7", "8");
+    let g = graph(d, "train.toml", "traincrash");
+    occ_tests::require_stage_binaries();
+    let bins = d.join("bin");
+    std::fs::create_dir(&bins).unwrap();
+    for name in [
+        "occ-ingest",
+        "occ-voxelizer",
+        "occ-forecaster",
+        "occ-scorer",
+        "occ-recorder",
+    ] {
+        std::os::unix::fs::symlink(occ_tests::bin(name), bins.join(name)).unwrap();
+    }
+    // the real critic, killed once, after the trainer's first gradients
+    let critic = bins.join("occ-critic");
+    std::fs::write(
+        &critic,
+        format!(
+            "#!/bin/sh\nmarker=\"$(dirname \"$0\")/crashed\"\nif [ ! -e \"$marker\" ]; then\n  touch \"$marker\"\n  \"{real}\" \"$@\" &\n  pid=$!\n  sleep 6\n  kill -9 $pid\n  exit 1\nfi\nexec \"{real}\" \"$@\"\n",
+            real = occ_tests::bin("occ-critic").display()
+        ),
+    )
+    .unwrap();
+    use std::os::unix::fs::PermissionsExt as _;
+    std::fs::set_permissions(&critic, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let out = d.join("run");
+    let f = occ_train(d, &g, &log, &out, &["--bin-dir", bins.to_str().unwrap()]);
+    assert_ok(&f, "occ train with a critic killed once");
+    assert!(
+        f.stderr.contains("stages restarted while training"),
+        "{}",
+        f.stderr
+    );
+    let trained = std::fs::read_to_string(out.join("train.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    // 70 sweeps: 40 frames with a 3 s future, less any whose gradient the restart lost
+    assert!((1..=40).contains(&trained), "{trained} trained frames");
+    assert!(
+        f.stderr.contains("critic restarted 1 time(s)"),
+        "{}",
+        f.stderr
+    );
+    assert!(out.join("checkpoint.safetensors").exists());
+}

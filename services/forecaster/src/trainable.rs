@@ -106,6 +106,9 @@ struct GradInput {
     weight: f32,
     /// The gradient of the awaited frame, once it came: `None` inside = NO_GRADIENT.
     got: Option<Option<(Vec<f32>, Option<f32>)>>,
+    /// A gradient for a later frame than the awaited one, kept for that frame: the
+    /// awaited frames before it lost theirs (a restarted critic lost its window).
+    early: Option<(u64, Option<(Vec<f32>, Option<f32>)>)>,
 }
 
 /// The frame whose gradients are awaited.
@@ -152,6 +155,11 @@ pub struct TrainableBackend {
     args: TrainArgs,
     trained: u64,
     skipped: u64,
+    /// Frames skipped because a gradient service sent a later frame's gradient first: the
+    /// awaited frame's was lost (a restart). Counted and warned, never trained on partly.
+    lost: u64,
+    /// The awaited frame lost a gradient ([`Self::lost`]).
+    awaited_lost: bool,
     saved: bool,
 }
 
@@ -160,6 +168,7 @@ impl std::fmt::Debug for TrainableBackend {
         f.debug_struct("TrainableBackend")
             .field("trained", &self.trained)
             .field("skipped", &self.skipped)
+            .field("lost", &self.lost)
             .finish_non_exhaustive()
     }
 }
@@ -224,6 +233,7 @@ impl TrainableBackend {
                     id: ctx.input(),
                     weight,
                     got: None,
+                    early: None,
                 });
             }
         }
@@ -250,6 +260,8 @@ impl TrainableBackend {
             args: args.clone(),
             trained: 0,
             skipped: 0,
+            lost: 0,
+            awaited_lost: false,
             saved: false,
         })
     }
@@ -345,6 +357,21 @@ impl TrainableBackend {
         let want = awaiting.frame.sweep_id;
         for g in &mut self.grads {
             while g.got.is_none() {
+                // a later frame's gradient that came first: this frame's is lost
+                match g.early.take() {
+                    Some((id, _)) if id < want => {}
+                    Some((id, got)) if id == want => {
+                        g.got = Some(got);
+                        break;
+                    }
+                    Some(early) => {
+                        g.early = Some(early);
+                        g.got = Some(None);
+                        self.awaited_lost = true;
+                        break;
+                    }
+                    None => {}
+                }
                 let timeout = if block {
                     ctx.wait_budget().min(Duration::from_millis(50))
                 } else {
@@ -358,25 +385,27 @@ impl TrainableBackend {
                     tracing::warn!(got = h.frame.sweep_id, want, "stale gradient dropped");
                     continue;
                 }
-                if h.frame.sweep_id > want {
-                    return Err(StageError::runtime(
-                        "gradients",
-                        format!(
-                            "service {:?} sent the gradient of sweep {} while sweep {want} is awaited",
-                            g.subscriber.service(),
-                            h.frame.sweep_id
-                        ),
-                    ));
-                }
-                if h.frame.flags & FrameFlags::NO_GRADIENT != 0 {
-                    g.got = Some(None);
+                let got = if h.frame.flags & FrameFlags::NO_GRADIENT != 0 {
+                    None
                 } else {
                     let values = sample.payload_f32()?;
-                    g.got = Some(Some((
+                    Some((
                         values.iter().map(|v| v * g.weight).collect(),
                         h.frame.loss(),
-                    )));
+                    ))
+                };
+                if h.frame.sweep_id > want {
+                    tracing::warn!(
+                        service = g.subscriber.service(),
+                        got = h.frame.sweep_id,
+                        want,
+                        "a later frame's gradient came first: the awaited frame's was lost \
+                         (a restarted stage lost it); the frame is skipped, not trained"
+                    );
+                    g.early = Some((h.frame.sweep_id, got));
+                    continue;
                 }
+                g.got = Some(got);
             }
             if g.got.is_none() {
                 return Ok(false);
@@ -424,6 +453,16 @@ impl TrainableBackend {
                     raw_losses.push(None);
                 }
             }
+        }
+        if std::mem::take(&mut self.awaited_lost) {
+            self.trainer.drop_oldest();
+            self.lost += 1;
+            tracing::warn!(
+                sweep_id = want,
+                lost = self.lost,
+                "frame skipped: a gradient was lost"
+            );
+            return Ok(awaiting.frame);
         }
         if !any {
             self.trainer.drop_oldest();
@@ -534,6 +573,7 @@ impl TrainableBackend {
         tracing::info!(
             trained = self.trained,
             skipped = self.skipped,
+            lost = self.lost,
             "training run done"
         );
         Ok(())
