@@ -105,11 +105,14 @@ struct GradInput {
     id: InputId,
     weight: f32,
     /// The gradient of the awaited frame, once it came: `None` inside = NO_GRADIENT.
-    got: Option<Option<(Vec<f32>, Option<f32>)>>,
-    /// A gradient for a later frame than the awaited one, kept for that frame: the
-    /// awaited frames before it lost theirs (a restarted critic lost its window).
-    early: Option<(u64, Option<(Vec<f32>, Option<f32>)>)>,
+    got: Option<Option<FrameGradient>>,
+    /// A gradient for a later frame (its sweep id) than the awaited one, kept for that
+    /// frame: the awaited frames before it lost theirs (a restarted critic lost them).
+    early: Option<(u64, Option<FrameGradient>)>,
 }
+
+/// One frame's gradient from one service: the weighted values and the loss it carried.
+type FrameGradient = (Vec<f32>, Option<f32>);
 
 /// The frame whose gradients are awaited.
 #[derive(Debug, Clone, Copy)]
