@@ -64,7 +64,8 @@ pub const DEFAULT_MARGIN_SWEEPS: usize = 10;
 
 /// Rays a horizon is evaluated on at most, by default ([`CriticConfig::max_rays`]): what
 /// keeps the real-time critic up with a 64-beam sensor on the CPU the planning chain leaves
-/// on two cores (BENCHMARKS.md, "The critic's ray cap"). A 32-beam sweep (about 31k points)
+/// on two cores (BENCHMARKS.md, "The real-time critic keeps up with 64- and 128-beam
+/// sensors"). A 32-beam sweep (about 31k points)
 /// is strided by 2, a 64-beam one (about 129k) by 8, a 128-beam one (about 241k) by 15.
 /// Measured on a 64-beam log in lock-step, the cap moves the mean F1 by 0.5 points and the
 /// mean AP by 0.2; 32,768 rays did not keep up.
@@ -937,6 +938,7 @@ impl OnlineCritic {
                     match self.evaluate(&f, present) {
                         Ok(ev) => {
                             self.counters.evaluated += 1;
+                            self.counters.evaluated_thinned += u64::from(ev.thinned);
                             let id = ev.forecast.sweep_id;
                             self.covers =
                                 Some(self.covers.map_or((id, id), |(first, last)| {
@@ -1127,7 +1129,6 @@ impl OnlineCritic {
         self.spare_ground.push(s.ground);
     }
 
-    /// Evaluates `f` against the sweeps in `self.horizon_idx`, `present` its present sweep.
     /// The stride of the rays this evaluation takes ([`THIN_BEHIND_SWEEPS`]): 1 in lock-step
     /// and while the critic keeps up.
     fn thinning(&self) -> usize {
@@ -1151,6 +1152,7 @@ impl OnlineCritic {
         }
     }
 
+    /// Evaluates `f` against the sweeps in `self.horizon_idx`, `present` its present sweep.
     fn evaluate(&mut self, f: &PendingForecast, present: usize) -> Result<Evaluation, CriticError> {
         let watch = Stopwatch::start();
         let sweep_id = f.frame.sweep_id;
@@ -1166,9 +1168,6 @@ impl OnlineCritic {
         };
         self.rays.resize_with(horizons, Rays::new);
         let thin = self.thinning();
-        if thin > 1 {
-            self.counters.evaluated_thinned += 1;
-        }
         let mut horizon_sweep_ids = Vec::with_capacity(horizons);
         for (horizon, (&i, rays)) in self.horizon_idx.iter().zip(&mut self.rays).enumerate() {
             let Some(s) = self.sweeps.get(i) else {

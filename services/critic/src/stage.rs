@@ -379,8 +379,8 @@ impl CriticStage {
         ctx: &mut StageContext,
         header: &TensorHeader,
     ) -> Result<Step, StageError> {
-        // One at a time, each published as soon as it is done: a burst of them would
-        // overflow the sinks' two-deep queues, where the oldest is overwritten.
+        // One at a time, each published as soon as it is done, so that the sinks take
+        // them as they come rather than in one burst (their queues overwrite the oldest).
         while self.publish_ready(ctx, 1)? > 0 {}
         let summary = self.critic.finish();
         // train mode: the forecasts dropped at the end get their NO_GRADIENT messages

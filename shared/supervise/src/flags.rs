@@ -13,7 +13,8 @@
 //! (FF plans on its negated freespace head, IL on its learned cost alone), and `il` leaves the
 //! critic's gradient edge unwired (neither `--grad-occ` flag is passed). In lock-step the
 //! critic evaluates every ray of a future sweep (`--max-rays 0`); in real time it keeps its
-//! default cap, so that it keeps up with a dense sensor.
+//! default cap, so that it keeps up with a dense sensor, and in `SCHED_IDLE` it gets one
+//! thread a core (`--threads`).
 //! The recorder gets the graph file (`--graph-file`), to store it in the
 //! recording. The node's `args` come last, and a flag they already name is not generated,
 //! so a graph file can override any derived setting. Other binaries (tools, test doubles)
