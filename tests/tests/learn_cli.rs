@@ -102,6 +102,35 @@ fn simulate(dir: &Path, seconds: &str, seed: &str) -> PathBuf {
     log
 }
 
+/// A folder of the stage binaries (`--bin-dir`) whose critic is the real one, except that
+/// its first run is killed with SIGKILL `after_s` seconds in (the restarts run it whole).
+fn bins_with_a_critic_killed_once(dir: &Path, after_s: u32) -> PathBuf {
+    occ_tests::require_stage_binaries();
+    let bins = dir.join("bin");
+    std::fs::create_dir(&bins).unwrap();
+    for name in [
+        "occ-ingest",
+        "occ-voxelizer",
+        "occ-forecaster",
+        "occ-scorer",
+        "occ-recorder",
+    ] {
+        std::os::unix::fs::symlink(occ_tests::bin(name), bins.join(name)).unwrap();
+    }
+    let critic = bins.join("occ-critic");
+    std::fs::write(
+        &critic,
+        format!(
+            "#!/bin/sh\nmarker=\"$(dirname \"$0\")/crashed\"\nif [ ! -e \"$marker\" ]; then\n  touch \"$marker\"\n  \"{real}\" \"$@\" &\n  pid=$!\n  sleep {after_s}\n  kill -9 $pid\n  exit 1\nfi\nexec \"{real}\" \"$@\"\n",
+            real = occ_tests::bin("occ-critic").display()
+        ),
+    )
+    .unwrap();
+    use std::os::unix::fs::PermissionsExt as _;
+    std::fs::set_permissions(&critic, std::fs::Permissions::from_mode(0o755)).unwrap();
+    bins
+}
+
 fn read_json(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
@@ -290,29 +319,7 @@ fn an_eval_that_loses_forecasts_to_a_crash_says_so_and_fails() {
     let log = simulate(d, "6", "2");
     let g = graph(d, "replay.toml", "evalcrash");
     // the stage binaries, but a critic killed 2 s into its first run (then the real one)
-    occ_tests::require_stage_binaries();
-    let bins = d.join("bin");
-    std::fs::create_dir(&bins).unwrap();
-    for name in [
-        "occ-ingest",
-        "occ-voxelizer",
-        "occ-forecaster",
-        "occ-scorer",
-        "occ-recorder",
-    ] {
-        std::os::unix::fs::symlink(occ_tests::bin(name), bins.join(name)).unwrap();
-    }
-    let critic = bins.join("occ-critic");
-    std::fs::write(
-        &critic,
-        format!(
-            "#!/bin/sh\nmarker=\"$(dirname \"$0\")/crashed\"\nif [ ! -e \"$marker\" ]; then\n  touch \"$marker\"\n  \"{real}\" \"$@\" &\n  pid=$!\n  sleep 2\n  kill -9 $pid\n  exit 1\nfi\nexec \"{real}\" \"$@\"\n",
-            real = occ_tests::bin("occ-critic").display()
-        ),
-    )
-    .unwrap();
-    use std::os::unix::fs::PermissionsExt as _;
-    std::fs::set_permissions(&critic, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let bins = bins_with_a_critic_killed_once(d, 2);
     let (f, report) = persistence_eval(d, &g, &log, &["--bin-dir", bins.to_str().unwrap()]);
     assert!(!f.ok, "a run that lost forecasts must fail:\n{}", f.stdout);
     assert!(
@@ -740,30 +747,7 @@ fn training_skips_and_counts_the_frames_a_restarted_critic_lost() {
     let d = dir.path();
     let log = simulate(d, "7", "8");
     let g = graph(d, "train.toml", "traincrash");
-    occ_tests::require_stage_binaries();
-    let bins = d.join("bin");
-    std::fs::create_dir(&bins).unwrap();
-    for name in [
-        "occ-ingest",
-        "occ-voxelizer",
-        "occ-forecaster",
-        "occ-scorer",
-        "occ-recorder",
-    ] {
-        std::os::unix::fs::symlink(occ_tests::bin(name), bins.join(name)).unwrap();
-    }
-    // the real critic, killed once, after the trainer's first gradients
-    let critic = bins.join("occ-critic");
-    std::fs::write(
-        &critic,
-        format!(
-            "#!/bin/sh\nmarker=\"$(dirname \"$0\")/crashed\"\nif [ ! -e \"$marker\" ]; then\n  touch \"$marker\"\n  \"{real}\" \"$@\" &\n  pid=$!\n  sleep 6\n  kill -9 $pid\n  exit 1\nfi\nexec \"{real}\" \"$@\"\n",
-            real = occ_tests::bin("occ-critic").display()
-        ),
-    )
-    .unwrap();
-    use std::os::unix::fs::PermissionsExt as _;
-    std::fs::set_permissions(&critic, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let bins = bins_with_a_critic_killed_once(d, 6);
     let out = d.join("run");
     let f = occ_train(d, &g, &log, &out, &["--bin-dir", bins.to_str().unwrap()]);
     assert_ok(&f, "occ train with a critic killed once");
