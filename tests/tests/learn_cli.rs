@@ -738,7 +738,9 @@ fn a_128_beam_log_runs_through_eval_train_and_the_demo() {
 
 /// A critic killed while `occ train` runs: the restarted one lost what it held and lacks the
 /// sweeps that ingest sent ahead before it started. The trainer skips a frame whose
-/// gradient was lost (a later frame's came first) and trains on; the frames the new critic
+/// gradient was lost (the restarted critic's `LOST_THROUGH` says so, or a later frame's
+/// came first) and trains on, even when the lost frame ends an Adam batch and nothing
+/// else is in flight (this hung before); the frames the new critic
 /// cannot evaluate get their planning gradient alone. The run ends with a checkpoint and
 /// names the restart.
 #[test]

@@ -188,6 +188,9 @@ pub struct CriticStage {
     /// before its evaluations. In lock-step the supervisor passes 0.
     real_time: bool,
     grad_sequence: u64,
+    /// Train mode, restarted: the first step tells the trainer what the previous process
+    /// took along ([`StageContext::send_lost_gradients_marker`]).
+    announce_restart: bool,
 }
 
 impl Stage for CriticStage {
@@ -301,6 +304,7 @@ impl Stage for CriticStage {
             metrics_sequence: 0,
             real_time: args.max_rays > 0,
             grad_sequence: 0,
+            announce_restart: true,
         })
     }
     fn connect_outputs(&self) -> Result<(), StageError> {
@@ -313,6 +317,13 @@ impl Stage for CriticStage {
     }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
+        if std::mem::take(&mut self.announce_restart)
+            && let Some(grad) = &self.grad_occ
+            && ctx.send_lost_gradients_marker(grad, &self.freespace_shape, self.grad_sequence)?
+        {
+            // the trainer would otherwise wait for gradients the previous process took along
+            self.grad_sequence += 1;
+        }
         let sweeps = self.drain_sweeps(ctx)?;
         // A forecast already queued comes into the critic beside each evaluation, so that a
         // backlog of evaluations waits in the critic's window, not in the two-deep

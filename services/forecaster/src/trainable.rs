@@ -12,7 +12,10 @@
 //! ([`occ_model::Trainer::backward`], gradient accumulation over `--accumulate` frames, then
 //! an Adam step at the scheduled learning rate of `--epoch`), and the frame is done: its
 //! lineage stamp is what lets lock-step ingest publish further. A gradient flagged
-//! `NO_GRADIENT` (the frame's future never came) skips the frame.
+//! `NO_GRADIENT` (the frame's future never came) skips the frame. A frame whose gradient a
+//! restarted critic or scorer lost is skipped and counted (`lost`), never trained partly:
+//! the restarted process first sends `LOST_THROUGH` (its predecessor's last input), or a
+//! later frame's gradient comes first.
 //!
 //! Each trained frame appends a JSON line to `--train-log` (epoch, sweep, the weighted
 //! `losses` and the unweighted `raw_losses` per gradient source (the critic's, the
@@ -109,6 +112,9 @@ struct GradInput {
     /// A gradient for a later frame (its sweep id) than the awaited one, kept for that
     /// frame: the awaited frames before it lost theirs (a restarted critic lost them).
     early: Option<(u64, Option<FrameGradient>)>,
+    /// A restarted producer's [`FrameFlags::LOST_THROUGH`]: the gradients of the frames up
+    /// to this sweep id that had not come are lost with its previous process.
+    lost_through: Option<u64>,
 }
 
 /// One frame's gradient from one service: the weighted values and the loss it carried.
@@ -237,6 +243,7 @@ impl TrainableBackend {
                     weight,
                     got: None,
                     early: None,
+                    lost_through: None,
                 });
             }
         }
@@ -375,6 +382,11 @@ impl TrainableBackend {
                     }
                     None => {}
                 }
+                if g.lost_through.is_some_and(|through| through >= want) {
+                    g.got = Some(None);
+                    self.awaited_lost = true;
+                    break;
+                }
                 let timeout = if block {
                     ctx.wait_budget().min(Duration::from_millis(50))
                 } else {
@@ -384,6 +396,18 @@ impl TrainableBackend {
                     break;
                 };
                 let h = *sample.header();
+                if h.frame.flags & FrameFlags::LOST_THROUGH != 0 {
+                    let through = h.frame.sweep_id;
+                    tracing::warn!(
+                        service = g.subscriber.service(),
+                        through,
+                        want,
+                        "a restarted stage lost the gradients its previous process had not sent: \
+                         the awaited frames up to this sweep are skipped, not trained"
+                    );
+                    g.lost_through = Some(g.lost_through.map_or(through, |t| t.max(through)));
+                    continue;
+                }
                 if h.frame.sweep_id < want {
                     tracing::warn!(got = h.frame.sweep_id, want, "stale gradient dropped");
                     continue;

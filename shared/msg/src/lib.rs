@@ -100,6 +100,26 @@ impl FrameFlags {
     /// A critic output (freespace, metrics) evaluated on a thinned set of rays: the
     /// real-time critic was behind (`occ_critic::THIN_BEHIND_SWEEPS`).
     pub const THINNED_RAYS: u32 = 1 << 5;
+    /// A gradient message that a restarted stage sends before any other, with
+    /// `NO_GRADIENT` and a zero payload: its `sweep_id` is the last input the previous
+    /// process finished, and that process's gradients not yet sent, of every frame up to
+    /// and including it, are lost. The trainer skips those frames instead of waiting for
+    /// them ([`lost_gradients_marker`]).
+    pub const LOST_THROUGH: u32 = 1 << 6;
+}
+
+/// The frame of the [`FrameFlags::LOST_THROUGH`] message a restarted stage sends first on
+/// its gradient edge: the previous process finished inputs up to sweep `after_sweep_id`.
+pub fn lost_gradients_marker(after_sweep_id: u64, sequence: u64) -> FrameHeader {
+    FrameHeader {
+        sequence,
+        sweep_id: after_sweep_id,
+        sensor_time_ns: 0,
+        ingest_mono_ns: 0,
+        publish_mono_ns: 0,
+        flags: FrameFlags::NO_GRADIENT | FrameFlags::LOST_THROUGH,
+        reserved: 0,
+    }
 }
 
 /// Element type of a tensor payload.

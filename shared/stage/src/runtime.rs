@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use clap::{Args, Parser, ValueEnum};
 use occ_clock::{Clock, LogClock};
-use occ_msg::FrameHeader;
+use occ_msg::{FrameHeader, TensorHeader};
 use occ_transport::{
     Publisher, Received, Subscriber, Transport, TransportConfig, TransportError, WireHeader,
 };
@@ -361,6 +361,35 @@ impl StageContext {
     /// Stamp a frame about to be published: `publish_mono_ns` = now (host-monotonic).
     pub fn stamp_publish(&self, frame: &mut FrameHeader) {
         frame.publish_mono_ns = self.mono_now_ns();
+    }
+
+    /// Train mode, a restarted stage: sends on its gradient edge `publisher` the
+    /// [`occ_msg::FrameFlags::LOST_THROUGH`] message of the last input its predecessor
+    /// finished (`--resume-after-sweep`), a zero `[dims]` f32 payload, as its `sequence`.
+    /// Without that flag (a first start) nothing is sent; returns whether one was.
+    pub fn send_lost_gradients_marker(
+        &self,
+        publisher: &Publisher<TensorHeader>,
+        dims: &[usize],
+        sequence: u64,
+    ) -> Result<bool, StageError> {
+        let Some(after) = self.args().resume_after_sweep else {
+            return Ok(false);
+        };
+        let mut frame = occ_msg::lost_gradients_marker(after, sequence);
+        self.stamp_publish(&mut frame);
+        let header = TensorHeader::new(frame, occ_msg::DType::F32, dims, [0.0; 12])
+            .ok_or_else(|| StageError::runtime("tensor header", "rank above MAX_RANK"))?;
+        let values: usize = dims.iter().product();
+        let mut loan = publisher.loan(values * size_of::<f32>())?;
+        *loan.header_mut() = header;
+        loan.payload_f32_mut()?.fill(0.0);
+        loan.send()?;
+        tracing::warn!(
+            after_sweep_id = after,
+            "restarted: told the trainer that the gradients the previous process had not sent are lost"
+        );
+        Ok(true)
     }
 
     /// Whether a stop was requested (SIGTERM, SIGINT, or [`Self::request_stop`]). A long

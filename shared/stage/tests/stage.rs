@@ -11,13 +11,13 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-use occ_msg::{DType, FrameFlags, FrameHeader};
+use occ_msg::{DType, FrameFlags, FrameHeader, TensorHeader};
 use occ_stage::{
     EXIT_CONFIG, EXIT_FAILURE, Health, InputId, NOTIFY_SOCKET_ENV, SdNotify, Stage, StageArgs,
     StageContext, StageError, StageExit, StageState, StatusWatcher, Step, SystemMonotonicClock,
     run_stage_exit, run_stage_with, sd_notify,
 };
-use occ_transport::{QosSpec, ServiceSpec, Subscriber, Transport, TransportConfig};
+use occ_transport::{Publisher, QosSpec, ServiceSpec, Subscriber, Transport, TransportConfig};
 
 const TOY_ARGS_ENV: &str = "OCC_STAGE_TEST_TOY_ARGS";
 const WAIT: Duration = Duration::from_secs(10);
@@ -42,7 +42,22 @@ struct Toy {
     done_after: u64,
     input: Subscriber<FrameHeader>,
     input_id: InputId,
+    /// serve: a gradient edge, for the restart's lost-gradients message.
+    grad: Option<Publisher<TensorHeader>>,
 }
+
+/// The toy's gradient edge.
+fn grad_spec(node: &str) -> ServiceSpec {
+    ServiceSpec::tensor(
+        format!("{node}/grad"),
+        DType::F32,
+        &GRAD_DIMS.map(|d| d as u64),
+        GRAPH_HASH,
+        QosSpec::default(),
+    )
+}
+
+const GRAD_DIMS: [usize; 2] = [2, 3];
 
 fn input_spec(node: &str) -> ServiceSpec {
     let qos = QosSpec {
@@ -79,17 +94,31 @@ impl Stage for Toy {
             .transport()
             .subscriber::<FrameHeader>(&input_spec(ctx.node()))?;
         let input_id = ctx.input();
+        let grad = if args.mode == "serve" {
+            Some(
+                ctx.transport()
+                    .publisher::<TensorHeader>(&grad_spec(ctx.node()))?,
+            )
+        } else {
+            None
+        };
         Ok(Self {
             mode: args.mode,
             steps: 0,
             done_after: args.steps,
             input,
             input_id,
+            grad,
         })
     }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
         self.steps += 1;
+        if self.steps == 1
+            && let Some(grad) = &self.grad
+        {
+            ctx.send_lost_gradients_marker(grad, &GRAD_DIMS, 0)?;
+        }
         match self.mode.as_str() {
             "hang" if self.steps > self.done_after => {
                 // stops heartbeating, but still honours a stop request
@@ -423,6 +452,48 @@ fn a_restarted_stage_skips_the_inputs_it_finished_and_a_repeat_of_the_newest() {
         graph.log()
     );
     toy.finish(graph);
+}
+
+/// What the toy sent on its gradient edge by the time it took one input.
+fn lost_gradients_markers(resume: &[&str]) -> Vec<TensorHeader> {
+    let graph = Graph::new(if resume.is_empty() { "first" } else { "again" });
+    // subscribed before the toy starts: its first send reaches this queue
+    let listener = graph.transport("listener");
+    let grad = listener
+        .subscriber::<TensorHeader>(&grad_spec("toy"))
+        .unwrap();
+    let mut toy = drive_toy(&graph, resume);
+    toy.publisher
+        .publish_with(0, |h, _| h.sweep_id = 10)
+        .unwrap();
+    toy.watcher
+        .wait_for(WAIT, |s| s.processed >= 1)
+        .unwrap()
+        .unwrap_or_else(|| panic!("never took its input\n{}", graph.log()));
+    let mut got = Vec::new();
+    while let Some(sample) = grad.try_receive().unwrap() {
+        assert!(sample.payload_f32().unwrap().iter().all(|&v| v == 0.0));
+        assert_eq!(sample.payload_f32().unwrap().len(), 6);
+        got.push(*sample.header());
+    }
+    drop(grad);
+    drop(listener);
+    toy.finish(graph);
+    got
+}
+
+#[test]
+fn a_restarted_stage_tells_its_gradient_edge_what_its_predecessor_finished() {
+    let markers = lost_gradients_markers(&["--resume-after-sweep", "3"]);
+    assert_eq!(markers.len(), 1, "one message, before anything else");
+    let frame = markers[0].frame;
+    assert_eq!(frame.sweep_id, 3, "the predecessor's last finished input");
+    assert_eq!(
+        frame.flags,
+        FrameFlags::LOST_THROUGH | FrameFlags::NO_GRADIENT
+    );
+    // a first start has lost nothing and says nothing
+    assert!(lost_gradients_markers(&[]).is_empty());
 }
 
 #[test]
