@@ -54,7 +54,8 @@ pub struct ForecasterArgs {
     /// The ONNX model (`--backend onnx`).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Inference threads (`--backend onnx`).
+    /// Threads of the network: tract's (`--backend onnx`) or the trainer's pool
+    /// (`--backend trainable`).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
     /// The BEV input service to read.
@@ -152,8 +153,8 @@ impl Stage for ForecasterStage {
                 profile == Profile::Reference,
                 args.model.as_ref(),
                 &args.train,
-                args.subscribers,
-                args.queue_depth,
+                args.threads,
+                (args.subscribers, args.queue_depth),
             )?;
             (None, Some(trainable))
         } else {

@@ -92,6 +92,11 @@ pub struct TrainArgs {
     /// sequential order).
     #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u64).range(1..=2))]
     pub in_flight: u64,
+    /// glibc's allocator: kept (large freed blocks stay with the process,
+    /// `occ_model::alloc`) or default (glibc's own thresholds; to time one against the
+    /// other).
+    #[arg(long, default_value = "kept", value_parser = ["kept", "default"])]
+    pub malloc: String,
 }
 
 fn parse_variant(name: &str) -> Result<occ_model::Variant, String> {
@@ -155,6 +160,14 @@ struct SampleLog {
 /// The trainer inside the forecaster stage.
 pub struct TrainableBackend {
     trainer: Trainer,
+    /// The pool the network's forward and backward run in (`--threads`), the stage's own
+    /// thread its worker 0. burn's CPU backend splits its kernels with rayon; from a
+    /// thread outside a pool each of the hundreds of kernels of a sample is handed to
+    /// rayon's global pool while the stage thread waits, and a sample took 1.2 to 1.7
+    /// times as long (BENCHMARKS.md). The network itself must run on one thread: burn
+    /// keeps a batch norm's running statistics per thread and averages them, so forwards
+    /// on changing workers of a pool would change the exported model.
+    pool: rayon::ThreadPool,
     grid: Grid,
     grads: Vec<GradInput>,
     /// The frames forwarded and awaiting their gradients, oldest first (the trainer's
@@ -193,16 +206,31 @@ pub fn model_config(grid: &Grid, reference: bool) -> ModelConfig {
 }
 
 impl TrainableBackend {
-    /// Builds (or resumes, with `model`) the trainer and subscribes to the gradients.
+    /// Builds (or resumes, with `model`) the trainer, running the network on `threads`,
+    /// and subscribes to the gradients (`edge`: subscribers and queue depth of each).
     pub fn open(
         ctx: &mut StageContext,
         grid: &Grid,
         reference: bool,
         model: Option<&PathBuf>,
         args: &TrainArgs,
-        subscribers: usize,
-        depth: usize,
+        threads: usize,
+        edge: (usize, usize),
     ) -> Result<Self, StageError> {
+        let (subscribers, depth) = edge;
+        if threads == 0 {
+            return Err(StageError::config("--threads", "must be at least 1"));
+        }
+        // `install` then runs on this thread; the pool (one a process) is never freed
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .use_current_thread()
+            .thread_name(|i| format!("occ-train-{i}"))
+            .build()
+            .map_err(|e| StageError::runtime("the trainer's thread pool", e))?;
+        if args.malloc == "kept" && !occ_model::alloc::keep_freed_memory() {
+            tracing::debug!("the allocator's thresholds were not set (not glibc)");
+        }
         let mut config = model_config(grid, reference).with_variant(args.variant);
         if args.present_prior {
             config = config.with_present_prior(crate::persistence::present_channels(grid));
@@ -263,6 +291,7 @@ impl TrainableBackend {
         );
         Ok(Self {
             trainer,
+            pool,
             grid: grid.clone(),
             grads,
             awaiting: VecDeque::new(),
@@ -305,9 +334,11 @@ impl TrainableBackend {
         self.input_f32.clear();
         self.input_f32
             .extend(input_u8.iter().map(|&v| f32::from(v)));
+        let (input, length, width) = (&self.input_f32, self.grid.length, self.grid.width);
+        let trainer = &mut self.trainer;
         let (occ, cost) = self
-            .trainer
-            .forward(&self.input_f32, self.grid.length, self.grid.width)
+            .pool
+            .install(|| trainer.forward(input, length, width))
             .map_err(|e| StageError::runtime("forward", e))?;
         if occ.len() != logits.len() || cost.len() != residual.len() {
             return Err(StageError::runtime(
@@ -498,9 +529,10 @@ impl TrainableBackend {
             return Ok(awaiting.frame);
         }
         let watch = Stopwatch::start();
+        let trainer = &mut self.trainer;
         let backward = self
-            .trainer
-            .backward(&grad_occ, &grad_cost)
+            .pool
+            .install(|| trainer.backward(&grad_occ, &grad_cost))
             .map_err(|e| StageError::runtime("backward", e))?;
         let backward_ms = watch.elapsed_s() * 1e3;
         self.trained += 1;
@@ -578,7 +610,8 @@ impl TrainableBackend {
         }
         self.saved = true;
         if self.trainer.pending() > 0 {
-            self.trainer.step();
+            let trainer = &mut self.trainer;
+            self.pool.install(|| trainer.step());
         }
         if let Some(path) = &self.args.checkpoint_out {
             self.trainer.save(path).map_err(|e| {

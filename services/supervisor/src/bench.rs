@@ -159,6 +159,15 @@ fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
         "burn" => false,
         other => bail!("--conv {other:?}: expected gemm or burn"),
     };
+    match args.malloc.as_str() {
+        "kept" => {
+            if !occ_model::alloc::keep_freed_memory() {
+                bail!("--malloc kept: glibc did not take the thresholds");
+            }
+        }
+        "default" => {}
+        other => bail!("--malloc {other:?}: expected kept or default"),
+    }
     let profile = Profile::from_name(&args.profile)?;
     let grid = Grid::profile(profile);
     let config = occ_forecaster::trainable::model_config(&grid, profile == Profile::Reference);
@@ -200,6 +209,7 @@ fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
         "bench": "train.sample",
         "profile": profile.name(),
         "conv": args.conv,
+        "malloc": args.malloc,
         "threads": args.threads,
         "iters": args.iters,
         "forward_ms_p50": f,

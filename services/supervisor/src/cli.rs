@@ -423,6 +423,10 @@ pub struct TrainBenchArgs {
     /// Threads of the CPU backend's pool.
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// glibc's allocator: kept (the trainer's thresholds, `occ_model::alloc`) or default
+    /// (glibc's own), to time one against the other.
+    #[arg(long, default_value = "kept")]
+    pub malloc: String,
 }
 
 /// `occ bench forecast`.

@@ -14,6 +14,7 @@
 //! [`train_device`] is the same with autodiff. With the cargo feature `wgpu` (not built by
 //! default), [`gpu_device`] selects burn's wgpu backend.
 
+pub mod alloc;
 mod checkpoint;
 pub mod config;
 mod export;
