@@ -736,13 +736,13 @@ fn a_128_beam_log_runs_through_eval_train_and_the_demo() {
     assert!((1..=10).contains(&evaluated), "{}", f.stdout);
 }
 
-/// A critic killed while `occ train` runs: the restarted one lost what it held and lacks the
-/// sweeps that ingest sent ahead before it started. The trainer skips a frame whose
-/// gradient was lost (the restarted critic's `LOST_THROUGH` says so, or a later frame's
-/// came first) and trains on, even when the lost frame ends an Adam batch and nothing
-/// else is in flight (this hung before); the frames the new critic
-/// cannot evaluate get their planning gradient alone. The run ends with a checkpoint and
-/// names the restart.
+/// A critic killed while `occ train` runs: the restarted one lost the frames it held, but
+/// the sweep edge's history in train mode gives it again the futures that ingest sent
+/// ahead. The trainer skips a frame whose gradient was lost (the restarted critic's
+/// `LOST_THROUGH` says so, or a later frame's came first) and trains on, even when the
+/// lost frame ends an Adam batch and nothing else is in flight (this hung before). Every
+/// other frame trains on both gradients. The run ends with a checkpoint and names the
+/// restart.
 #[test]
 fn training_skips_and_counts_the_frames_a_restarted_critic_lost() {
     let dir = tempfile::tempdir().unwrap();
@@ -758,12 +758,21 @@ fn training_skips_and_counts_the_frames_a_restarted_critic_lost() {
         "{}",
         f.stderr
     );
-    let trained = std::fs::read_to_string(out.join("train.jsonl"))
+    let records: Vec<serde_json::Value> = std::fs::read_to_string(out.join("train.jsonl"))
         .unwrap()
         .lines()
-        .count();
-    // 70 sweeps: 40 frames with a 3 s future, less any whose gradient the restart lost
-    assert!((1..=40).contains(&trained), "{trained} trained frames");
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    // 70 sweeps: 40 frames with a 3 s future, less those the dead critic held (at most
+    // the two in flight); the sweep edge's history gives the new critic every future again
+    assert!(
+        (38..=40).contains(&records.len()),
+        "{} trained frames",
+        records.len()
+    );
+    for r in &records {
+        assert!(r["raw_losses"][0].is_number(), "no critic loss: {r}");
+    }
     assert!(
         f.stderr.contains("critic restarted 1 time(s)"),
         "{}",

@@ -146,7 +146,13 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
     if lockstep {
         // every edge keeps what a restarted consumer needs again, so a restart in lock-step
         // loses nothing (ARCHITECTURE.md, "A restarted stage gets its input again")
-        let history = occ_stage::edges::restart_history_sweeps(graph.grid());
+        let mut history = occ_stage::edges::restart_history_sweeps(graph.grid());
+        if graph.mode() == occ_graph::Mode::Train {
+            // and the futures that ingest sent ahead of the trainer: a restarted critic or
+            // scorer gets them again, so the frames after the restart train whole
+            history += train_lead_sweeps(graph);
+        }
+        let history = history.min(occ_stage::MAX_RESTART_HISTORY);
         flags.push(("--restart-history".into(), history.to_string()));
         if node.kind == NodeKind::Critic {
             // nothing waits for the critic's pace here: the metrics take every ray
@@ -249,6 +255,17 @@ inputs = [{ service = "bev", message = "bev_input" }]
         assert!(!critic(&g).contains("--threads"), "{}", critic(&g));
         let scorer = stage_flags(&g, g.node("scorer").expect("scorer")).join(" ");
         assert!(!scorer.contains("--max-rays"), "{scorer}");
+    }
+
+    #[test]
+    fn train_edges_also_keep_the_futures_ingest_sent_ahead() {
+        let g = graph(&TRAIN.replace("VARIANT", "ours"));
+        // 9 sweeps of stacked history and the longest horizon's 30 sweeps of lead
+        assert_eq!(train_lead_sweeps(&g), 30);
+        for node in ["ingest", "voxelizer", "forecaster", "critic", "scorer"] {
+            let flags = stage_flags(&g, g.node(node).expect("node")).join(" ");
+            assert!(flags.contains("--restart-history 39"), "{node}: {flags}");
+        }
     }
 
     #[test]
