@@ -151,8 +151,8 @@ fn transport(args: &TransportBenchArgs) -> anyhow::Result<()> {
 }
 
 fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
-    if args.iters == 0 || args.threads == 0 {
-        bail!("--iters and --threads must be at least 1");
+    if args.iters == 0 || args.threads == 0 || args.copies == 0 {
+        bail!("--iters, --threads and --copies must be at least 1");
     }
     let gemm = match args.conv.as_str() {
         "gemm" => true,
@@ -172,33 +172,55 @@ fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
     let grid = Grid::profile(profile);
     let config = occ_forecaster::trainable::model_config(&grid, profile == Profile::Reference);
     occ_model::gemm::set_enabled(gemm);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(args.threads)
-        .build()
-        .context("building the thread pool")?;
     let input: Vec<f32> = occ_forecaster::bench_input(&grid)
         .iter()
         .map(|&v| f32::from(v))
         .collect();
-    let mut trainer = occ_model::Trainer::new(&config, occ_model::TrainConfig::default())?;
     let n = grid.horizons() * grid.cells();
     let grad: Vec<f32> = (0..n).map(|i| ((i % 97) as f32 - 48.0) * 1e-6).collect();
-    let (mut forward_ms, mut backward_ms) = (Vec::new(), Vec::new());
-    pool.install(|| -> anyhow::Result<()> {
-        for i in 0..=args.iters {
-            let watch = occ_clock::Stopwatch::start();
-            trainer.forward(&input, grid.length, grid.width)?;
-            let f = watch.elapsed_s() * 1e3;
-            let watch = occ_clock::Stopwatch::start();
-            trainer.backward(&grad, &grad)?;
-            let b = watch.elapsed_s() * 1e3;
-            if i > 0 {
-                forward_ms.push(f);
-                backward_ms.push(b);
+    // One trainer a thread, each in a pool of its own whose worker 0 is that thread (as in
+    // the forecaster stage); with --copies 2 the two run at once, to see whether two
+    // networks in one process slow each other.
+    let run_copy = || -> anyhow::Result<(Vec<f64>, Vec<f64>)> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(args.threads)
+            .use_current_thread()
+            .build()
+            .context("building the thread pool")?;
+        let mut trainer = occ_model::Trainer::new(&config, occ_model::TrainConfig::default())?;
+        let (mut forward_ms, mut backward_ms) = (Vec::new(), Vec::new());
+        pool.install(|| -> anyhow::Result<()> {
+            for i in 0..=args.iters {
+                let watch = occ_clock::Stopwatch::start();
+                trainer.forward(&input, grid.length, grid.width)?;
+                let f = watch.elapsed_s() * 1e3;
+                let watch = occ_clock::Stopwatch::start();
+                trainer.backward(&grad, &grad)?;
+                let b = watch.elapsed_s() * 1e3;
+                if i > 0 {
+                    forward_ms.push(f);
+                    backward_ms.push(b);
+                }
             }
-        }
-        Ok(())
+            Ok(())
+        })?;
+        Ok((forward_ms, backward_ms))
+    };
+    let copies = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..args.copies).map(|_| scope.spawn(run_copy)).collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .map_err(|_| anyhow::anyhow!("a training copy panicked"))?
+            })
+            .collect::<anyhow::Result<Vec<_>>>()
     })?;
+    let (mut forward_ms, mut backward_ms) = (Vec::new(), Vec::new());
+    for (f, b) in copies {
+        forward_ms.extend(f);
+        backward_ms.extend(b);
+    }
     let p50 = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
@@ -214,7 +236,8 @@ fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
         "iters": args.iters,
         "forward_ms_p50": f,
         "backward_ms_p50": b,
-        "samples_per_s": 1e3 / (f + b),
+        "copies": args.copies,
+        "samples_per_s": args.copies as f64 * 1e3 / (f + b),
         "gmac_per_s": 3.0 * macs / 1e9 / ((f + b) / 1e3),
     }));
     Ok(())

@@ -427,6 +427,11 @@ pub struct TrainBenchArgs {
     /// (glibc's own), to time one against the other.
     #[arg(long, default_value = "kept")]
     pub malloc: String,
+    /// Networks trained at once, one a thread (each with its own pool of --threads): 2
+    /// shows whether two trainings in one process slow each other. samples_per_s counts
+    /// them all.
+    #[arg(long, default_value_t = 1)]
+    pub copies: usize,
 }
 
 /// `occ bench forecast`.
