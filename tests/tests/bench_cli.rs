@@ -132,3 +132,35 @@ fn bench_forecast_times_the_persistence_baseline() {
         "m.onnx",
     );
 }
+
+#[test]
+fn bench_train_times_one_or_two_networks_at_once_and_refuses_bad_settings() {
+    for copies in ["1", "2"] {
+        let lines = json_lines(&[
+            "bench",
+            "train",
+            "--iters",
+            "1",
+            "--copies",
+            copies,
+            "--threads",
+            "1",
+        ]);
+        assert_eq!(lines.len(), 1);
+        let l = &lines[0];
+        assert_eq!(l["bench"], "train.sample");
+        assert_eq!(l["copies"].to_string(), copies, "{l}");
+        assert_eq!(l["malloc"], "kept", "{l}");
+        for key in ["forward_ms_p50", "backward_ms_p50", "samples_per_s"] {
+            assert!(l[key].as_f64().unwrap() > 0.0, "{key}: {l}");
+        }
+    }
+    assert_clean_failure(
+        &occ(&["bench", "train", "--iters", "1", "--copies", "0"]),
+        "--copies",
+    );
+    assert_clean_failure(
+        &occ(&["bench", "train", "--iters", "1", "--malloc", "jemalloc"]),
+        "jemalloc",
+    );
+}
