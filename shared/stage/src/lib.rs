@@ -74,9 +74,9 @@ pub use clock::SystemMonotonicClock;
 pub use error::{ErrorClass, StageError};
 pub use notify::{NOTIFY_SOCKET_ENV, SdNotify, sd_notify, sd_notify_to};
 pub use runtime::{
-    ClockMode, EXIT_CONFIG, EXIT_FAILURE, EXIT_OK, Incoming, MAX_BUSY_MS, MAX_RESTART_HISTORY,
-    NoArgs, Stage, StageArgs, StageContext, StageExit, StageOutcome, Step, run_stage,
-    run_stage_exit, run_stage_with,
+    ClockMode, EXIT_CONFIG, EXIT_FAILURE, EXIT_OK, GRID_RESTART_HISTORY, Incoming, MAX_BUSY_MS,
+    MAX_RESTART_HISTORY, NoArgs, Stage, StageArgs, StageContext, StageExit, StageOutcome, Step,
+    run_stage, run_stage_exit, run_stage_with,
 };
 pub use signal::{install_stop_handlers, set_parent_death_signal, stop_signalled};
 pub use stamp::{

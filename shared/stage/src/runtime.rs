@@ -81,6 +81,13 @@ impl From<StageExit> for ExitCode {
 /// Most samples `--restart-history` accepts (each costs one sample of shared memory per edge).
 pub const MAX_RESTART_HISTORY: usize = 64;
 
+/// The samples every grid edge keeps for a restarted consumer in lock-step: two, since
+/// the trainer has up to two frames in flight (`--in-flight 2`). A critic or scorer that
+/// died before it took the older of them gets both again; with one sample it got only the
+/// newer, and neither the older one's gradient nor lock-step ingest's next credit (the
+/// older one's stamp) could ever come.
+pub const GRID_RESTART_HISTORY: usize = 2;
+
 /// Which clock the stage gets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, ValueEnum)]
 pub enum ClockMode {
@@ -120,7 +127,7 @@ pub struct StageArgs {
     #[arg(long)]
     pub resume_after_sweep: Option<u64>,
     /// Lock-step: every edge keeps its newest samples for a consumer that restarts, the
-    /// sweep edges this many and the grid edges one (0: no history). The supervisor passes
+    /// sweep edges this many and the grid edges [`GRID_RESTART_HISTORY`] (0: no history). The supervisor passes
     /// it in lock-step, where a restarted stage must get again the input its predecessor
     /// died with ([`crate::edges::restart_history_sweeps`]).
     #[arg(long, default_value_t = 0)]
@@ -147,9 +154,14 @@ impl StageArgs {
         self.restart_history
     }
 
-    /// The history of every grid edge: one sample with `--restart-history`, else none.
+    /// The history of every grid edge: [`GRID_RESTART_HISTORY`] samples with
+    /// `--restart-history`, else none.
     pub fn grid_history(&self) -> usize {
-        usize::from(self.restart_history > 0)
+        if self.restart_history > 0 {
+            GRID_RESTART_HISTORY
+        } else {
+            0
+        }
     }
 
     /// The transport configuration these arguments name.
