@@ -188,9 +188,6 @@ pub struct CriticStage {
     /// before its evaluations. In lock-step the supervisor passes 0.
     real_time: bool,
     grad_sequence: u64,
-    /// Train mode, restarted: the first step tells the trainer what the previous process
-    /// took along ([`StageContext::send_lost_gradients_marker`]).
-    announce_restart: bool,
 }
 
 impl Stage for CriticStage {
@@ -304,7 +301,6 @@ impl Stage for CriticStage {
             metrics_sequence: 0,
             real_time: args.max_rays > 0,
             grad_sequence: 0,
-            announce_restart: true,
         })
     }
     fn connect_outputs(&self) -> Result<(), StageError> {
@@ -317,12 +313,9 @@ impl Stage for CriticStage {
     }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
-        if std::mem::take(&mut self.announce_restart)
-            && let Some(grad) = &self.grad_occ
-            && ctx.send_lost_gradients_marker(grad, &self.freespace_shape, self.grad_sequence)?
-        {
-            // the trainer would otherwise wait for gradients the previous process took along
-            self.grad_sequence += 1;
+        if let Some(grad) = &self.grad_occ {
+            // a restart: the trainer would otherwise wait for what the previous process held
+            ctx.send_lost_gradients_marker(grad, &self.freespace_shape, &mut self.grad_sequence)?;
         }
         let sweeps = self.drain_sweeps(ctx)?;
         // A forecast already queued comes into the critic beside each evaluation, so that a

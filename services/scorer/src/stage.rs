@@ -254,9 +254,6 @@ struct Train {
     max_pending: usize,
     /// The sweep id of the last forecast given a message or queued.
     last_forecast: Option<u64>,
-    /// A restart: the first step tells the trainer what the previous process took along
-    /// ([`StageContext::send_lost_gradients_marker`]).
-    announce_restart: bool,
     sequence: u64,
     gradients: u64,
     no_gradients: u64,
@@ -540,7 +537,6 @@ impl Stage for ScorerStage {
                     pending: VecDeque::new(),
                     max_pending: scorer.pose_history(),
                     last_forecast: None,
-                    announce_restart: true,
                     sequence: 0,
                     gradients: 0,
                     no_gradients: 0,
@@ -598,12 +594,9 @@ impl Stage for ScorerStage {
         // A step that took a sweep (or sent a waiting forecast's gradient) does not wait for
         // the forecast: the runtime measures the step's processing time from its first input,
         // which would then include the wait. Such a step without a forecast counts as idle.
-        if let Some(train) = self.train.as_mut()
-            && std::mem::take(&mut train.announce_restart)
-            && ctx.send_lost_gradients_marker(&train.output, &train.dims, train.sequence)?
-        {
-            // the trainer would otherwise wait for gradients the previous process took along
-            train.sequence += 1;
+        if let Some(train) = self.train.as_mut() {
+            // a restart: the trainer would otherwise wait for what the previous process held
+            ctx.send_lost_gradients_marker(&train.output, &train.dims, &mut train.sequence)?;
         }
         let mut busy = self.drain_sweeps(ctx)? > 0;
         if let Some(train) = self.train.as_mut() {

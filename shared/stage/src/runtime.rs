@@ -127,8 +127,8 @@ pub struct StageArgs {
     #[arg(long)]
     pub resume_after_sweep: Option<u64>,
     /// Lock-step: every edge keeps its newest samples for a consumer that restarts, the
-    /// sweep edges this many and the grid edges [`GRID_RESTART_HISTORY`] (0: no history). The supervisor passes
-    /// it in lock-step, where a restarted stage must get again the input its predecessor
+    /// sweep edges this many and the grid edges [`GRID_RESTART_HISTORY`] (0: no history).
+    /// The supervisor passes it in lock-step, where a restarted stage must get again the input its predecessor
     /// died with ([`crate::edges::restart_history_sweeps`]).
     #[arg(long, default_value_t = 0)]
     pub restart_history: usize,
@@ -272,6 +272,8 @@ pub struct StageContext {
     /// The newest primary input taken (its `sweep_id`), or `--resume-after-sweep`: a primary
     /// sample at or below it that comes again is skipped (see [`Self::receive`]).
     primary_watermark: Option<PrimaryWatermark>,
+    /// The restart's [`Self::send_lost_gradients_marker`] was sent (once a process).
+    lost_marker_sent: bool,
 }
 
 /// A sample from [`StageContext::receive_or_replay`].
@@ -331,6 +333,7 @@ impl StageContext {
             step_input_mono_ns: None,
             step_lineage: None,
             primary_watermark,
+            lost_marker_sent: false,
         })
     }
 
@@ -377,18 +380,22 @@ impl StageContext {
 
     /// Train mode, a restarted stage: sends on its gradient edge `publisher` the
     /// [`occ_msg::FrameFlags::LOST_THROUGH`] message of the last input its predecessor
-    /// finished (`--resume-after-sweep`), a zero `[dims]` f32 payload, as its `sequence`.
-    /// Without that flag (a first start) nothing is sent; returns whether one was.
+    /// finished (`--resume-after-sweep`), a zero `[dims]` f32 payload, as the publisher's
+    /// next `sequence` (then advanced). Once a process: a stage calls it at the start of
+    /// every step, and a first start (no such flag) or a later call sends nothing.
     pub fn send_lost_gradients_marker(
-        &self,
+        &mut self,
         publisher: &Publisher<TensorHeader>,
         dims: &[usize],
-        sequence: u64,
-    ) -> Result<bool, StageError> {
+        sequence: &mut u64,
+    ) -> Result<(), StageError> {
         let Some(after) = self.args().resume_after_sweep else {
-            return Ok(false);
+            return Ok(());
         };
-        let mut frame = occ_msg::lost_gradients_marker(after, sequence);
+        if self.lost_marker_sent {
+            return Ok(());
+        }
+        let mut frame = occ_msg::lost_gradients_marker(after, *sequence);
         self.stamp_publish(&mut frame);
         let header = TensorHeader::new(frame, occ_msg::DType::F32, dims, [0.0; 12])
             .ok_or_else(|| StageError::runtime("tensor header", "rank above MAX_RANK"))?;
@@ -397,11 +404,13 @@ impl StageContext {
         *loan.header_mut() = header;
         loan.payload_f32_mut()?.fill(0.0);
         loan.send()?;
+        *sequence += 1;
+        self.lost_marker_sent = true;
         tracing::warn!(
             after_sweep_id = after,
             "restarted: told the trainer that the gradients the previous process had not sent are lost"
         );
-        Ok(true)
+        Ok(())
     }
 
     /// Whether a stop was requested (SIGTERM, SIGINT, or [`Self::request_stop`]). A long

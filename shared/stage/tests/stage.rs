@@ -44,6 +44,7 @@ struct Toy {
     input_id: InputId,
     /// serve: a gradient edge, for the restart's lost-gradients message.
     grad: Option<Publisher<TensorHeader>>,
+    grad_sequence: u64,
 }
 
 /// The toy's gradient edge.
@@ -109,15 +110,15 @@ impl Stage for Toy {
             input,
             input_id,
             grad,
+            grad_sequence: 0,
         })
     }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
         self.steps += 1;
-        if self.steps == 1
-            && let Some(grad) = &self.grad
-        {
-            ctx.send_lost_gradients_marker(grad, &GRAD_DIMS, 0)?;
+        if let Some(grad) = &self.grad {
+            // every step, as the critic and the scorer do: sent once at most
+            ctx.send_lost_gradients_marker(grad, &GRAD_DIMS, &mut self.grad_sequence)?;
         }
         match self.mode.as_str() {
             "hang" if self.steps > self.done_after => {
