@@ -6,7 +6,8 @@
 # VARIANT_e<K>_cal.onnx, eval_val_VARIANT_e<K>.json and a line per epoch in
 # OUT_DIR/VARIANT_epochs.txt (uncalibrated mean BCE, F1, AP, abs-rel; calibrated mean F1).
 # Usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS]
-#   VARIANT: ours, ff or il. The shipped ours.onnx and ff.onnx (RESULTS.md, 2026-12-20) are
+#   VARIANT: ours, ff, il, or prior (ours with the forecaster's --present-prior, as in
+#   scripts/train_shipped.sh). The shipped ours.onnx and ff.onnx (RESULTS.md, 2026-12-20) are
 #   `scripts/train_by_epoch.sh runs/epochs ours 5` and `... ff 5`, epoch 5 of each.
 # Needs the release binaries (`cargo build --release`; OCC_BIN overrides target/release).
 # The logs are scripts/shipped_logs.sh's (the test logs are made too, never evaluated here).
@@ -22,8 +23,12 @@ per_scenario=3
 source scripts/shipped_logs.sh
 
 graph="$out/train_$variant.toml"
-sed -e "s/^backend = \"trainable\"/backend = \"trainable\"\nvariant = \"$variant\"/" \
+method=$variant
+extra=""
+if [ "$variant" = prior ]; then method=ours; extra=', "--present-prior"'; fi
+sed -e "s/^backend = \"trainable\"/backend = \"trainable\"\nvariant = \"$method\"/" \
     -e "s/prefix = \"occ_train_\"/prefix = \"occ_train_${variant}_epochs_\"/" \
+    -e "s/\"--lr\", \"\([0-9.e-]*\)\"\]/\"--lr\", \"\1\"$extra]/" \
     -e "s#recordings/train.mcap#$out/$variant/train.mcap#" deploy/train.toml > "$graph"
 for e in $(seq 1 "$max_epochs"); do
     model="$out/${variant}_e$e.onnx"

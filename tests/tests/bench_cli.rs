@@ -135,21 +135,25 @@ fn bench_forecast_times_the_persistence_baseline() {
 
 #[test]
 fn bench_train_times_one_or_two_networks_at_once_and_refuses_bad_settings() {
-    for copies in ["1", "2"] {
+    // one network, two, and one whose backwards run on a worker beside its forwards
+    for (copies, backward_threads) in [("1", "0"), ("2", "0"), ("1", "1")] {
         let lines = json_lines(&[
             "bench",
             "train",
             "--iters",
-            "1",
+            "2",
             "--copies",
             copies,
             "--threads",
             "1",
+            "--backward-threads",
+            backward_threads,
         ]);
         assert_eq!(lines.len(), 1);
         let l = &lines[0];
         assert_eq!(l["bench"], "train.sample");
         assert_eq!(l["copies"].to_string(), copies, "{l}");
+        assert_eq!(l["backward_threads"].to_string(), backward_threads, "{l}");
         assert_eq!(l["malloc"], "kept", "{l}");
         for key in ["forward_ms_p50", "backward_ms_p50", "samples_per_s"] {
             assert!(l[key].as_f64().unwrap() > 0.0, "{key}: {l}");

@@ -534,8 +534,10 @@ fn a_model_whose_shapes_do_not_fit_the_graph_is_refused_with_both_shapes() {
 }
 
 /// The trainer forwards the next frame while the critic and the scorer work on the last
-/// one (`--in-flight 2`, the default). No Adam step falls between, so the training ends
-/// with exactly the weights of the sequential order (`--in-flight 1`).
+/// one (`--in-flight 2`, the default), and runs each backward on its worker thread beside
+/// the next forward (`--backward-threads 1`, the default). No Adam step falls between, so
+/// the training ends with exactly the weights of the sequential order (`--in-flight 1
+/// --backward-threads 0`).
 #[test]
 fn training_ahead_ends_with_the_weights_of_the_sequential_order() {
     let dir = tempfile::tempdir().unwrap();
@@ -552,8 +554,11 @@ fn training_ahead_ends_with_the_weights_of_the_sequential_order() {
     let sequential = d.join("train_sequential.toml");
     std::fs::write(
         &sequential,
-        text.replace(args, r#"args = ["--in-flight", "1", "--accumulate", "8","#)
-            .replace("prefix = \"occt_ahead_", "prefix = \"occt_seq_"),
+        text.replace(
+            args,
+            r#"args = ["--in-flight", "1", "--backward-threads", "0", "--accumulate", "8","#,
+        )
+        .replace("prefix = \"occt_ahead_", "prefix = \"occt_seq_"),
     )
     .unwrap();
     let run = |g: &Path, out: &str| {
@@ -576,6 +581,11 @@ fn training_ahead_ends_with_the_weights_of_the_sequential_order() {
         "{ahead_count} of 15 frames forwarded ahead"
     );
     assert!(records_seq.iter().all(|r| r["ahead"] == false));
+    for r in records_ahead.iter().chain(&records_seq) {
+        for key in ["forward_ms", "wait_ms", "backward_ms", "backward_wait_ms"] {
+            assert!(r[key].as_f64().is_some_and(|ms| ms >= 0.0), "{key}: {r}");
+        }
+    }
     for (a, s) in records_ahead.iter().zip(&records_seq) {
         assert_eq!(a["sweep_id"], s["sweep_id"]);
         assert_eq!(a["raw_losses"], s["raw_losses"], "sweep {}", a["sweep_id"]);

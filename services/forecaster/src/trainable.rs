@@ -9,9 +9,11 @@
 //! falls between a forward and the backwards before it, so the weights are those of the
 //! sequential order ([`occ_model::Trainer::can_forward_ahead`]). The gradients are scaled
 //! by `--occ-weight` / `--cost-weight`, injected
-//! ([`occ_model::Trainer::backward`], gradient accumulation over `--accumulate` frames, then
-//! an Adam step at the scheduled learning rate of `--epoch`), and the frame is done: its
-//! lineage stamp is what lets lock-step ingest publish further. A gradient flagged
+//! ([`occ_model::Trainer::submit_backward`]: on the backward worker thread beside the next
+//! forward, `--backward-threads`, or on the stage thread with 0; gradient accumulation over
+//! `--accumulate` frames in the frames' order, then an Adam step at the scheduled learning
+//! rate of `--epoch`), and when the backward ends the frame is done: its lineage stamp is
+//! what lets lock-step ingest publish further. A gradient flagged
 //! `NO_GRADIENT` (the frame's future never came) skips the frame. A frame whose gradient a
 //! restarted critic or scorer lost is skipped and counted (`lost`), never trained partly:
 //! the restarted process first sends `LOST_THROUGH` (its predecessor's last input), or a
@@ -97,12 +99,20 @@ pub struct TrainArgs {
     /// other).
     #[arg(long, default_value = "kept", value_parser = ["kept", "default"])]
     pub malloc: String,
+    /// Threads of the backward worker: each frame's backward runs on a thread of its own
+    /// beside the next frame's forward, and the batch adds them in the frames' order (the
+    /// weights of the sequential order). 0 runs the backwards on the stage's thread.
+    #[arg(long, default_value_t = 1)]
+    pub backward_threads: usize,
 }
 
 fn parse_variant(name: &str) -> Result<occ_model::Variant, String> {
     occ_model::Variant::from_name(name)
         .ok_or_else(|| format!("unknown variant {name:?} (expected ours, ff or il)"))
 }
+
+/// The longest wait for a running backward when the trainer finishes.
+const FINISH_BACKWARD_WAIT: Duration = Duration::from_secs(600);
 
 /// One awaited gradient.
 #[derive(Debug)]
@@ -134,17 +144,34 @@ struct Awaiting {
     /// Seconds the stage has blocked waiting for this frame's gradients (with nothing
     /// else it could do).
     waited_s: f64,
-    /// Whether it was forwarded while an earlier frame awaited its gradients.
+    /// Seconds the stage has blocked waiting for this frame's backward to end.
+    waited_backward_s: f64,
+    /// Whether it was forwarded while an earlier frame awaited its gradients or its
+    /// backward.
     ahead: bool,
 }
+
+/// A frame whose gradients are all in: its backward runs, or it was skipped. Frames are
+/// done in the order they were forwarded.
+#[derive(Debug)]
+struct Behind {
+    awaiting: Awaiting,
+    /// The weighted and the raw losses of its gradients, while its backward runs; `None`
+    /// for a frame skipped (counted when its gradients came).
+    losses: Option<Losses>,
+}
+
+/// A frame's losses, one per gradient service: weighted, and raw.
+type Losses = (Vec<Option<f32>>, Vec<Option<f32>>);
 
 /// One trained sample's line in `--train-log`.
 ///
 /// Where its time went, milliseconds: the forward; the wait, the time the stage blocked
 /// for the frame's gradients with nothing else to do (the critic's and the scorer's work
-/// and the hand-offs, less what the next frame's forward covered); the backward (with the
-/// Adam step when the batch is full). Whether the frame was forwarded ahead, while an
-/// earlier one awaited its gradients.
+/// and the hand-offs, less what the next frame's forward covered); the backward's own
+/// time (on the backward worker, beside the next forward); the backward wait, the time
+/// the stage blocked for that backward to end. Whether the frame was forwarded ahead,
+/// while an earlier one awaited its gradients or its backward.
 #[derive(Debug, Clone)]
 struct SampleLog {
     sweep_id: u64,
@@ -154,6 +181,7 @@ struct SampleLog {
     loss: f32,
     forward_ms: f64,
     wait_ms: f64,
+    backward_wait_ms: f64,
     ahead: bool,
 }
 
@@ -173,6 +201,9 @@ pub struct TrainableBackend {
     /// The frames forwarded and awaiting their gradients, oldest first (the trainer's
     /// queue of forwards, in the same order).
     awaiting: VecDeque<Awaiting>,
+    /// The frames before them whose gradients came, oldest first: backwards running, or
+    /// skipped frames waiting for the backwards before them.
+    behind: VecDeque<Behind>,
     input_f32: Vec<f32>,
     args: TrainArgs,
     trained: u64,
@@ -253,6 +284,11 @@ impl TrainableBackend {
             }
         };
         trainer.set_epoch(args.epoch);
+        if args.backward_threads > 0 {
+            trainer
+                .spawn_backward_worker(args.backward_threads)
+                .map_err(|e| StageError::runtime("--backward-threads", e))?;
+        }
         occ_model::gemm::set_enabled(args.train_conv == "gemm");
         let hash = ctx.args().graph_hash.clone();
         let mut grads = Vec::new();
@@ -295,6 +331,7 @@ impl TrainableBackend {
             grid: grid.clone(),
             grads,
             awaiting: VecDeque::new(),
+            behind: VecDeque::new(),
             input_f32: Vec::new(),
             args: args.clone(),
             trained: 0,
@@ -305,20 +342,24 @@ impl TrainableBackend {
         })
     }
 
-    /// Whether a frame's gradients are awaited.
+    /// Whether a forwarded frame is not done yet: its gradients or its backward are
+    /// awaited.
     pub fn is_awaiting(&self) -> bool {
-        !self.awaiting.is_empty()
+        !self.awaiting.is_empty() || !self.behind.is_empty()
     }
 
     /// Whether the next input may be forwarded now: fewer than `--in-flight` frames
-    /// await their gradients, none of them is the log's last, and no Adam step can fall
+    /// await their gradients, at most `--in-flight` frames are not done (gradients or
+    /// backward), the last one forwarded is not the log's last, and no Adam step can fall
     /// between their backwards and the new forward.
     pub fn can_take_input(&self) -> bool {
-        usize::try_from(self.args.in_flight).is_ok_and(|n| self.awaiting.len() < n)
-            && self
-                .awaiting
-                .back()
-                .is_none_or(|a| a.frame.flags & FrameFlags::END_OF_LOG == 0)
+        let last = self
+            .awaiting
+            .back()
+            .or_else(|| self.behind.back().map(|b| &b.awaiting));
+        usize::try_from(self.args.in_flight)
+            .is_ok_and(|n| self.awaiting.len() < n && self.awaiting.len() + self.behind.len() <= n)
+            && last.is_none_or(|a| a.frame.flags & FrameFlags::END_OF_LOG == 0)
             && self.trainer.can_forward_ahead()
     }
 
@@ -354,36 +395,113 @@ impl TrainableBackend {
         }
         logits.copy_from_slice(&occ);
         residual.copy_from_slice(&cost);
-        let ahead = !self.awaiting.is_empty();
+        let ahead = self.is_awaiting();
         self.awaiting.push_back(Awaiting {
             frame,
             forward_ms: watch.elapsed_s() * 1e3,
             waited_s: 0.0,
+            waited_backward_s: 0.0,
             ahead,
         });
         Ok(())
     }
 
-    /// Looks for the oldest awaited frame's gradients, waiting for them (bounded) when
-    /// `block`; when all came, back-propagates them and returns the frame (whose stamp the
-    /// stage then publishes).
+    /// Takes the gradients that came and hands their frames' backwards on; returns the
+    /// oldest frame once it is done (trained, or skipped), whose stamp the stage then
+    /// publishes. With `block` (the stage has nothing else to do) it first waits, bounded,
+    /// for what the oldest frame awaits: its backward, or its gradients.
     pub fn poll_gradients(
         &mut self,
         ctx: &mut StageContext,
         block: bool,
     ) -> Result<Option<FrameHeader>, StageError> {
-        let watch = Stopwatch::start();
-        let polled = self.receive_gradients(ctx, block);
-        if let Some(front) = self.awaiting.front_mut() {
-            front.waited_s += watch.elapsed_s();
+        self.dispatch_ready(ctx, false)?;
+        if let Some(frame) = self.finish_oldest(Duration::ZERO)? {
+            return Ok(Some(frame));
         }
-        if !polled? {
+        if !block {
             return Ok(None);
         }
-        let Some(awaiting) = self.awaiting.pop_front() else {
+        let bound = ctx.wait_budget().min(Duration::from_millis(50));
+        let watch = Stopwatch::start();
+        if self.behind.is_empty() {
+            let dispatched = self.dispatch_ready(ctx, true);
+            if let Some(front) = self.behind.front_mut().map(|b| &mut b.awaiting) {
+                front.waited_s += watch.elapsed_s();
+            } else if let Some(front) = self.awaiting.front_mut() {
+                front.waited_s += watch.elapsed_s();
+            }
+            dispatched?;
+            return self.finish_oldest(Duration::ZERO);
+        }
+        let done = self.finish_oldest(bound);
+        if let Some(front) = self.behind.front_mut() {
+            front.awaiting.waited_backward_s += watch.elapsed_s();
+        }
+        done
+    }
+
+    /// Hands on every awaited frame whose gradients are all in, oldest first; with
+    /// `block`, waits (bounded) for the oldest one's.
+    fn dispatch_ready(&mut self, ctx: &mut StageContext, block: bool) -> Result<(), StageError> {
+        let mut block = block;
+        while !self.awaiting.is_empty() {
+            if !self.receive_gradients(ctx, std::mem::take(&mut block))? {
+                return Ok(());
+            }
+            let Some(awaiting) = self.awaiting.pop_front() else {
+                return Ok(());
+            };
+            self.dispatch(awaiting)?;
+        }
+        Ok(())
+    }
+
+    /// The oldest frame behind, once done: a skipped one at once, a trained one when its
+    /// backward ends (waiting at most `timeout`), logged.
+    fn finish_oldest(&mut self, timeout: Duration) -> Result<Option<FrameHeader>, StageError> {
+        let Some(front) = self.behind.front() else {
             return Ok(None);
         };
-        self.apply_gradients(awaiting).map(Some)
+        if front.losses.is_none() {
+            return Ok(self.behind.pop_front().map(|b| b.awaiting.frame));
+        }
+        let trainer = &mut self.trainer;
+        let Some((backward, backward_s)) = self
+            .pool
+            .install(|| trainer.collect_backward(timeout))
+            .map_err(|e| StageError::runtime("backward", e))?
+        else {
+            return Ok(None);
+        };
+        let Some(Behind {
+            awaiting,
+            losses: Some((losses, raw_losses)),
+        }) = self.behind.pop_front()
+        else {
+            return Err(StageError::runtime(
+                "backward",
+                "a backward ended for a frame that had none",
+            ));
+        };
+        self.trained += 1;
+        let sample = SampleLog {
+            sweep_id: awaiting.frame.sweep_id,
+            sample: self.trained,
+            loss: losses.iter().flatten().sum(),
+            losses,
+            raw_losses,
+            forward_ms: awaiting.forward_ms,
+            wait_ms: awaiting.waited_s * 1e3,
+            backward_wait_ms: awaiting.waited_backward_s * 1e3,
+            ahead: awaiting.ahead,
+        };
+        self.log_line(
+            &sample,
+            matches!(backward, occ_model::Backward::Stepped),
+            backward_s * 1e3,
+        )?;
+        Ok(Some(awaiting.frame))
     }
 
     /// Receives what came of the oldest awaited frame's gradients; true when all are in.
@@ -472,11 +590,11 @@ impl TrainableBackend {
         Ok(true)
     }
 
-    /// Back-propagates the gradients received for `awaiting` (the trainer's oldest
-    /// forward) and logs the sample; a frame without any gradient is skipped.
-    fn apply_gradients(&mut self, awaiting: Awaiting) -> Result<FrameHeader, StageError> {
+    /// Hands the backward of `awaiting` (the trainer's oldest forward) with the gradients
+    /// received to the trainer; a frame without any gradient, or that lost one, is
+    /// skipped and counted.
+    fn dispatch(&mut self, awaiting: Awaiting) -> Result<(), StageError> {
         let want = awaiting.frame.sweep_id;
-        let wait_ms = awaiting.waited_s * 1e3;
         let cells = self.grid.horizons() * self.grid.cells();
         let mut grad_occ = vec![0.0f32; cells];
         let mut grad_cost = vec![0.0f32; cells];
@@ -512,6 +630,10 @@ impl TrainableBackend {
                 }
             }
         }
+        let skipped = Behind {
+            awaiting,
+            losses: None,
+        };
         if std::mem::take(&mut self.awaited_lost) {
             self.trainer.drop_oldest();
             self.lost += 1;
@@ -520,38 +642,25 @@ impl TrainableBackend {
                 lost = self.lost,
                 "frame skipped: a gradient was lost"
             );
-            return Ok(awaiting.frame);
+            self.behind.push_back(skipped);
+            return Ok(());
         }
         if !any {
             self.trainer.drop_oldest();
             self.skipped += 1;
             tracing::debug!(sweep_id = want, "no gradient for this frame: skipped");
-            return Ok(awaiting.frame);
+            self.behind.push_back(skipped);
+            return Ok(());
         }
-        let watch = Stopwatch::start();
         let trainer = &mut self.trainer;
-        let backward = self
-            .pool
-            .install(|| trainer.backward(&grad_occ, &grad_cost))
+        self.pool
+            .install(|| trainer.submit_backward(&grad_occ, &grad_cost))
             .map_err(|e| StageError::runtime("backward", e))?;
-        let backward_ms = watch.elapsed_s() * 1e3;
-        self.trained += 1;
-        let sample = SampleLog {
-            sweep_id: want,
-            sample: self.trained,
-            loss: losses.iter().flatten().sum(),
-            losses,
-            raw_losses,
-            forward_ms: awaiting.forward_ms,
-            wait_ms,
-            ahead: awaiting.ahead,
-        };
-        self.log_line(
-            &sample,
-            matches!(backward, occ_model::Backward::Stepped),
-            backward_ms,
-        )?;
-        Ok(awaiting.frame)
+        self.behind.push_back(Behind {
+            awaiting,
+            losses: Some((losses, raw_losses)),
+        });
+        Ok(())
     }
 
     fn log_line(
@@ -565,7 +674,7 @@ impl TrainableBackend {
         };
         let fmt = |v: Option<f32>| v.map_or_else(|| "null".to_string(), |l| format!("{l}"));
         let line = format!(
-            "{{\"epoch\":{},\"sample\":{},\"sweep_id\":{},\"loss\":{},\"losses\":[{}],\"raw_losses\":[{}],\"lr\":{},\"steps\":{},\"stepped\":{},\"forward_ms\":{:.2},\"wait_ms\":{:.2},\"backward_ms\":{:.2},\"ahead\":{}}}\n",
+            "{{\"epoch\":{},\"sample\":{},\"sweep_id\":{},\"loss\":{},\"losses\":[{}],\"raw_losses\":[{}],\"lr\":{},\"steps\":{},\"stepped\":{},\"forward_ms\":{:.2},\"wait_ms\":{:.2},\"backward_ms\":{:.2},\"backward_wait_ms\":{:.2},\"ahead\":{}}}\n",
             self.args.epoch,
             sample.sample,
             sample.sweep_id,
@@ -592,6 +701,7 @@ impl TrainableBackend {
             sample.forward_ms,
             sample.wait_ms,
             backward_ms,
+            sample.backward_wait_ms,
             sample.ahead
         );
         let mut file = std::fs::OpenOptions::new()
@@ -609,6 +719,19 @@ impl TrainableBackend {
             return Ok(());
         }
         self.saved = true;
+        // the backwards handed on are trained (a stop drops the frames whose gradients
+        // had not come)
+        while !self.behind.is_empty() {
+            if self.finish_oldest(FINISH_BACKWARD_WAIT)?.is_none() {
+                return Err(StageError::runtime(
+                    "backward",
+                    format!(
+                        "a backward did not end in {} s",
+                        FINISH_BACKWARD_WAIT.as_secs()
+                    ),
+                ));
+            }
+        }
         if self.trainer.pending() > 0 {
             let trainer = &mut self.trainer;
             self.pool.install(|| trainer.step());

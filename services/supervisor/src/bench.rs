@@ -181,30 +181,58 @@ fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
     // One trainer a thread, each in a pool of its own whose worker 0 is that thread (as in
     // the forecaster stage); with --copies 2 the two run at once, to see whether two
     // networks in one process slow each other.
-    let run_copy = || -> anyhow::Result<(Vec<f64>, Vec<f64>)> {
+    let run_copy = || -> anyhow::Result<(Vec<f64>, Vec<f64>, f64)> {
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(args.threads)
             .use_current_thread()
             .build()
             .context("building the thread pool")?;
         let mut trainer = occ_model::Trainer::new(&config, occ_model::TrainConfig::default())?;
+        if args.backward_threads > 0 {
+            trainer.spawn_backward_worker(args.backward_threads)?;
+        }
         let (mut forward_ms, mut backward_ms) = (Vec::new(), Vec::new());
+        let mut wall_s = 0.0;
         pool.install(|| -> anyhow::Result<()> {
+            if args.backward_threads == 0 {
+                for i in 0..=args.iters {
+                    let watch = occ_clock::Stopwatch::start();
+                    trainer.forward(&input, grid.length, grid.width)?;
+                    let f = watch.elapsed_s() * 1e3;
+                    let watch = occ_clock::Stopwatch::start();
+                    trainer.backward(&grad, &grad)?;
+                    let b = watch.elapsed_s() * 1e3;
+                    if i > 0 {
+                        forward_ms.push(f);
+                        backward_ms.push(b);
+                        wall_s += (f + b) / 1e3;
+                    }
+                }
+                return Ok(());
+            }
+            // the backward of sample i on the worker while sample i + 1 is forwarded
+            trainer.forward(&input, grid.length, grid.width)?;
+            let mut wall = occ_clock::Stopwatch::start();
             for i in 0..=args.iters {
+                if i == 1 {
+                    wall = occ_clock::Stopwatch::start();
+                }
+                trainer.submit_backward(&grad, &grad)?;
                 let watch = occ_clock::Stopwatch::start();
                 trainer.forward(&input, grid.length, grid.width)?;
                 let f = watch.elapsed_s() * 1e3;
-                let watch = occ_clock::Stopwatch::start();
-                trainer.backward(&grad, &grad)?;
-                let b = watch.elapsed_s() * 1e3;
+                let (_, b) = trainer
+                    .collect_backward(std::time::Duration::from_secs(600))?
+                    .context("a backward did not end in 600 s")?;
                 if i > 0 {
                     forward_ms.push(f);
-                    backward_ms.push(b);
+                    backward_ms.push(b * 1e3);
                 }
             }
+            wall_s = wall.elapsed_s();
             Ok(())
         })?;
-        Ok((forward_ms, backward_ms))
+        Ok((forward_ms, backward_ms, wall_s))
     };
     let copies = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..args.copies).map(|_| scope.spawn(run_copy)).collect();
@@ -217,7 +245,9 @@ fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
             .collect::<anyhow::Result<Vec<_>>>()
     })?;
     let (mut forward_ms, mut backward_ms) = (Vec::new(), Vec::new());
-    for (f, b) in copies {
+    let mut samples_per_s = 0.0;
+    for (f, b, wall_s) in copies {
+        samples_per_s += f.len() as f64 / wall_s;
         forward_ms.extend(f);
         backward_ms.extend(b);
     }
@@ -237,8 +267,9 @@ fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
         "forward_ms_p50": f,
         "backward_ms_p50": b,
         "copies": args.copies,
-        "samples_per_s": args.copies as f64 * 1e3 / (f + b),
-        "gmac_per_s": 3.0 * macs / 1e9 / ((f + b) / 1e3),
+        "backward_threads": args.backward_threads,
+        "samples_per_s": samples_per_s,
+        "gmac_per_s": 3.0 * macs / 1e9 * samples_per_s,
     }));
     Ok(())
 }

@@ -432,6 +432,11 @@ pub struct TrainBenchArgs {
     /// them all.
     #[arg(long, default_value_t = 1)]
     pub copies: usize,
+    /// Threads of the backward worker: each sample's backward runs on a thread of its own
+    /// beside the next sample's forward (as the trainer's `--backward-threads`); 0 runs
+    /// it after the forward on the same thread. samples_per_s is then from the wall time.
+    #[arg(long, default_value_t = 0)]
+    pub backward_threads: usize,
 }
 
 /// `occ bench forecast`.

@@ -211,8 +211,8 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     if let Some(t) = timing_breakdown(&files.log, run_offset) {
         let per_sample_ms = 1e3 * wall_s / (trained.max(1) as f64);
         output::line(&format!(
-            "per trained sample (p50 ms): forward {:.1}, waiting for the critic and scorer {:.1}, backward and step {:.1}; mean wall per sample {per_sample_ms:.1} ms (the rest: input, publishing, frames without a gradient, start-up)",
-            t[0], t[1], t[2]
+            "per trained sample (p50 ms): forward {:.1}, waiting for the critic and scorer {:.1}, backward and step {:.1} (beside the next forward with a backward worker), waiting for the backward {:.1}; mean wall per sample {per_sample_ms:.1} ms (the rest: input, publishing, frames without a gradient, start-up)",
+            t[0], t[1], t[2], t[3]
         ));
     }
     let curve = out.join("train_curve.png");
@@ -229,26 +229,32 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Medians of the forecaster's `forward_ms`, `wait_ms` and `backward_ms` over the lines of
-/// `log` from byte `offset` (this run's samples); `None` without any.
-fn timing_breakdown(log: &Path, offset: u64) -> Option<[f64; 3]> {
+/// Medians of the forecaster's `forward_ms`, `wait_ms`, `backward_ms` and
+/// `backward_wait_ms` (0 in lines written before it was logged) over the lines of `log`
+/// from byte `offset` (this run's samples); `None` without any.
+fn timing_breakdown(log: &Path, offset: u64) -> Option<[f64; 4]> {
     let text = std::fs::read(log).ok()?;
     let text = String::from_utf8_lossy(text.get(usize::try_from(offset).ok()?..)?);
-    let mut columns: [Vec<f64>; 3] = Default::default();
+    let mut columns: [Vec<f64>; 4] = Default::default();
     for line in text.lines() {
         let Ok(v) = serde_json::from_str::<serde_json::Value>(line) else {
             continue;
         };
-        for (column, key) in columns
-            .iter_mut()
-            .zip(["forward_ms", "wait_ms", "backward_ms"])
+        for (column, key) in
+            columns
+                .iter_mut()
+                .zip(["forward_ms", "wait_ms", "backward_ms", "backward_wait_ms"])
         {
-            if let Some(x) = v.get(key).and_then(serde_json::Value::as_f64) {
-                column.push(x);
+            match v.get(key).and_then(serde_json::Value::as_f64) {
+                Some(x) => column.push(x),
+                None if key == "backward_wait_ms" && v.get("backward_ms").is_some() => {
+                    column.push(0.0);
+                }
+                None => {}
             }
         }
     }
-    let mut out = [0.0; 3];
+    let mut out = [0.0; 4];
     for (o, c) in out.iter_mut().zip(columns.iter_mut()) {
         if c.is_empty() {
             return None;

@@ -103,6 +103,9 @@ pub enum ModelError {
         /// What is wrong.
         what: String,
     },
+    /// The backward worker thread could not start, or ended.
+    #[error("backward worker: {0}")]
+    BackwardWorker(String),
     /// Burn failed (reading a tensor back, an unsupported layer setting).
     #[error("burn: {0}")]
     Burn(String),

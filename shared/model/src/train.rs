@@ -5,6 +5,11 @@
 use std::collections::VecDeque;
 use std::fmt;
 use std::path::Path;
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use crossbeam_channel::{Receiver, RecvTimeoutError, Sender};
+use occ_clock::Stopwatch;
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
@@ -95,9 +100,15 @@ pub enum Backward {
 /// differentiated. A forward made before the backwards of earlier samples gives the same
 /// weights in the end as the sequential order, as long as no Adam step falls between them
 /// ([`Trainer::can_forward_ahead`] says when).
-/// (A backward on its own thread beside the next forward was tried: on the two cores of
-/// the development machine both ran about 1.8 times slower, and training was slower;
-/// BENCHMARKS.md.)
+///
+/// Each forward runs on a fork of the network: the same weights and batch-norm running
+/// statistics, its own autodiff leaves. burn's autodiff keeps the graphs that share a
+/// node under one lock and a backward holds it throughout, so forwards of the one
+/// network would wait for the backward before them; on forks they do not. With
+/// [`Trainer::spawn_backward_worker`], [`Trainer::submit_backward`] hands a backward to a
+/// thread of its own, to run beside the next forward, and [`Trainer::collect_backward`]
+/// adds the results to the batch in the order they were submitted, so the weights are
+/// those of the sequential order.
 ///
 /// Batch norm runs in training mode with the statistics of the one sample in the forward
 /// (over its H x W cells), and updates its running statistics once per sample.
@@ -106,8 +117,15 @@ pub struct Trainer {
     optim: ModuleOptimizer,
     accum: GradientsAccumulator<ForecastNet>,
     pending: usize,
-    /// The outputs (and their graphs) of the forwards not yet differentiated, oldest first.
-    queued: VecDeque<(Tensor<4>, Tensor<4>)>,
+    /// The forwards not yet differentiated, oldest first.
+    queued: VecDeque<Forwarded>,
+    /// The thread backwards are handed to, if started.
+    worker: Option<BackwardWorker>,
+    /// Backwards submitted and not yet collected (on the worker, or done inline and kept
+    /// in `ready`).
+    running: usize,
+    /// Backwards done inline by `submit_backward` (no worker), to be collected.
+    ready: VecDeque<BackwardDone>,
     config: TrainConfig,
     epoch: usize,
     steps: u64,
@@ -158,6 +176,9 @@ impl Trainer {
             accum: GradientsAccumulator::new(),
             pending: 0,
             queued: VecDeque::new(),
+            worker: None,
+            running: 0,
+            ready: VecDeque::new(),
             config,
             epoch,
             steps,
@@ -176,10 +197,11 @@ impl Trainer {
         height: usize,
         width: usize,
     ) -> Result<(Vec<f32>, Vec<f32>), ModelError> {
-        let x = self.net.input_tensor(input, height, width)?;
-        let (occ, cost) = self.net.forward(x);
+        let net = self.net.clone().fork(&train_device());
+        let x = net.input_tensor(input, height, width)?;
+        let (occ, cost) = net.forward(x);
         let out = (tensor_to_vec(occ.clone())?, tensor_to_vec(cost.clone())?);
-        self.queued.push_back((occ, cost));
+        self.queued.push_back(Forwarded { occ, cost, net });
         Ok(out)
     }
 
@@ -195,7 +217,8 @@ impl Trainer {
     /// follow the forwards' order, which stays the same.)
     #[must_use]
     pub fn can_forward_ahead(&self) -> bool {
-        self.queued.is_empty() || self.pending + self.queued.len() < self.config.accumulate
+        let behind = self.queued.len() + self.running;
+        behind == 0 || self.pending + behind < self.config.accumulate
     }
 
     /// Drops the oldest queued forward without differentiating it (a sample without
@@ -208,18 +231,124 @@ impl Trainer {
     /// `dL/d residual_cost` (each `[horizons, H, W]`, like the outputs of the oldest
     /// queued [`Trainer::forward`]) and adds the parameter gradients to the batch. The surrogate
     /// loss `sum(occ * grad_occ) + sum(cost * grad_cost)` has exactly these output
-    /// gradients. When `accumulate` samples are in, applies an Adam step.
+    /// gradients. When `accumulate` samples are in, applies an Adam step. Runs on the
+    /// calling thread.
     ///
     /// # Errors
     /// [`ModelError::NoForward`] without a queued forward, [`ModelError::GradLen`] on a
-    /// wrong size (the forward is then consumed too).
+    /// wrong size (the forward is then consumed too), [`ModelError::BackwardWorker`] while
+    /// submitted backwards are not all collected (the batch's order would change).
     pub fn backward(
         &mut self,
         grad_occ: &[f32],
         grad_cost: &[f32],
     ) -> Result<Backward, ModelError> {
+        if self.running > 0 {
+            return Err(ModelError::BackwardWorker(format!(
+                "{} submitted backwards are not collected yet",
+                self.running
+            )));
+        }
         let grads = self.param_grads(grad_occ, grad_cost)?;
         Ok(self.add_to_batch(grads))
+    }
+
+    /// Starts the thread that [`Trainer::submit_backward`] hands backwards to, with a
+    /// rayon pool of `threads` (that thread its worker 0) for their kernels. Without it,
+    /// `submit_backward` runs the backward on the calling thread.
+    ///
+    /// # Errors
+    /// [`ModelError::BackwardWorker`] if `threads` is 0, a worker runs already, or the
+    /// thread or its pool could not be made.
+    pub fn spawn_backward_worker(&mut self, threads: usize) -> Result<(), ModelError> {
+        if threads == 0 {
+            return Err(ModelError::BackwardWorker(
+                "the backward worker needs at least 1 thread".into(),
+            ));
+        }
+        if self.worker.is_some() {
+            return Err(ModelError::BackwardWorker(
+                "a backward worker runs already".into(),
+            ));
+        }
+        self.worker = Some(BackwardWorker::spawn(threads)?);
+        Ok(())
+    }
+
+    /// Whether backwards go to a worker thread ([`Trainer::spawn_backward_worker`]).
+    #[must_use]
+    pub fn has_backward_worker(&self) -> bool {
+        self.worker.is_some()
+    }
+
+    /// Hands the backward of the oldest queued forward, with these injected output
+    /// gradients (as [`Trainer::backward`]), to the worker thread, or runs it now without
+    /// one. Its parameter gradients join the batch at [`Trainer::collect_backward`].
+    ///
+    /// # Errors
+    /// [`ModelError::NoForward`], [`ModelError::GradLen`] (the forward is then consumed
+    /// too), [`ModelError::BackwardWorker`] if the worker is gone.
+    pub fn submit_backward(
+        &mut self,
+        grad_occ: &[f32],
+        grad_cost: &[f32],
+    ) -> Result<(), ModelError> {
+        let forwarded = self.queued.pop_front().ok_or(ModelError::NoForward)?;
+        let job = BackwardJob {
+            grad_occ: grad_tensor(&forwarded.occ, grad_occ, OCCUPANCY_OUTPUT)?,
+            grad_cost: grad_tensor(&forwarded.cost, grad_cost, COST_OUTPUT)?,
+            forwarded,
+        };
+        match &self.worker {
+            Some(worker) => worker.submit(job)?,
+            None => self.ready.push_back(job.run()),
+        }
+        self.running += 1;
+        Ok(())
+    }
+
+    /// Backwards submitted and not yet collected.
+    #[must_use]
+    pub fn backwards_running(&self) -> usize {
+        self.running
+    }
+
+    /// Waits at most `timeout` for the oldest submitted backward and adds its parameter
+    /// gradients to the batch (an Adam step when it is full, as [`Trainer::backward`]).
+    /// Returns what it did and the backward's own seconds, or `None` if none is submitted
+    /// or it did not end in time.
+    ///
+    /// # Errors
+    /// The backward's own error, or [`ModelError::BackwardWorker`] if the worker died.
+    pub fn collect_backward(
+        &mut self,
+        timeout: Duration,
+    ) -> Result<Option<(Backward, f64)>, ModelError> {
+        if self.running == 0 {
+            return Ok(None);
+        }
+        let done = match (self.ready.pop_front(), &self.worker) {
+            (Some(done), _) => done,
+            (None, Some(worker)) => match worker.done.recv_timeout(timeout) {
+                Ok(done) => done,
+                Err(RecvTimeoutError::Timeout) => return Ok(None),
+                Err(RecvTimeoutError::Disconnected) => {
+                    self.running = 0;
+                    return Err(ModelError::BackwardWorker(
+                        "the backward worker thread ended (it panicked)".into(),
+                    ));
+                }
+            },
+            (None, None) => {
+                self.running = 0;
+                return Err(ModelError::BackwardWorker(
+                    "a submitted backward has no result".into(),
+                ));
+            }
+        };
+        self.running -= 1;
+        let (grads, seconds) = done?;
+        Ok(Some((self.add_to_batch(grads), seconds)))
     }
 
     fn add_to_batch(&mut self, grads: GradientsParams) -> Backward {
@@ -242,11 +371,13 @@ impl Trainer {
         grad_occ: &[f32],
         grad_cost: &[f32],
     ) -> Result<GradientsParams, ModelError> {
-        let (occ, cost) = self.queued.pop_front().ok_or(ModelError::NoForward)?;
-        let g_occ = grad_tensor(&occ, grad_occ, OCCUPANCY_OUTPUT)?;
-        let g_cost = grad_tensor(&cost, grad_cost, COST_OUTPUT)?;
-        let surrogate = occ.mul(g_occ).sum().add(cost.mul(g_cost).sum());
-        Ok(GradientsParams::from_grads(surrogate.backward(), &self.net))
+        let forwarded = self.queued.pop_front().ok_or(ModelError::NoForward)?;
+        let job = BackwardJob {
+            grad_occ: grad_tensor(&forwarded.occ, grad_occ, OCCUPANCY_OUTPUT)?,
+            grad_cost: grad_tensor(&forwarded.cost, grad_cost, COST_OUTPUT)?,
+            forwarded,
+        };
+        Ok(job.backward())
     }
 
     /// Applies one Adam step with the mean of the pending gradients at the current epoch's
@@ -367,6 +498,114 @@ impl Trainer {
             state.epoch,
             state.steps,
         ))
+    }
+}
+
+/// One forward not yet differentiated: its outputs (with their graph) and the fork of the
+/// network that made them.
+struct Forwarded {
+    occ: Tensor<4>,
+    cost: Tensor<4>,
+    net: ForecastNet,
+}
+
+/// A backward to run: a forward and the injected gradients of its two outputs.
+struct BackwardJob {
+    forwarded: Forwarded,
+    grad_occ: Tensor<4>,
+    grad_cost: Tensor<4>,
+}
+
+/// A backward's parameter gradients and its own seconds.
+type BackwardDone = Result<(GradientsParams, f64), ModelError>;
+
+impl BackwardJob {
+    fn backward(self) -> GradientsParams {
+        let Forwarded { occ, cost, net } = self.forwarded;
+        let surrogate = occ
+            .mul(self.grad_occ)
+            .sum()
+            .add(cost.mul(self.grad_cost).sum());
+        GradientsParams::from_grads(surrogate.backward(), &net)
+    }
+
+    fn run(self) -> BackwardDone {
+        let watch = Stopwatch::start();
+        let grads = self.backward();
+        Ok((grads, watch.elapsed_s()))
+    }
+}
+
+/// The thread backwards run on, in submission order, in a rayon pool of its own.
+struct BackwardWorker {
+    /// `None` once dropping: closing it ends the thread's loop.
+    jobs: Option<Sender<BackwardJob>>,
+    done: Receiver<BackwardDone>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl BackwardWorker {
+    fn spawn(threads: usize) -> Result<Self, ModelError> {
+        let (jobs, job_rx) = crossbeam_channel::unbounded::<BackwardJob>();
+        let (done_tx, done) = crossbeam_channel::unbounded::<BackwardDone>();
+        let (ready_tx, ready_rx) = crossbeam_channel::bounded::<Result<(), String>>(1);
+        let thread = std::thread::Builder::new()
+            .name("occ-backward".into())
+            .spawn(move || {
+                let pool = match rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .use_current_thread()
+                    .thread_name(|i| format!("occ-backward-{i}"))
+                    .build()
+                {
+                    Ok(pool) => pool,
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e.to_string()));
+                        return;
+                    }
+                };
+                let _ = ready_tx.send(Ok(()));
+                for job in job_rx {
+                    if done_tx.send(pool.install(|| job.run())).is_err() {
+                        return;
+                    }
+                }
+            })
+            .map_err(|e| ModelError::BackwardWorker(format!("spawning its thread: {e}")))?;
+        match ready_rx.recv() {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Err(ModelError::BackwardWorker(format!("its thread pool: {e}"))),
+            Err(_) => {
+                return Err(ModelError::BackwardWorker(
+                    "its thread ended before it was ready".into(),
+                ));
+            }
+        }
+        Ok(Self {
+            jobs: Some(jobs),
+            done,
+            thread: Some(thread),
+        })
+    }
+
+    fn submit(&self, job: BackwardJob) -> Result<(), ModelError> {
+        self.jobs
+            .as_ref()
+            .ok_or_else(|| ModelError::BackwardWorker("it is stopping".into()))?
+            .send(job)
+            .map_err(|_| {
+                ModelError::BackwardWorker("the backward worker thread ended (it panicked)".into())
+            })
+    }
+}
+
+impl Drop for BackwardWorker {
+    fn drop(&mut self) {
+        // closing the queue ends the thread after the backwards it holds
+        self.jobs = None;
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
     }
 }
 

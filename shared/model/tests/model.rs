@@ -436,6 +436,103 @@ fn forwarding_ahead_trains_exactly_as_the_sequential_order() {
     assert!(t.drop_oldest() && t.drop_oldest() && !t.drop_oldest());
 }
 
+/// A forward's two outputs.
+type Outputs = (Vec<f32>, Vec<f32>);
+
+/// Backwards on the worker thread ([`Trainer::submit_backward`]), each beside the next
+/// forward, end with the weights, statistics and steps of the sequential order; the
+/// worker's refusals.
+#[test]
+fn backwards_on_the_worker_train_exactly_as_the_sequential_order() {
+    let c = tiny();
+    let accumulate = 4;
+    let inputs: Vec<Vec<f32>> = (0..10)
+        .map(|k| noise(c.in_channels * H * W, 300 + k))
+        .collect();
+    let grad = |k: usize, occ: &[f32], cost: &[f32]| {
+        let t = noise(occ.len(), 400 + k as u64);
+        (mse(occ, &t).1, mse(cost, &t).1)
+    };
+    let mut sequential = Trainer::new(&c, train_config(1e-2, accumulate)).unwrap();
+    for (k, input) in inputs.iter().enumerate() {
+        let (occ, cost) = sequential.forward(input, H, W).unwrap();
+        let (g1, g2) = grad(k, &occ, &cost);
+        sequential.backward(&g1, &g2).unwrap();
+    }
+
+    let mut worker = Trainer::new(&c, train_config(1e-2, accumulate)).unwrap();
+    assert!(matches!(
+        worker.spawn_backward_worker(0),
+        Err(ModelError::BackwardWorker(_))
+    ));
+    worker.spawn_backward_worker(1).unwrap();
+    assert!(worker.has_backward_worker());
+    assert!(matches!(
+        worker.spawn_backward_worker(1),
+        Err(ModelError::BackwardWorker(_))
+    ));
+    let wait = std::time::Duration::from_secs(60);
+    assert!(
+        worker.collect_backward(wait).unwrap().is_none(),
+        "none submitted"
+    );
+    let mut stepped = 0;
+    let mut collect = |t: &mut Trainer| {
+        let (backward, seconds) = t.collect_backward(wait).unwrap().unwrap();
+        assert!(seconds > 0.0);
+        stepped += usize::from(backward == Backward::Stepped);
+    };
+    let mut queue = std::collections::VecDeque::<(usize, Outputs)>::new();
+    let mut beside = 0;
+    for (k, input) in inputs.iter().enumerate() {
+        // a step is due before this forward: the backwards before it first
+        if !worker.can_forward_ahead() {
+            while let Some((j, (occ, cost))) = queue.pop_front() {
+                let (g1, g2) = grad(j, &occ, &cost);
+                worker.submit_backward(&g1, &g2).unwrap();
+            }
+            while worker.backwards_running() > 0 {
+                collect(&mut worker);
+            }
+        }
+        beside += usize::from(worker.backwards_running() > 0);
+        queue.push_back((k, worker.forward(input, H, W).unwrap()));
+        // the oldest forward's gradients go to the worker; the next forward runs beside it
+        if queue.len() == 2 {
+            let (j, (occ, cost)) = queue.pop_front().unwrap();
+            let (g1, g2) = grad(j, &occ, &cost);
+            worker.submit_backward(&g1, &g2).unwrap();
+        }
+    }
+    let (j, (occ, cost)) = queue.pop_front().unwrap();
+    let (g1, g2) = grad(j, &occ, &cost);
+    if worker.backwards_running() > 0 {
+        // a backward on the calling thread would add to the batch out of order
+        assert!(matches!(
+            worker.backward(&g1, &g2),
+            Err(ModelError::BackwardWorker(_))
+        ));
+    }
+    worker.submit_backward(&g1, &g2).unwrap();
+    while worker.backwards_running() > 0 {
+        collect(&mut worker);
+    }
+    assert!(worker.collect_backward(wait).unwrap().is_none());
+    assert!(beside >= 3, "only {beside} forwards ran beside a backward");
+    assert_eq!(stepped as u64, worker.steps());
+    assert_eq!(worker.steps(), sequential.steps());
+    assert_eq!(worker.pending(), sequential.pending());
+    let (a, b) = (params(worker.net()), params(sequential.net()));
+    assert_eq!(a.len(), b.len());
+    for (k, (a, b)) in a.iter().zip(&b).enumerate() {
+        assert_eq!(a.2, b.2, "parameter {k}");
+    }
+    assert_eq!(
+        worker.eval_net().infer(&inputs[0], H, W).unwrap(),
+        sequential.eval_net().infer(&inputs[0], H, W).unwrap()
+    );
+}
+
 /// Two Adam steps on a fixed sample: non-trivial weights, BN statistics and Adam moments.
 fn trained(c: &ModelConfig) -> Trainer {
     let mut trainer = Trainer::new(c, train_config(1e-2, 1)).unwrap();
