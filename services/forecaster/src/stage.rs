@@ -185,8 +185,7 @@ impl Stage for ForecasterStage {
         {
             // Block for the gradients only when there is nothing else to do; else look,
             // and wait for the next input briefly, so that the gradients are seen soon.
-            let block = !trainer.can_take_input();
-            if let Some(frame) = trainer.poll_gradients(ctx, block)? {
+            if let Some(frame) = trainer.poll_gradients(ctx)? {
                 ctx.set_lineage(&frame);
                 if frame.flags & FrameFlags::END_OF_LOG != 0 {
                     trainer.finish(true)?;
@@ -195,7 +194,7 @@ impl Stage for ForecasterStage {
                 }
                 return Ok(Step::Continue);
             }
-            if block {
+            if !trainer.can_take_input() {
                 return Ok(Step::Idle);
             }
             timeout = timeout.min(AHEAD_INPUT_WAIT);

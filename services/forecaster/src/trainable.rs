@@ -111,6 +111,11 @@ fn parse_variant(name: &str) -> Result<occ_model::Variant, String> {
         .ok_or_else(|| format!("unknown variant {name:?} (expected ours, ff or il)"))
 }
 
+/// Frames whose gradients came but whose backward has not ended, at most, when the next
+/// frame is forwarded: the backward worker runs one at a time, and each held frame keeps
+/// its forward's graph in memory.
+const BACKWARDS_BEHIND: usize = 1;
+
 /// The longest wait for a running backward when the trainer finishes.
 const FINISH_BACKWARD_WAIT: Duration = Duration::from_secs(600);
 
@@ -349,16 +354,16 @@ impl TrainableBackend {
     }
 
     /// Whether the next input may be forwarded now: fewer than `--in-flight` frames
-    /// await their gradients, at most `--in-flight` frames are not done (gradients or
-    /// backward), the last one forwarded is not the log's last, and no Adam step can fall
-    /// between their backwards and the new forward.
+    /// await their gradients, at most [`BACKWARDS_BEHIND`] frames wait for their backward,
+    /// the last one forwarded is not the log's last, and no Adam step can fall between
+    /// their backwards and the new forward.
     pub fn can_take_input(&self) -> bool {
         let last = self
             .awaiting
             .back()
             .or_else(|| self.behind.back().map(|b| &b.awaiting));
         usize::try_from(self.args.in_flight)
-            .is_ok_and(|n| self.awaiting.len() < n && self.awaiting.len() + self.behind.len() <= n)
+            .is_ok_and(|n| self.awaiting.len() < n && self.behind.len() <= BACKWARDS_BEHIND)
             && last.is_none_or(|a| a.frame.flags & FrameFlags::END_OF_LOG == 0)
             && self.trainer.can_forward_ahead()
     }
@@ -408,18 +413,18 @@ impl TrainableBackend {
 
     /// Takes the gradients that came and hands their frames' backwards on; returns the
     /// oldest frame once it is done (trained, or skipped), whose stamp the stage then
-    /// publishes. With `block` (the stage has nothing else to do) it first waits, bounded,
-    /// for what the oldest frame awaits: its backward, or its gradients.
+    /// publishes. When the stage has nothing else to do (it cannot take the next input,
+    /// [`TrainableBackend::can_take_input`], once the gradients that came are handed on)
+    /// it waits, bounded, for what the oldest frame awaits: its backward, or its gradients.
     pub fn poll_gradients(
         &mut self,
         ctx: &mut StageContext,
-        block: bool,
     ) -> Result<Option<FrameHeader>, StageError> {
         self.dispatch_ready(ctx, false)?;
         if let Some(frame) = self.finish_oldest(Duration::ZERO)? {
             return Ok(Some(frame));
         }
-        if !block {
+        if self.can_take_input() {
             return Ok(None);
         }
         let bound = ctx.wait_budget().min(Duration::from_millis(50));

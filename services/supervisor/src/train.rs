@@ -211,7 +211,7 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     if let Some(t) = timing_breakdown(&files.log, run_offset) {
         let per_sample_ms = 1e3 * wall_s / (trained.max(1) as f64);
         output::line(&format!(
-            "per trained sample (p50 ms): forward {:.1}, waiting for the critic and scorer {:.1}, backward and step {:.1} (beside the next forward with a backward worker), waiting for the backward {:.1}; mean wall per sample {per_sample_ms:.1} ms (the rest: input, publishing, frames without a gradient, start-up)",
+            "per trained sample (p50 ms): forward {:.1}, waiting for the critic and scorer {:.1}, backward and step {:.1}, waiting for the backward {:.1}; mean wall per sample {per_sample_ms:.1} ms (the rest: input, publishing, frames without a gradient, start-up)",
             t[0], t[1], t[2], t[3]
         ));
     }
