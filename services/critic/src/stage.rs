@@ -32,7 +32,10 @@
 //! the step of its evaluation, d(loss)/d(occupancy head) ([`crate::Gradient`]); for one that
 //! can never be evaluated (its future lies beyond the sweep flagged `END_OF_LOG`, a gap in
 //! its future sweeps, a refused forecast, a failed evaluation, ...) zeros flagged
-//! [`FrameFlags::NO_GRADIENT`], as soon as that is known. Lineage: the forecast's frame
+//! [`FrameFlags::NO_GRADIENT`], as soon as that is known; when its future lies past the
+//! log's end, also [`FrameFlags::PAST_END`], which tells the trainer that no later frame
+//! can be trained (it then sends forecasts flagged `NOT_FORECAST`, zeros, which get the
+//! same). Lineage: the forecast's frame
 //! (`sweep_id`, `sensor_time_ns`, `ingest_mono_ns`, its flags copied, `END_OF_LOG`
 //! included), the service's own `sequence`, a fresh `publish_mono_ns`, the forecast's
 //! `grid_from_sensor`. The trainer waits for the gradient of forecast k before it sends
@@ -64,8 +67,8 @@ use occ_transport::{Publisher, Subscriber};
 
 use crate::loss::LossVariant;
 use crate::online::{
-    CriticConfig, DEFAULT_MARGIN_SWEEPS, DEFAULT_MAX_RAYS, Evaluation, METRICS_VALUES,
-    OnlineCritic, Outcome,
+    CriticConfig, DEFAULT_MARGIN_SWEEPS, DEFAULT_MAX_RAYS, DiscardReason, Evaluation,
+    METRICS_VALUES, OnlineCritic, Outcome, Unevaluable,
 };
 
 /// Most sweeps taken from the queue in one drain, so that a step stays bounded (a deeper
@@ -510,6 +513,7 @@ impl CriticStage {
                             .gradient
                             .as_ref()
                             .map(|g| (g.grad_occ.as_slice(), g.loss)),
+                        false,
                     )?;
                     let mut frame = evaluation.forecast;
                     // only the final summary carries END_OF_LOG
@@ -541,7 +545,8 @@ impl CriticStage {
                         reason = ?u.reason,
                         "no gradient for this forecast"
                     );
-                    self.publish_gradient(ctx, &u.forecast, u.grid_from_sensor, None)?;
+                    let past_end = u.reason == Unevaluable::Discarded(DiscardReason::EndOfLog);
+                    self.publish_gradient(ctx, &u.forecast, u.grid_from_sensor, None, past_end)?;
                 }
             }
         }
@@ -560,14 +565,16 @@ impl CriticStage {
         }
     }
 
-    /// Train mode: the gradient of `forecast`, or (`None`) zeros flagged `NO_GRADIENT`; the
-    /// forecast's flags copied. Nothing outside train mode.
+    /// Train mode: the gradient of `forecast`, or (`None`) zeros flagged `NO_GRADIENT`, and
+    /// `PAST_END` too with `past_end` (its future lies past the log's end); the forecast's
+    /// flags copied. Nothing outside train mode.
     fn publish_gradient(
         &mut self,
         ctx: &mut StageContext,
         forecast: &FrameHeader,
         grid_from_sensor: [f32; 12],
         gradient: Option<(&[f32], f64)>,
+        past_end: bool,
     ) -> Result<(), StageError> {
         let mut frame = self.lineage(forecast, self.grad_sequence);
         let Some(publisher) = &self.grad_occ else {
@@ -578,6 +585,7 @@ impl CriticStage {
         match gradient {
             // the trainer's progress shows the loss
             Some((_, loss)) => frame.set_loss(loss as f32),
+            None if past_end => frame.flags |= FrameFlags::NO_GRADIENT | FrameFlags::PAST_END,
             None => frame.flags |= FrameFlags::NO_GRADIENT,
         }
         let gradient = gradient.map(|(g, _)| g);

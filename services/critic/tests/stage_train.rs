@@ -4,7 +4,7 @@
 //! k, then waits for the critic's gradient of forecast k before it publishes forecast
 //! k + 1 (and the next sweep). Every forecast must get exactly one `grad_occ` message, in
 //! order, with the forecast's lineage: a gradient for the three forecasts whose 3 s of
-//! future the log holds, `NO_GRADIENT` for the others (their future lies beyond the sweep
+//! future the log holds, `NO_GRADIENT` and `PAST_END` for the others (their future lies beyond the sweep
 //! flagged `END_OF_LOG`); freespace and metrics as outside train mode; a clean exit and
 //! nothing left in /dev/shm. Both variants (`ours`, `ff`).
 //!
@@ -283,9 +283,10 @@ fn run_train_mode(variant: &str) {
                 "{variant}: gradient {k} is all zeros"
             );
         } else {
+            // its future lies past the log's end: no later frame has one either
             assert_eq!(
                 h.frame.flags,
-                sent.flags | FrameFlags::NO_GRADIENT,
+                sent.flags | FrameFlags::NO_GRADIENT | FrameFlags::PAST_END,
                 "{variant}: gradient {k}"
             );
             assert!(values.iter().all(|&v| v == 0.0));

@@ -227,7 +227,9 @@ impl Stage for ForecasterStage {
                         .map_err(|e| StageError::runtime("forecast", e))?
                 }
                 (None, Some(trainer)) => {
-                    trainer.forward(header.frame, sample.payload(), logits, residual)?;
+                    if !trainer.forward(header.frame, sample.payload(), logits, residual)? {
+                        frame.flags |= FrameFlags::NOT_FORECAST;
+                    }
                 }
                 (None, None) => return Err(StageError::runtime("forecast", "no backend")),
             }

@@ -14,7 +14,13 @@
 //! `--accumulate` frames in the frames' order, then an Adam step at the scheduled learning
 //! rate of `--epoch`), and when the backward ends the frame is done: its lineage stamp is
 //! what lets lock-step ingest publish further. A gradient flagged
-//! `NO_GRADIENT` (the frame's future never came) skips the frame. A frame whose gradient a
+//! `NO_GRADIENT` (the frame's future never came) skips the frame. When every gradient of a
+//! frame is missing and one says `PAST_END` (the log ends before its future: the critic
+//! saw the sweep flagged `END_OF_LOG`), no later frame of the log can be trained, and the
+//! network no longer runs after one more frame ([`FORWARDS_PAST_END`]): the later
+//! forecasts are zeros flagged `NOT_FORECAST`, each skipped when its messages come (28 of
+//! a 20 s log's 200 frames, whose batch-norm statistics are then not taken). A frame
+//! whose gradient a
 //! restarted critic or scorer lost is skipped and counted (`lost`), never trained partly:
 //! the restarted process first sends `LOST_THROUGH` (its predecessor's last input), or a
 //! later frame's gradient comes first.
@@ -116,6 +122,12 @@ fn parse_variant(name: &str) -> Result<occ_model::Variant, String> {
 /// its forward's graph in memory.
 const BACKWARDS_BEHIND: usize = 1;
 
+/// Inputs still forwarded after the first frame whose future lies past the log's end,
+/// whatever `--in-flight`: with 2 in flight the next one is forwarded before that is
+/// known, and every forward updates batch norm's running statistics, so 1 in flight
+/// forwards it too and both export the same model.
+const FORWARDS_PAST_END: usize = 1;
+
 /// The longest wait for a running backward when the trainer finishes.
 const FINISH_BACKWARD_WAIT: Duration = Duration::from_secs(600);
 
@@ -135,6 +147,8 @@ struct GradInput {
     /// A restarted producer's [`FrameFlags::LOST_THROUGH`]: the gradients of the frames up
     /// to this sweep id that had not come are lost with its previous process.
     lost_through: Option<u64>,
+    /// The awaited frame's message said `PAST_END`: its future lies past the log's end.
+    past_end: bool,
 }
 
 /// One frame's gradient from one service: the weighted values and the loss it carried.
@@ -144,6 +158,9 @@ type FrameGradient = (Vec<f32>, Option<f32>);
 #[derive(Debug, Clone, Copy)]
 struct Awaiting {
     frame: FrameHeader,
+    /// Whether the network ran (else the forecast was zeros flagged `NOT_FORECAST`, and
+    /// the trainer holds no forward for it).
+    forwarded: bool,
     /// Milliseconds of the forward (input conversion, network, read-back).
     forward_ms: f64,
     /// Seconds the stage has blocked waiting for this frame's gradients (with nothing
@@ -204,7 +221,7 @@ pub struct TrainableBackend {
     grid: Grid,
     grads: Vec<GradInput>,
     /// The frames forwarded and awaiting their gradients, oldest first (the trainer's
-    /// queue of forwards, in the same order).
+    /// queue of forwards, in the same order; the frames not forwarded come after them).
     awaiting: VecDeque<Awaiting>,
     /// The frames before them whose gradients came, oldest first: backwards running, or
     /// skipped frames waiting for the backwards before them.
@@ -218,6 +235,14 @@ pub struct TrainableBackend {
     lost: u64,
     /// The awaited frame lost a gradient ([`Self::lost`]).
     awaited_lost: bool,
+    /// A frame's gradients all came without a gradient, one flagged `PAST_END`: the log
+    /// ends before its future, so no later frame can be trained, and the later inputs are
+    /// not forwarded (their forecasts are zeros flagged `NOT_FORECAST`).
+    past_end: bool,
+    /// Inputs still to forward since [`Self::past_end`] ([`FORWARDS_PAST_END`]).
+    forwards_past_end: usize,
+    /// Inputs not forwarded since [`Self::past_end`] (also counted in `skipped`).
+    not_forwarded: u64,
     saved: bool,
 }
 
@@ -313,6 +338,7 @@ impl TrainableBackend {
                     got: None,
                     early: None,
                     lost_through: None,
+                    past_end: false,
                 });
             }
         }
@@ -342,6 +368,9 @@ impl TrainableBackend {
             trained: 0,
             skipped: 0,
             lost: 0,
+            past_end: false,
+            forwards_past_end: 0,
+            not_forwarded: 0,
             awaited_lost: false,
             saved: false,
         })
@@ -368,15 +397,34 @@ impl TrainableBackend {
             && self.trainer.can_forward_ahead()
     }
 
-    /// Forward of one BEV input into the two heads; the frame is then awaited.
+    /// Forward of one BEV input into the two heads; the frame is then awaited. Returns
+    /// whether the network ran: past the log's end ([`Self::past_end`]) the heads are
+    /// zeros, and the stage flags the forecast `NOT_FORECAST`.
     pub fn forward(
         &mut self,
         frame: FrameHeader,
         input_u8: &[u8],
         logits: &mut [f32],
         residual: &mut [f32],
-    ) -> Result<(), StageError> {
+    ) -> Result<bool, StageError> {
         let watch = Stopwatch::start();
+        if self.past_end && self.forwards_past_end > 0 {
+            self.forwards_past_end -= 1;
+        } else if self.past_end {
+            // no later frame of this log can be trained: the network does not run
+            logits.fill(0.0);
+            residual.fill(0.0);
+            self.not_forwarded += 1;
+            self.awaiting.push_back(Awaiting {
+                frame,
+                forwarded: false,
+                forward_ms: 0.0,
+                waited_s: 0.0,
+                waited_backward_s: 0.0,
+                ahead: false,
+            });
+            return Ok(false);
+        }
         self.input_f32.clear();
         self.input_f32
             .extend(input_u8.iter().map(|&v| f32::from(v)));
@@ -403,12 +451,13 @@ impl TrainableBackend {
         let ahead = self.is_awaiting();
         self.awaiting.push_back(Awaiting {
             frame,
+            forwarded: true,
             forward_ms: watch.elapsed_s() * 1e3,
             waited_s: 0.0,
             waited_backward_s: 0.0,
             ahead,
         });
-        Ok(())
+        Ok(true)
     }
 
     /// Takes the gradients that came and hands their frames' backwards on; returns the
@@ -566,7 +615,8 @@ impl TrainableBackend {
                     tracing::warn!(got = h.frame.sweep_id, want, "stale gradient dropped");
                     continue;
                 }
-                let got = if h.frame.flags & FrameFlags::NO_GRADIENT != 0 {
+                let no_gradient = h.frame.flags & FrameFlags::NO_GRADIENT != 0;
+                let got = if no_gradient {
                     None
                 } else {
                     let values = sample.payload_f32()?;
@@ -586,6 +636,7 @@ impl TrainableBackend {
                     g.early = Some((h.frame.sweep_id, got));
                     continue;
                 }
+                g.past_end = no_gradient && h.frame.flags & FrameFlags::PAST_END != 0;
                 g.got = Some(got);
             }
             if g.got.is_none() {
@@ -635,10 +686,36 @@ impl TrainableBackend {
                 }
             }
         }
+        let past_end = self
+            .grads
+            .iter_mut()
+            .fold(false, |seen, g| std::mem::take(&mut g.past_end) | seen);
+        let forwarded = awaiting.forwarded;
         let skipped = Behind {
             awaiting,
             losses: None,
         };
+        if forwarded && past_end && !any && !self.past_end {
+            self.past_end = true;
+            let ahead = self.awaiting.iter().filter(|a| a.forwarded).count();
+            self.forwards_past_end = FORWARDS_PAST_END.saturating_sub(ahead);
+            tracing::debug!(
+                sweep_id = want,
+                "the log ends before this frame's future: the later inputs are not forwarded"
+            );
+        }
+        if !forwarded {
+            if any {
+                tracing::warn!(
+                    sweep_id = want,
+                    "a gradient for a frame that was not forwarded (past the log's end): ignored"
+                );
+            }
+            std::mem::take(&mut self.awaited_lost);
+            self.skipped += 1;
+            self.behind.push_back(skipped);
+            return Ok(());
+        }
         if std::mem::take(&mut self.awaited_lost) {
             self.trainer.drop_oldest();
             self.lost += 1;
@@ -761,6 +838,7 @@ impl TrainableBackend {
         tracing::info!(
             trained = self.trained,
             skipped = self.skipped,
+            not_forwarded = self.not_forwarded,
             lost = self.lost,
             "training run done"
         );

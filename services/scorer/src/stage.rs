@@ -14,7 +14,9 @@
 //!
 //! Every forecast gets a plan. When planning fails (a forecast of the wrong shape, every
 //! candidate NaN), the stage logs a warning and publishes the hold plan: every waypoint at the
-//! origin with heading 0 (stand still). After the forecast flagged
+//! origin with heading 0 (stand still). A forecast flagged [`FrameFlags::NOT_FORECAST`]
+//! (train mode: zeros the trainer did not compute, past the log's end) gets the hold plan
+//! too, without a warning, and no gradient. After the forecast flagged
 //! [`FrameFlags::END_OF_LOG`] is planned, the stage is done.
 //!
 //! Train mode (`--grad-cost grad_cost`; absent, nothing of this happens): every forecast also
@@ -661,7 +663,13 @@ impl Stage for ScorerStage {
             );
             payload = Ok(negated.as_slice());
         }
+        // train mode: a forecast the trainer did not compute (past the log's end) is not
+        // planned on; it gets the hold plan and no gradient
+        let not_forecast = header.frame.flags & FrameFlags::NOT_FORECAST != 0;
         let planned = match &payload {
+            _ if not_forecast => {
+                Err("not computed: the frame's future lies past the log's end".into())
+            }
             Ok(forecast) => self
                 .scorer
                 .plan(forecast, sweep_id)
@@ -714,6 +722,7 @@ impl Stage for ScorerStage {
                     tracing::debug!(sweep_id, nan_candidates = plan.nan_candidates, "NaN costs");
                 }
             }
+            Err(_) if not_forecast => out.fill(0.0),
             Err(e) => {
                 self.fallbacks += 1;
                 if self.fallbacks % FALLBACK_WARN_EVERY == 1 {

@@ -348,6 +348,8 @@ fn train_mode_sends_one_gradient_per_forecast_in_order() {
     const LEAD: u64 = 30;
     const DEPTH: usize = LEAD as usize + 2;
     const LATE_FORECAST: u64 = 1;
+    // a forecast flagged NOT_FORECAST although its future is in the log: no gradient
+    const NOT_COMPUTED: u64 = 2;
     let prefix = format!("occsc_train_{}_", std::process::id());
     let config = TransportConfig::new(prefix.clone());
     let _cleanup = Cleanup(config.clone());
@@ -422,11 +424,17 @@ fn train_mode_sends_one_gradient_per_forecast_in_order() {
             // after the forecast
             let late = k == LATE_FORECAST;
             publish_sweeps_to(k + LEAD - u64::from(late), &mut sent);
-            let frame = FrameHeader {
+            // the last two, past the log's end, as the trainer sends them, and one more:
+            // not computed, so neither planned on nor trained
+            let not_forecast = k == NOT_COMPUTED || k + 2 >= SWEEPS;
+            let mut frame = FrameHeader {
                 sequence: k,
                 publish_mono_ns: 0,
                 ..sweep_of(k).frame
             };
+            if not_forecast {
+                frame.flags |= FrameFlags::NOT_FORECAST;
+            }
             let header = TensorHeader::new(
                 frame,
                 DType::F32,
@@ -447,6 +455,13 @@ fn train_mode_sends_one_gradient_per_forecast_in_order() {
                 .unwrap()
                 .unwrap_or_else(|| panic!("no plan for frame {k}"));
             assert_eq!(plan.header().frame.sweep_id, k);
+            assert_eq!(plan.header().frame.flags, frame.flags, "the plan's lineage");
+            if not_forecast {
+                assert!(
+                    plan.payload_f32().unwrap().iter().all(|&v| v == 0.0),
+                    "frame {k}: the hold plan"
+                );
+            }
             drop(plan);
             if late {
                 // the gradient waits for sweep k + 30
@@ -475,7 +490,7 @@ fn train_mode_sends_one_gradient_per_forecast_in_order() {
             let g = grad.payload_f32().unwrap();
             assert_eq!(g.len(), cells);
             let has_future = k + LEAD < SWEEPS;
-            if has_future {
+            if has_future && !not_forecast {
                 // a real gradient carries its loss in the header
                 assert_eq!(
                     h.frame.flags & !FrameFlags::HAS_LOSS,
@@ -506,7 +521,7 @@ fn train_mode_sends_one_gradient_per_forecast_in_order() {
                 assert!(g.iter().all(|&v| v == 0.0));
             }
         }
-        assert_eq!(real, SWEEPS - LEAD);
+        assert_eq!(real, SWEEPS - LEAD - 1);
         assert!(
             grads
                 .receive_timeout(Duration::from_millis(100))

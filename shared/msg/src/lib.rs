@@ -106,6 +106,14 @@ impl FrameFlags {
     /// and including it, are lost. The trainer skips those frames instead of waiting for
     /// them ([`lost_gradients_marker`]).
     pub const LOST_THROUGH: u32 = 1 << 6;
+    /// A gradient message flagged `NO_GRADIENT` because its frame's future lies past the
+    /// end of the log (the sweep flagged `END_OF_LOG` came first): no later frame of the
+    /// log has one either. The trainer then stops forwarding ([`FrameFlags::NOT_FORECAST`]).
+    pub const PAST_END: u32 = 1 << 7;
+    /// A forecast that the trainer did not compute (zeros): its frame's future lies past
+    /// the end of the log, so it cannot be trained ([`FrameFlags::PAST_END`]). The scorer
+    /// does not plan on it.
+    pub const NOT_FORECAST: u32 = 1 << 8;
 }
 
 /// The frame of the [`FrameFlags::LOST_THROUGH`] message a restarted stage sends first on
