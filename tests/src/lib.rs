@@ -20,6 +20,24 @@ pub const STAGE_BINARIES: [&str; 6] = [
     "occ-recorder",
 ];
 
+/// `text` without its ANSI colour sequences (the stages' tracing output has them).
+pub fn strip_ansi(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars();
+    while let Some(c) = chars.next() {
+        if c == '\u{1b}' {
+            for c in chars.by_ref() {
+                if c.is_ascii_alphabetic() {
+                    break;
+                }
+            }
+        } else {
+            out.push(c);
+        }
+    }
+    out
+}
+
 /// Path of a workspace binary, e.g. `bin("occ")`.
 pub fn bin(name: &str) -> PathBuf {
     let exe = std::env::current_exe().unwrap_or_default();

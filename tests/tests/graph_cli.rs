@@ -237,24 +237,6 @@ budget_ms = 60
     }
 }
 
-/// Removes ANSI colour sequences (the stages' tracing output has them).
-fn strip_ansi(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    let mut chars = text.chars();
-    while let Some(c) = chars.next() {
-        if c == '\u{1b}' {
-            for c in chars.by_ref() {
-                if c.is_ascii_alphabetic() {
-                    break;
-                }
-            }
-        } else {
-            out.push(c);
-        }
-    }
-    out
-}
-
 /// How an `occ` command ended.
 #[derive(Debug)]
 struct Finished {
@@ -325,7 +307,7 @@ impl Occ {
     }
 
     fn stderr_text(&self) -> String {
-        strip_ansi(&std::fs::read_to_string(&self.stderr).unwrap_or_default())
+        occ_tests::strip_ansi(&std::fs::read_to_string(&self.stderr).unwrap_or_default())
     }
 
     fn stdout_text(&self) -> String {

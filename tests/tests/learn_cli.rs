@@ -183,24 +183,6 @@ fn occ_train(dir: &Path, graph: &Path, log: &Path, out: &Path, extra: &[&str]) -
     occ(dir, &args)
 }
 
-/// `text` without its terminal colour sequences (`ESC [ ... m`).
-fn strip_ansi(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    let mut chars = text.chars();
-    while let Some(c) = chars.next() {
-        if c == '\u{1b}' {
-            for c in chars.by_ref() {
-                if c == 'm' {
-                    break;
-                }
-            }
-        } else {
-            out.push(c);
-        }
-    }
-    out
-}
-
 /// Messages per topic of an MCAP file.
 fn topic_counts(path: &Path) -> std::collections::BTreeMap<String, usize> {
     let bytes = std::fs::read(path).unwrap();
@@ -585,7 +567,7 @@ fn training_ahead_ends_with_the_weights_of_the_sequential_order() {
         assert_ok(&finished, "occ train");
         // after the first frame past the log's end and the one after it, the network no
         // longer runs: 28 of the 30 frames without a future are not forwarded
-        let log_text = strip_ansi(&finished.stderr);
+        let log_text = occ_tests::strip_ansi(&finished.stderr);
         assert!(
             log_text.contains("trained=15 skipped=30 not_forwarded=28 lost=0"),
             "{out:?}: {log_text}"

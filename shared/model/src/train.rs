@@ -293,12 +293,7 @@ impl Trainer {
         grad_occ: &[f32],
         grad_cost: &[f32],
     ) -> Result<(), ModelError> {
-        let forwarded = self.queued.pop_front().ok_or(ModelError::NoForward)?;
-        let job = BackwardJob {
-            grad_occ: grad_tensor(&forwarded.occ, grad_occ, OCCUPANCY_OUTPUT)?,
-            grad_cost: grad_tensor(&forwarded.cost, grad_cost, COST_OUTPUT)?,
-            forwarded,
-        };
+        let job = self.take_job(grad_occ, grad_cost)?;
         match &self.worker {
             Some(worker) => worker.submit(job)?,
             None => self.ready.push_back(job.run()),
@@ -361,6 +356,18 @@ impl Trainer {
         Backward::Accumulated(self.pending)
     }
 
+    /// The oldest queued forward with its injected output gradients, as a backward to run
+    /// ([`ModelError::NoForward`] without one; on [`ModelError::GradLen`] the forward is
+    /// consumed too).
+    fn take_job(&mut self, grad_occ: &[f32], grad_cost: &[f32]) -> Result<BackwardJob, ModelError> {
+        let forwarded = self.queued.pop_front().ok_or(ModelError::NoForward)?;
+        Ok(BackwardJob {
+            grad_occ: grad_tensor(&forwarded.occ, grad_occ, OCCUPANCY_OUTPUT)?,
+            grad_cost: grad_tensor(&forwarded.cost, grad_cost, COST_OUTPUT)?,
+            forwarded,
+        })
+    }
+
     /// The parameter gradients of the injected output gradients for the oldest queued
     /// forward, without adding them to the batch (what [`Trainer::backward`] accumulates).
     ///
@@ -371,13 +378,7 @@ impl Trainer {
         grad_occ: &[f32],
         grad_cost: &[f32],
     ) -> Result<GradientsParams, ModelError> {
-        let forwarded = self.queued.pop_front().ok_or(ModelError::NoForward)?;
-        let job = BackwardJob {
-            grad_occ: grad_tensor(&forwarded.occ, grad_occ, OCCUPANCY_OUTPUT)?,
-            grad_cost: grad_tensor(&forwarded.cost, grad_cost, COST_OUTPUT)?,
-            forwarded,
-        };
-        Ok(job.backward())
+        Ok(self.take_job(grad_occ, grad_cost)?.backward())
     }
 
     /// Applies one Adam step with the mean of the pending gradients at the current epoch's
