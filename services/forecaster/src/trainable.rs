@@ -86,9 +86,10 @@ pub struct TrainArgs {
     /// and the exported model; the gradients the graph wires make the difference).
     #[arg(long, default_value = "ours", value_parser = parse_variant)]
     pub variant: occ_model::Variant,
-    /// The training forward's convolutions: gemm (matrix products, fast gradients) or
-    /// burn (burn's conv modules; the slower reference, for timing one against the other).
-    #[arg(long, default_value = "gemm", value_parser = ["gemm", "burn"])]
+    /// The training forward's convolutions: fused (each 3x3 convolution one op with its
+    /// own backward), gemm (matrix products of burn ops) or burn (burn's conv modules; the
+    /// slowest), for timing one against another (`occ_model::gemm::ConvPath`).
+    #[arg(long, default_value = "fused", value_parser = ["fused", "gemm", "burn"])]
     pub train_conv: String,
     /// occ's option beyond the paper: the read-outs also see the input voxels and start
     /// as persistence (`ModelConfig::present_prior`). Give it to every run of one
@@ -319,7 +320,10 @@ impl TrainableBackend {
                 .spawn_backward_worker(args.backward_threads)
                 .map_err(|e| StageError::runtime("--backward-threads", e))?;
         }
-        occ_model::gemm::set_enabled(args.train_conv == "gemm");
+        occ_model::gemm::set_path(
+            occ_model::gemm::ConvPath::from_name(&args.train_conv)
+                .unwrap_or(occ_model::gemm::ConvPath::Fused),
+        );
         let hash = ctx.args().graph_hash.clone();
         let mut grads = Vec::new();
         for (service, message, weight) in [

@@ -154,10 +154,8 @@ fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
     if args.iters == 0 || args.threads == 0 || args.copies == 0 {
         bail!("--iters, --threads and --copies must be at least 1");
     }
-    let gemm = match args.conv.as_str() {
-        "gemm" => true,
-        "burn" => false,
-        other => bail!("--conv {other:?}: expected gemm or burn"),
+    let Some(conv) = occ_model::gemm::ConvPath::from_name(&args.conv) else {
+        bail!("--conv {:?}: expected fused, gemm or burn", args.conv);
     };
     match args.malloc.as_str() {
         "kept" => {
@@ -171,7 +169,7 @@ fn train(args: &TrainBenchArgs) -> anyhow::Result<()> {
     let profile = Profile::from_name(&args.profile)?;
     let grid = Grid::profile(profile);
     let config = occ_forecaster::trainable::model_config(&grid, profile == Profile::Reference);
-    occ_model::gemm::set_enabled(gemm);
+    occ_model::gemm::set_path(conv);
     let input: Vec<f32> = occ_forecaster::bench_input(&grid)
         .iter()
         .map(|&v| f32::from(v))

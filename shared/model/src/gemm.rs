@@ -11,22 +11,66 @@
 //! unchanged: [`crate::ForecastNet::forward`] takes these paths only when the weights
 //! carry gradients (training).
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicU8, Ordering};
 
 use burn::tensor::Tensor;
 
-static ENABLED: AtomicBool = AtomicBool::new(true);
-
-/// Whether training forwards take the matrix-product paths (default true). `occ bench
-/// train --conv burn` turns them off to time burn's own convolutions against them.
-pub fn set_enabled(enabled: bool) {
-    ENABLED.store(enabled, Ordering::Relaxed);
+/// How training forwards compute the network's convolutions (`occ bench train --conv`,
+/// the forecaster's `--train-conv`), so that one can be timed against another.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ConvPath {
+    /// The 3x3 convolutions as one op each with a handwritten backward
+    /// ([`crate::conv3x3`]); the others as matrix products of burn ops. The default.
+    Fused,
+    /// Every convolution as matrix products of burn ops (this module), burn's backward.
+    Gemm,
+    /// burn's own conv modules (their weight gradient is a slow direct convolution).
+    Burn,
 }
 
-/// Whether a layer whose weight is `weight` takes the matrix-product path: it carries
-/// gradients (training) and the paths are enabled.
+impl ConvPath {
+    /// The path named `fused`, `gemm` or `burn`.
+    #[must_use]
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "fused" => Some(Self::Fused),
+            "gemm" => Some(Self::Gemm),
+            "burn" => Some(Self::Burn),
+            _ => None,
+        }
+    }
+}
+
+static PATH: AtomicU8 = AtomicU8::new(0);
+
+/// Sets the convolutions' path of training forwards in this process (default
+/// [`ConvPath::Fused`]).
+pub fn set_path(path: ConvPath) {
+    PATH.store(path as u8, Ordering::Relaxed);
+}
+
+fn path() -> ConvPath {
+    match PATH.load(Ordering::Relaxed) {
+        0 => ConvPath::Fused,
+        1 => ConvPath::Gemm,
+        _ => ConvPath::Burn,
+    }
+}
+
+/// Whether a layer whose weight is `weight` takes a matrix-product path: it carries
+/// gradients (training) and the path is not [`ConvPath::Burn`].
 pub(crate) fn applies(weight: &Tensor<4>) -> bool {
-    weight.is_require_grad() && ENABLED.load(Ordering::Relaxed)
+    weight.is_require_grad() && path() != ConvPath::Burn
+}
+
+/// A training 3x3 convolution on the current path ([`crate::conv3x3::conv3x3`] or
+/// [`conv3x3`]).
+pub(crate) fn conv3x3_training(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
+    if path() == ConvPath::Fused {
+        crate::conv3x3::conv3x3(x, weight)
+    } else {
+        conv3x3(x, weight)
+    }
 }
 
 /// Conv 3x3, stride 1, padding 1, no bias: `x [B, C, H, W]`, `weight [O, C, 3, 3]`.
@@ -219,6 +263,50 @@ mod tests {
             |x| conv3x3(x, w.val()),
             &conv.weight,
         );
+    }
+
+    #[test]
+    fn the_fused_conv3x3_matches_burns_conv_in_both_forms() {
+        // 5 -> 7 takes im2col, 9 -> 4 the taps' product; a batch of 2 in the second.
+        for (cin, cout, x_shape, seed) in [(5, 7, [1, 5, 6, 10], 3), (9, 4, [2, 9, 8, 6], 7)] {
+            let mut conv = Conv2dConfig::new([cin, cout], [3, 3])
+                .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                .with_bias(false)
+                .init(&train_device());
+            conv.weight = Param::from_tensor(tensor([cout, cin, 3, 3], seed));
+            let w = conv.weight.clone();
+            check(
+                x_shape,
+                |x| conv.forward(x),
+                |x| crate::conv3x3::conv3x3(x, w.val()),
+                &conv.weight,
+            );
+        }
+    }
+
+    #[test]
+    fn the_fused_conv3x3_gives_the_weight_gradient_of_an_input_without_one() {
+        // The network's input takes no gradient: the op skips the input's and must still
+        // give burn's weight gradient.
+        let mut conv = Conv2dConfig::new([6, 3], [3, 3])
+            .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+            .with_bias(false)
+            .init(&train_device());
+        conv.weight = Param::from_tensor(tensor([3, 6, 3, 3], 9));
+        let mut grads_of = Vec::new();
+        for fused in [false, true] {
+            let x = tensor([1, 6, 5, 7], 10);
+            let y = if fused {
+                crate::conv3x3::conv3x3(x, conv.weight.val())
+            } else {
+                conv.forward(x)
+            };
+            let g = tensor(y.dims(), 11);
+            let grads = (y * g).sum().backward();
+            let gw = conv.weight.val().grad(&grads).unwrap();
+            grads_of.push(gw.into_data().try_to_vec::<f32>().unwrap());
+        }
+        close(&grads_of[1], &grads_of[0], "weight gradient");
     }
 
     #[test]

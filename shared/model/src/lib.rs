@@ -17,6 +17,7 @@
 pub mod alloc;
 mod checkpoint;
 pub mod config;
+pub mod conv3x3;
 mod export;
 pub mod gemm;
 mod net;

@@ -43,7 +43,7 @@ impl ConvBnRelu {
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let weight = self.conv.weight.val();
         let y = if gemm::applies(&weight) {
-            gemm::conv3x3(x, weight)
+            gemm::conv3x3_training(x, weight)
         } else {
             self.conv.forward(x)
         };
