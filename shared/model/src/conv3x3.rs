@@ -502,6 +502,7 @@ mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)]
 
     use super::*;
+    use crate::gemm::tests::random;
 
     /// The direct convolution, in f64.
     fn direct(x: &[f32], weight: &[f32], d: ConvDims) -> Vec<f64> {
@@ -530,18 +531,6 @@ mod tests {
             }
         }
         y
-    }
-
-    fn random(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
-            })
-            .collect()
     }
 
     /// The forward against the direct sum, and both gradients against the direct sum's

@@ -166,7 +166,7 @@ pub fn up2x2(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)]
 
     use burn::module::Param;
@@ -178,8 +178,9 @@ mod tests {
     use crate::net::tensor_to_vec;
     use crate::train_device;
 
-    fn random(shape: &[usize], seed: u64) -> Vec<f32> {
-        let n: usize = shape.iter().product();
+    /// `n` uniform values in [-0.5, 0.5) from `seed` (xorshift; the test inputs of this
+    /// module and of [`crate::conv3x3`]).
+    pub(crate) fn random(n: usize, seed: u64) -> Vec<f32> {
         let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
         (0..n)
             .map(|_| {
@@ -193,7 +194,7 @@ mod tests {
 
     fn tensor<const D: usize>(shape: [usize; D], seed: u64) -> Tensor<D> {
         Tensor::from_data(
-            TensorData::new(random(&shape, seed), shape),
+            TensorData::new(random(shape.iter().product(), seed), shape),
             &train_device(),
         )
     }
