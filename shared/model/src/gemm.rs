@@ -63,6 +63,16 @@ pub(crate) fn applies(weight: &Tensor<4>) -> bool {
     weight.is_require_grad() && path() != ConvPath::Burn
 }
 
+/// `relu(bn(x))` of a training layer on the current path: [`crate::bn_relu::bn_relu_train`]
+/// on [`ConvPath::Fused`], burn's module and ReLU otherwise.
+pub(crate) fn bn_relu_training(bn: &burn::nn::BatchNorm, x: Tensor<4>) -> Tensor<4> {
+    if path() == ConvPath::Fused && bn.training.is_enabled() && x.device().is_autodiff() {
+        crate::bn_relu::bn_relu_train(bn, x)
+    } else {
+        burn::tensor::activation::relu(bn.forward(x))
+    }
+}
+
 /// A training 3x3 convolution on the current path ([`crate::conv3x3::conv3x3`] or
 /// [`conv3x3`]).
 pub(crate) fn conv3x3_training(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
@@ -192,14 +202,14 @@ pub(crate) mod tests {
             .collect()
     }
 
-    fn tensor<const D: usize>(shape: [usize; D], seed: u64) -> Tensor<D> {
+    pub(crate) fn tensor<const D: usize>(shape: [usize; D], seed: u64) -> Tensor<D> {
         Tensor::from_data(
             TensorData::new(random(shape.iter().product(), seed), shape),
             &train_device(),
         )
     }
 
-    fn close(a: &[f32], b: &[f32], what: &str) {
+    pub(crate) fn close(a: &[f32], b: &[f32], what: &str) {
         assert_eq!(a.len(), b.len(), "{what}");
         let scale = b.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
         for (i, (x, y)) in a.iter().zip(b).enumerate() {

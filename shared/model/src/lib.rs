@@ -15,6 +15,7 @@
 //! default), [`gpu_device`] selects burn's wgpu backend.
 
 pub mod alloc;
+pub mod bn_relu;
 mod checkpoint;
 pub mod config;
 pub mod conv3x3;

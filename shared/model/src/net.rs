@@ -42,12 +42,11 @@ impl ConvBnRelu {
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let weight = self.conv.weight.val();
-        let y = if gemm::applies(&weight) {
-            gemm::conv3x3_training(x, weight)
+        if gemm::applies(&weight) {
+            gemm::bn_relu_training(&self.bn, gemm::conv3x3_training(x, weight))
         } else {
-            self.conv.forward(x)
-        };
-        relu(self.bn.forward(y))
+            relu(self.bn.forward(self.conv.forward(x)))
+        }
     }
 }
 
@@ -85,12 +84,11 @@ impl UpBnRelu {
 
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let weight = self.conv.weight.val();
-        let y = if gemm::applies(&weight) {
-            gemm::up2x2(x, weight)
+        if gemm::applies(&weight) {
+            gemm::bn_relu_training(&self.bn, gemm::up2x2(x, weight))
         } else {
-            self.conv.forward(x)
-        };
-        relu(self.bn.forward(y))
+            relu(self.bn.forward(self.conv.forward(x)))
+        }
     }
 }
 
