@@ -226,31 +226,47 @@ fn plane(v: &[f32], bi: usize, ch: usize, d: BnDims) -> &[f32] {
     &v[(bi * d.c + ch) * d.hw()..][..d.hw()]
 }
 
+/// `(sum f(x, g), sum h(x, g))` over two equal slices: f32 sums in 8 lanes over chunks of
+/// 512 values (so that the loop vectorises), f64 across chunks.
+fn lane_sums(xs: &[f32], gs: &[f32], f: impl Fn(f32, f32) -> (f32, f32)) -> (f64, f64) {
+    const LANES: usize = 8;
+    let (mut total_a, mut total_b) = (0.0f64, 0.0f64);
+    for (xc, gc) in xs.chunks(512).zip(gs.chunks(512)) {
+        let (mut a, mut b) = ([0.0f32; LANES], [0.0f32; LANES]);
+        let (x8, g8) = (xc.chunks_exact(LANES), gc.chunks_exact(LANES));
+        let (xr, gr) = (x8.remainder(), g8.remainder());
+        for (x, g) in x8.zip(g8) {
+            for i in 0..LANES {
+                let (p, q) = f(x[i], g[i]);
+                a[i] += p;
+                b[i] += q;
+            }
+        }
+        for (&x, &g) in xr.iter().zip(gr) {
+            let (p, q) = f(x, g);
+            a[0] += p;
+            b[0] += q;
+        }
+        total_a += f64::from(a.iter().sum::<f32>());
+        total_b += f64::from(b.iter().sum::<f32>());
+    }
+    (total_a, total_b)
+}
+
 /// `[mean; var]`, `[2, c]`: each channel's mean over batch and cells, and the mean of the
-/// squared deviation from it (biased, as burn's `batch_norm_train`), summed in f64.
+/// squared deviation from it (biased, as burn's `batch_norm_train`).
 fn channel_stats(x: &[f32], d: BnDims) -> Vec<f32> {
     let n = (d.b * d.hw()) as f64;
     let mut mean = vec![0.0f32; d.c];
     let mut var = vec![0.0f32; d.c];
     for ch in 0..d.c {
-        let sum: f64 = (0..d.b)
-            .map(|bi| {
-                plane(x, bi, ch, d)
-                    .iter()
-                    .map(|&v| f64::from(v))
-                    .sum::<f64>()
-            })
+        let planes = || (0..d.b).map(|bi| plane(x, bi, ch, d));
+        let sum: f64 = planes().map(|p| lane_sums(p, p, |v, _| (v, 0.0)).0).sum();
+        let m = (sum / n) as f32;
+        let sq: f64 = planes()
+            .map(|p| lane_sums(p, p, |v, _| ((v - m) * (v - m), 0.0)).0)
             .sum();
-        let m = sum / n;
-        let sq: f64 = (0..d.b)
-            .map(|bi| {
-                plane(x, bi, ch, d)
-                    .iter()
-                    .map(|&v| (f64::from(v) - m).powi(2))
-                    .sum::<f64>()
-            })
-            .sum();
-        mean[ch] = m as f32;
+        mean[ch] = m;
         var[ch] = (sq / n) as f32;
     }
     mean.extend_from_slice(&var);
@@ -308,12 +324,12 @@ fn backward(
         let mean = stats[ch];
         let (mut sum_g, mut sum_gx) = (0.0f64, 0.0f64);
         for bi in 0..d.b {
-            for (&v, &g) in plane(x, bi, ch, d).iter().zip(plane(grad, bi, ch, d)) {
-                if scale * v + shift > 0.0 {
-                    sum_g += f64::from(g);
-                    sum_gx += f64::from(g * (v - mean) * inv);
-                }
-            }
+            let (a, b) = lane_sums(plane(x, bi, ch, d), plane(grad, bi, ch, d), |v, g| {
+                let g = if scale * v + shift > 0.0 { g } else { 0.0 };
+                (g, g * (v - mean) * inv)
+            });
+            sum_g += a;
+            sum_gx += b;
         }
         dbeta[ch] = sum_g as f32;
         dgamma[ch] = sum_gx as f32;
