@@ -5,7 +5,7 @@
 //! for each statistic, then the normalisation, then ReLU as a separate op), and its backward
 //! is another dozen passes. Together they were about a fifth of the training network's CPU
 //! once the convolutions were fused ([`crate::conv3x3`]). Here:
-//! - [`channel_stats`] reads the input once per channel for its mean and (biased) variance,
+//! - `channel_stats` reads the input once per channel for its mean and (biased) variance,
 //!   as burn's `batch_norm_train` defines them, and returns them untracked, `[2, C]`;
 //! - the op writes `max(0, gamma (x - mean) / sqrt(var + eps) + beta)` in one pass;
 //! - its backward recomputes the normalised input and the ReLU mask in two passes: per

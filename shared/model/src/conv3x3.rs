@@ -78,9 +78,9 @@ impl ConvDims {
     }
 }
 
-/// `x [b, c, h, w]` conv `weight [o, c, 3, 3]`, padding 1: one op whose backward is
-/// [`backward`]. Falls back to [`crate::gemm::conv3x3`]'s burn ops when the tensors are
-/// not f32 or a dimension is zero.
+/// `x [b, c, h, w]` conv `weight [o, c, 3, 3]`, padding 1: one op with its own backward.
+/// Falls back to [`crate::gemm::conv3x3`]'s burn ops when the tensors are not f32 or a
+/// dimension is zero.
 pub fn conv3x3(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
     let [b, c, h, w] = x.dims();
     let [o, ..] = weight.dims();
@@ -119,28 +119,51 @@ pub(crate) fn values(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
     }
 }
 
-fn flex(values: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
+pub(crate) fn flex(values: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape))
 }
 
-impl Conv3x3Backend for Flex {
-    fn occ_conv3x3(x: FlexTensor, weight: FlexTensor, dims: ConvDims) -> FlexTensor {
-        let y = forward(&values(&x), &values(&weight), dims);
-        flex(y, [dims.b, dims.o, dims.h, dims.w])
-    }
+/// A layer op of an input and a weight, computed on f32 slices: what [`OpBackward`],
+/// [`flex_forward`] and [`autodiff_forward`] need to make it a Flex op with a backward.
+pub(crate) trait WeightOp: std::fmt::Debug + Send + Sync + 'static {
+    /// The layer's shapes.
+    type Dims: Copy + std::fmt::Debug + Send + Sync + 'static;
+    /// `(x, weight, y)` shapes.
+    fn shapes(d: Self::Dims) -> [[usize; 4]; 3];
+    /// `y` from `x` and `weight`.
+    fn forward(x: &[f32], weight: &[f32], d: Self::Dims) -> Vec<f32>;
+    /// The input gradient (only when `need_dx`) and the weight gradient of `grad`.
+    fn backward(
+        x: &[f32],
+        weight: &[f32],
+        grad: &[f32],
+        d: Self::Dims,
+        need_dx: bool,
+    ) -> (Option<Vec<f32>>, Vec<f32>);
 }
 
-#[derive(Debug)]
-struct Conv3x3Backward;
+/// [`WeightOp::forward`] on Flex tensors.
+pub(crate) fn flex_forward<K: WeightOp>(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    d: K::Dims,
+) -> FlexTensor {
+    flex(K::forward(&values(x), &values(weight), d), K::shapes(d)[2])
+}
 
-impl Backward<Flex, 2> for Conv3x3Backward {
-    type State = (FlexTensor, FlexTensor, ConvDims);
+/// The backward step of a [`WeightOp`].
+#[derive(Debug)]
+pub(crate) struct OpBackward<K>(std::marker::PhantomData<K>);
+
+impl<K: WeightOp> Backward<Flex, 2> for OpBackward<K> {
+    type State = (FlexTensor, FlexTensor, K::Dims);
 
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [node_x, node_w] = ops.parents;
         let grad = grads.consume::<Flex>(&ops.node);
         let (x, weight, dims) = ops.state;
-        let (dx, dw) = backward(
+        let [x_shape, w_shape, _] = K::shapes(dims);
+        let (dx, dw) = K::backward(
             &values(&x),
             &values(&weight),
             &values(&grad),
@@ -148,11 +171,187 @@ impl Backward<Flex, 2> for Conv3x3Backward {
             node_x.is_some(),
         );
         if let (Some(node), Some(dx)) = (node_x, dx) {
-            grads.register::<Flex>(node.id, flex(dx, [dims.b, dims.c, dims.h, dims.w]));
+            grads.register::<Flex>(node.id, flex(dx, x_shape));
         }
         if let Some(node) = node_w {
-            grads.register::<Flex>(node.id, flex(dw, [dims.o, dims.c, 3, 3]));
+            grads.register::<Flex>(node.id, flex(dw, w_shape));
         }
+    }
+}
+
+/// A [`WeightOp`] under autodiff: tracked when the input or the weight is.
+pub(crate) fn autodiff_forward<K: WeightOp, C: CheckpointStrategy>(
+    x: FloatTensor<Autodiff<Flex, C>>,
+    weight: FloatTensor<Autodiff<Flex, C>>,
+    dims: K::Dims,
+) -> FloatTensor<Autodiff<Flex, C>> {
+    match OpBackward::<K>(std::marker::PhantomData)
+        .prepare::<C>([x.node(), weight.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => {
+            let (x, weight) = (x.primitive().clone(), weight.primitive().clone());
+            let y = flex_forward::<K>(&x, &weight, dims);
+            prep.finish((x, weight, dims), y)
+        }
+        OpsKind::UnTracked(prep) => {
+            prep.finish(flex_forward::<K>(x.primitive(), weight.primitive(), dims))
+        }
+    }
+}
+
+/// The 3x3 convolution as a [`WeightOp`].
+#[derive(Debug)]
+struct Conv3x3;
+
+impl WeightOp for Conv3x3 {
+    type Dims = ConvDims;
+
+    fn shapes(d: ConvDims) -> [[usize; 4]; 3] {
+        [[d.b, d.c, d.h, d.w], [d.o, d.c, 3, 3], [d.b, d.o, d.h, d.w]]
+    }
+
+    /// The forward: `y [b, o, h, w]`.
+    fn forward(x: &[f32], weight: &[f32], d: ConvDims) -> Vec<f32> {
+        let (c, o, span, plane) = (d.c, d.o, d.span(), d.plane());
+        let in_len = c * d.h * d.w;
+        let mut y = Vec::with_capacity(d.b * o * d.h * d.w);
+        let mut xp = scratch(c * plane);
+        let mut ys = scratch(o * span);
+        for bi in 0..d.b {
+            pad(&x[bi * in_len..(bi + 1) * in_len], c, d, &mut xp);
+            if o >= c {
+                // im2col row c * 9 + k is the padded channel c's run from tap k's start, so the
+                // weight `[o, c, 3, 3]` is the left factor as stored.
+                let mut cols = scratch(c * TAPS * span);
+                for ch in 0..c {
+                    for k in 0..TAPS {
+                        let src = ch * plane + d.tap_start(k);
+                        let dst = (ch * TAPS + k) * span;
+                        cols[dst..dst + span].copy_from_slice(&xp[src..src + span]);
+                    }
+                }
+                gemm(
+                    o,
+                    span,
+                    c * TAPS,
+                    &mut ys,
+                    (0, span, 1),
+                    false,
+                    View::new(weight, 0, c * TAPS, 1),
+                    View::new(&cols, 0, span, 1),
+                );
+                release(cols);
+            } else {
+                // Row k * o + oc of the taps' product is output channel oc's tap k over the
+                // whole padded plane; the output adds the nine at their offsets.
+                let mut taps = vec![0.0f32; TAPS * o * c];
+                for oc in 0..o {
+                    for ch in 0..c {
+                        for k in 0..TAPS {
+                            taps[(k * o + oc) * c + ch] = weight[(oc * c + ch) * TAPS + k];
+                        }
+                    }
+                }
+                let mut z = scratch(TAPS * o * plane);
+                gemm(
+                    TAPS * o,
+                    plane,
+                    c,
+                    &mut z,
+                    (0, plane, 1),
+                    false,
+                    View::new(&taps, 0, c, 1),
+                    View::new(&xp, 0, plane, 1),
+                );
+                for oc in 0..o {
+                    let acc = &mut ys[oc * span..(oc + 1) * span];
+                    acc.copy_from_slice(&z[oc * plane..][..span]);
+                    for k in 1..TAPS {
+                        let src = &z[(k * o + oc) * plane + d.tap_start(k)..][..span];
+                        for (a, v) in acc.iter_mut().zip(src) {
+                            *a += v;
+                        }
+                    }
+                }
+                release(z);
+            }
+            gather(&ys, o, span, 0, d, &mut y);
+        }
+        release(ys);
+        release(xp);
+        y
+    }
+
+    /// The backward of the forward for the output gradient `grad [b, o, h, w]`: the input
+    /// gradient `[b, c, h, w]` (only when `need_dx`) and the weight gradient `[o, c, 3, 3]`.
+    fn backward(
+        x: &[f32],
+        weight: &[f32],
+        grad: &[f32],
+        d: ConvDims,
+        need_dx: bool,
+    ) -> (Option<Vec<f32>>, Vec<f32>) {
+        let (c, o, span, plane) = (d.c, d.o, d.span(), d.plane());
+        let (in_len, out_len) = (c * d.h * d.w, o * d.h * d.w);
+        let mut dw = vec![0.0f32; o * c * TAPS];
+        let mut dx = need_dx.then(|| Vec::with_capacity(d.b * in_len));
+        let mut xp = scratch(c * plane);
+        let mut gs = scratch(o * span);
+        let mut dxp = scratch(if need_dx { c * plane } else { 0 });
+        for bi in 0..d.b {
+            pad(&x[bi * in_len..(bi + 1) * in_len], c, d, &mut xp);
+            to_span(&grad[bi * out_len..(bi + 1) * out_len], o, d, &mut gs);
+            if need_dx {
+                // Tap 0's run is [0, L) of each plane and is overwritten below; the rest
+                // starts at 0 for the other taps to add into.
+                for ch in 0..c {
+                    dxp[ch * plane + span..(ch + 1) * plane].fill(0.0);
+                }
+            }
+            for k in 0..TAPS {
+                let start = d.tap_start(k);
+                // dW[oc, ch, k] = sum_t g[oc, t] * xp[ch, start + t]: `[o, L] x [L, c]`, into
+                // the weight gradient's tap k (strides c * 9 and 9).
+                gemm(
+                    o,
+                    c,
+                    span,
+                    &mut dw,
+                    (k, c * TAPS, TAPS),
+                    bi > 0,
+                    View::new(&gs, 0, span, 1),
+                    View::new(&xp, start, 1, plane),
+                );
+                if need_dx {
+                    // dxp[ch, start + t] += sum_oc w[oc, ch, k] * g[oc, t]: `[c, o] x [o, L]`.
+                    gemm(
+                        c,
+                        span,
+                        o,
+                        &mut dxp,
+                        (start, plane, 1),
+                        k > 0,
+                        View::new(weight, k, TAPS, c * TAPS),
+                        View::new(&gs, 0, span, 1),
+                    );
+                }
+            }
+            if let Some(dx) = dx.as_mut() {
+                gather(&dxp, c, plane, d.wp() + 1, d, dx);
+            }
+        }
+        release(dxp);
+        release(gs);
+        release(xp);
+        (dx, dw)
+    }
+}
+
+impl Conv3x3Backend for Flex {
+    fn occ_conv3x3(x: FlexTensor, weight: FlexTensor, dims: ConvDims) -> FlexTensor {
+        flex_forward::<Conv3x3>(&x, &weight, dims)
     }
 }
 
@@ -162,28 +361,13 @@ impl<C: CheckpointStrategy> Conv3x3Backend for Autodiff<Flex, C> {
         weight: FloatTensor<Self>,
         dims: ConvDims,
     ) -> FloatTensor<Self> {
-        match Conv3x3Backward
-            .prepare::<C>([x.node(), weight.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(prep) => {
-                let (x, weight) = (x.primitive().clone(), weight.primitive().clone());
-                let y = Flex::occ_conv3x3(x.clone(), weight.clone(), dims);
-                prep.finish((x, weight, dims), y)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(Flex::occ_conv3x3(
-                x.into_primitive(),
-                weight.into_primitive(),
-                dims,
-            )),
-        }
+        autodiff_forward::<Conv3x3, C>(x, weight, dims)
     }
 }
 
 /// A strided matrix view: element `(r, col)` is `data[offset + r * rs + col * cs]`.
 #[derive(Clone, Copy)]
-struct View<'a> {
+pub(crate) struct View<'a> {
     data: &'a [f32],
     offset: usize,
     rs: usize,
@@ -191,7 +375,7 @@ struct View<'a> {
 }
 
 impl<'a> View<'a> {
-    fn new(data: &'a [f32], offset: usize, rs: usize, cs: usize) -> Self {
+    pub(crate) fn new(data: &'a [f32], offset: usize, rs: usize, cs: usize) -> Self {
         Self {
             data,
             offset,
@@ -210,7 +394,7 @@ impl<'a> View<'a> {
 /// `(dst_rs, dst_cs)`; accumulates when `accumulate`, overwrites otherwise. The products
 /// are the `gemm` crate's (burn-flex's own), threaded like burn-flex's matmul.
 #[allow(clippy::too_many_arguments)]
-fn gemm(
+pub(crate) fn gemm(
     m: usize,
     n: usize,
     k: usize,
@@ -286,7 +470,7 @@ thread_local! {
 /// A buffer of `len` values from this thread's scratch, **with stale contents**: every
 /// caller writes each value before it reads it. Taken out of the pool, not borrowed, so a
 /// nested call (rayon may run another job on this thread inside a product) takes another.
-fn scratch(len: usize) -> Vec<f32> {
+pub(crate) fn scratch(len: usize) -> Vec<f32> {
     let mut buf = SCRATCH
         .with(|pool| {
             let mut pool = pool.borrow_mut();
@@ -304,7 +488,7 @@ fn scratch(len: usize) -> Vec<f32> {
 }
 
 /// Returns a buffer to this thread's scratch (at most a few are kept).
-fn release(buf: Vec<f32>) {
+pub(crate) fn release(buf: Vec<f32>) {
     SCRATCH.with(|pool| {
         let mut pool = pool.borrow_mut();
         if pool.len() < SCRATCH_BUFFERS {
@@ -361,142 +545,6 @@ fn gather(s: &[f32], ch: usize, stride: usize, start: usize, d: ConvDims, out: &
     }
 }
 
-/// The forward: `y [b, o, h, w]`.
-fn forward(x: &[f32], weight: &[f32], d: ConvDims) -> Vec<f32> {
-    let (c, o, span, plane) = (d.c, d.o, d.span(), d.plane());
-    let in_len = c * d.h * d.w;
-    let mut y = Vec::with_capacity(d.b * o * d.h * d.w);
-    let mut xp = scratch(c * plane);
-    let mut ys = scratch(o * span);
-    for bi in 0..d.b {
-        pad(&x[bi * in_len..(bi + 1) * in_len], c, d, &mut xp);
-        if o >= c {
-            // im2col row c * 9 + k is the padded channel c's run from tap k's start, so the
-            // weight `[o, c, 3, 3]` is the left factor as stored.
-            let mut cols = scratch(c * TAPS * span);
-            for ch in 0..c {
-                for k in 0..TAPS {
-                    let src = ch * plane + d.tap_start(k);
-                    let dst = (ch * TAPS + k) * span;
-                    cols[dst..dst + span].copy_from_slice(&xp[src..src + span]);
-                }
-            }
-            gemm(
-                o,
-                span,
-                c * TAPS,
-                &mut ys,
-                (0, span, 1),
-                false,
-                View::new(weight, 0, c * TAPS, 1),
-                View::new(&cols, 0, span, 1),
-            );
-            release(cols);
-        } else {
-            // Row k * o + oc of the taps' product is output channel oc's tap k over the
-            // whole padded plane; the output adds the nine at their offsets.
-            let mut taps = vec![0.0f32; TAPS * o * c];
-            for oc in 0..o {
-                for ch in 0..c {
-                    for k in 0..TAPS {
-                        taps[(k * o + oc) * c + ch] = weight[(oc * c + ch) * TAPS + k];
-                    }
-                }
-            }
-            let mut z = scratch(TAPS * o * plane);
-            gemm(
-                TAPS * o,
-                plane,
-                c,
-                &mut z,
-                (0, plane, 1),
-                false,
-                View::new(&taps, 0, c, 1),
-                View::new(&xp, 0, plane, 1),
-            );
-            for oc in 0..o {
-                let acc = &mut ys[oc * span..(oc + 1) * span];
-                acc.copy_from_slice(&z[oc * plane..][..span]);
-                for k in 1..TAPS {
-                    let src = &z[(k * o + oc) * plane + d.tap_start(k)..][..span];
-                    for (a, v) in acc.iter_mut().zip(src) {
-                        *a += v;
-                    }
-                }
-            }
-            release(z);
-        }
-        gather(&ys, o, span, 0, d, &mut y);
-    }
-    release(ys);
-    release(xp);
-    y
-}
-
-/// The backward of [`forward`] for the output gradient `grad [b, o, h, w]`: the input
-/// gradient `[b, c, h, w]` (only when `need_dx`) and the weight gradient `[o, c, 3, 3]`.
-fn backward(
-    x: &[f32],
-    weight: &[f32],
-    grad: &[f32],
-    d: ConvDims,
-    need_dx: bool,
-) -> (Option<Vec<f32>>, Vec<f32>) {
-    let (c, o, span, plane) = (d.c, d.o, d.span(), d.plane());
-    let (in_len, out_len) = (c * d.h * d.w, o * d.h * d.w);
-    let mut dw = vec![0.0f32; o * c * TAPS];
-    let mut dx = need_dx.then(|| Vec::with_capacity(d.b * in_len));
-    let mut xp = scratch(c * plane);
-    let mut gs = scratch(o * span);
-    let mut dxp = scratch(if need_dx { c * plane } else { 0 });
-    for bi in 0..d.b {
-        pad(&x[bi * in_len..(bi + 1) * in_len], c, d, &mut xp);
-        to_span(&grad[bi * out_len..(bi + 1) * out_len], o, d, &mut gs);
-        if need_dx {
-            // Tap 0's run is [0, L) of each plane and is overwritten below; the rest
-            // starts at 0 for the other taps to add into.
-            for ch in 0..c {
-                dxp[ch * plane + span..(ch + 1) * plane].fill(0.0);
-            }
-        }
-        for k in 0..TAPS {
-            let start = d.tap_start(k);
-            // dW[oc, ch, k] = sum_t g[oc, t] * xp[ch, start + t]: `[o, L] x [L, c]`, into
-            // the weight gradient's tap k (strides c * 9 and 9).
-            gemm(
-                o,
-                c,
-                span,
-                &mut dw,
-                (k, c * TAPS, TAPS),
-                bi > 0,
-                View::new(&gs, 0, span, 1),
-                View::new(&xp, start, 1, plane),
-            );
-            if need_dx {
-                // dxp[ch, start + t] += sum_oc w[oc, ch, k] * g[oc, t]: `[c, o] x [o, L]`.
-                gemm(
-                    c,
-                    span,
-                    o,
-                    &mut dxp,
-                    (start, plane, 1),
-                    k > 0,
-                    View::new(weight, k, TAPS, c * TAPS),
-                    View::new(&gs, 0, span, 1),
-                );
-            }
-        }
-        if let Some(dx) = dx.as_mut() {
-            gather(&dxp, c, plane, d.wp() + 1, d, dx);
-        }
-    }
-    release(dxp);
-    release(gs);
-    release(xp);
-    (dx, dw)
-}
-
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -540,7 +588,7 @@ mod tests {
         let x = random(d.b * d.c * d.h * d.w, 1);
         let w = random(d.o * d.c * 9, 2);
         let g = random(d.b * d.o * d.h * d.w, 3);
-        let y = forward(&x, &w, d);
+        let y = Conv3x3::forward(&x, &w, d);
         let want = direct(&x, &w, d);
         for (i, (a, b)) in y.iter().zip(&want).enumerate() {
             assert!(
@@ -548,7 +596,7 @@ mod tests {
                 "y[{i}] {a} vs {b} ({d:?})"
             );
         }
-        let (dx, dw) = backward(&x, &w, &g, d, true);
+        let (dx, dw) = Conv3x3::backward(&x, &w, &g, d, true);
         let dx = dx.unwrap();
         let dot = |a: &[f32], b: &[f64]| a.iter().zip(b).map(|(p, q)| f64::from(*p) * q).sum();
         let v = random(w.len(), 4);
@@ -565,7 +613,7 @@ mod tests {
             (lhs_x - rhs_x).abs() < 1e-3 * rhs_x.abs().max(1.0),
             "dx {lhs_x} vs {rhs_x}"
         );
-        let (none, dw2) = backward(&x, &w, &g, d, false);
+        let (none, dw2) = Conv3x3::backward(&x, &w, &g, d, false);
         assert!(none.is_none());
         assert_eq!(dw, dw2, "the weight gradient does not depend on need_dx");
     }

@@ -73,6 +73,16 @@ pub(crate) fn bn_relu_training(bn: &burn::nn::BatchNorm, x: Tensor<4>) -> Tensor
     }
 }
 
+/// A training 2x2 transposed convolution on the current path ([`crate::up2x2::up2x2`] or
+/// [`up2x2`]).
+pub(crate) fn up2x2_training(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
+    if path() == ConvPath::Fused {
+        crate::up2x2::up2x2(x, weight)
+    } else {
+        up2x2(x, weight)
+    }
+}
+
 /// A training 3x3 convolution on the current path ([`crate::conv3x3::conv3x3`] or
 /// [`conv3x3`]).
 pub(crate) fn conv3x3_training(x: Tensor<4>, weight: Tensor<4>) -> Tensor<4> {
@@ -318,6 +328,22 @@ pub(crate) mod tests {
             grads_of.push(gw.into_data().try_to_vec::<f32>().unwrap());
         }
         close(&grads_of[1], &grads_of[0], "weight gradient");
+    }
+
+    #[test]
+    fn the_fused_up2x2_matches_burns_transposed_conv() {
+        let mut conv = ConvTranspose2dConfig::new([6, 3], [2, 2])
+            .with_stride([2, 2])
+            .with_bias(false)
+            .init(&train_device());
+        conv.weight = Param::from_tensor(tensor([6, 3, 2, 2], 12));
+        let w = conv.weight.clone();
+        check(
+            [2, 6, 3, 5],
+            |x| conv.forward(x),
+            |x| crate::up2x2::up2x2(x, w.val()),
+            &conv.weight,
+        );
     }
 
     #[test]

@@ -23,6 +23,7 @@ mod export;
 pub mod gemm;
 mod net;
 mod train;
+pub mod up2x2;
 
 use std::path::PathBuf;
 

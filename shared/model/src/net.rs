@@ -85,7 +85,7 @@ impl UpBnRelu {
     fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let weight = self.conv.weight.val();
         if gemm::applies(&weight) {
-            gemm::bn_relu_training(&self.bn, gemm::up2x2(x, weight))
+            gemm::bn_relu_training(&self.bn, gemm::up2x2_training(x, weight))
         } else {
             relu(self.bn.forward(self.conv.forward(x)))
         }
