@@ -5,20 +5,26 @@
 # number of epochs is chosen on validation only. Writes OUT_DIR/VARIANT_e<K>.onnx,
 # VARIANT_e<K>_cal.onnx, eval_val_VARIANT_e<K>.json and a line per epoch in
 # OUT_DIR/VARIANT_epochs.txt (uncalibrated mean BCE, F1, AP, abs-rel; calibrated mean F1).
-# Usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS]
+# Usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO]
 #   VARIANT: ours, ff, il, or prior (ours with the forecaster's --present-prior, as in
 #   scripts/train_shipped.sh). The shipped ours.onnx and ff.onnx (RESULTS.md, 2026-12-20) are
 #   `scripts/train_by_epoch.sh runs/epochs ours 5` and `... ff 5`, epoch 5 of each.
+#   LOGS_PER_SCENARIO (default 3, seeds 101-109): training logs per scenario, seeds 101 on;
+#   at most 33, so that they stay below the validation seeds (201-203).
 # Needs the release binaries (`cargo build --release`; OCC_BIN overrides target/release).
 # The logs are scripts/shipped_logs.sh's (the test logs are made too, never evaluated here).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-out=${1:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS]}
-variant=${2:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS]}
+out=${1:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO]}
+variant=${2:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO]}
 max_epochs=${3:-5}
 seconds=${4:-20}
 occ="${OCC_BIN:-target/release}/occ"
-per_scenario=3
+per_scenario=${5:-3}
+if [ "$per_scenario" -lt 1 ] || [ "$per_scenario" -gt 33 ]; then
+    echo "LOGS_PER_SCENARIO must be 1 to 33 (training seeds stay below 201)" >&2
+    exit 2
+fi
 # shellcheck source=scripts/shipped_logs.sh
 source scripts/shipped_logs.sh
 
