@@ -86,9 +86,10 @@ pub struct TrainArgs {
     /// and the exported model; the gradients the graph wires make the difference).
     #[arg(long, default_value = "ours", value_parser = parse_variant)]
     pub variant: occ_model::Variant,
-    /// The training forward's convolutions: fused (each 3x3 convolution one op with its
-    /// own backward), gemm (matrix products of burn ops) or burn (burn's conv modules; the
-    /// slowest), for timing one against another (`occ_model::gemm::ConvPath`).
+    /// The training forward's layers: fused (3x3 and transposed convolutions, batch
+    /// norm with ReLU, each one op with its own backward), gemm (matrix products of burn
+    /// ops) or burn (burn's conv modules; the slowest), for timing one against another
+    /// (`occ_model::gemm::ConvPath`).
     #[arg(long, default_value = "fused", value_parser = ["fused", "gemm", "burn"])]
     pub train_conv: String,
     /// occ's option beyond the paper: the read-outs also see the input voxels and start

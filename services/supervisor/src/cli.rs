@@ -416,9 +416,9 @@ pub struct TrainBenchArgs {
     /// Timed samples (after one untimed warm-up).
     #[arg(long, default_value_t = 10)]
     pub iters: usize,
-    /// Convolutions of the training forward: fused (each 3x3 convolution one op with its
-    /// own backward), gemm (matrix products of burn ops) or burn (burn's own conv modules),
-    /// to time one against another.
+    /// Layers of the training forward: fused (3x3 and transposed convolutions, batch
+    /// norm with ReLU, each one op with its own backward), gemm (matrix products of burn
+    /// ops) or burn (burn's own conv modules), to time one against another.
     #[arg(long, default_value = "fused")]
     pub conv: String,
     /// Threads of the CPU backend's pool.

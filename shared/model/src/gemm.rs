@@ -19,8 +19,10 @@ use burn::tensor::Tensor;
 /// the forecaster's `--train-conv`), so that one can be timed against another.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ConvPath {
-    /// The 3x3 convolutions as one op each with a handwritten backward
-    /// ([`crate::conv3x3`]); the others as matrix products of burn ops. The default.
+    /// The 3x3 convolutions, batch norm with its ReLU and the 2x2 transposed
+    /// convolutions as one op each with a handwritten backward ([`crate::conv3x3`],
+    /// [`crate::bn_relu`], [`crate::up2x2`]); the 1x1 read-outs as matrix products of burn
+    /// ops. The default.
     Fused,
     /// Every convolution as matrix products of burn ops (this module), burn's backward.
     Gemm,
