@@ -32,7 +32,7 @@ use burn::nn::BatchNorm;
 use burn::tensor::activation::relu;
 use burn::tensor::{DType, Tensor, TensorData};
 
-use crate::conv3x3::values;
+use crate::conv3x3::{flex, values};
 
 /// `[b, c, h, w]` of a batch-norm input.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -115,10 +115,6 @@ pub trait BnReluBackend: Backend {
         stats: FloatTensor<Self>,
         dims: BnDims,
     ) -> FloatTensor<Self>;
-}
-
-fn flex(values: Vec<f32>, shape: &[usize]) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, shape.to_vec()))
 }
 
 impl BnReluBackend for Flex {

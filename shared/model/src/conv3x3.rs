@@ -119,8 +119,9 @@ pub(crate) fn values(t: &FlexTensor) -> std::borrow::Cow<'_, [f32]> {
     }
 }
 
-pub(crate) fn flex(values: Vec<f32>, shape: [usize; 4]) -> FlexTensor {
-    FlexTensor::from_data(TensorData::new(values, shape))
+/// A contiguous Flex tensor of `values` in `shape`.
+pub(crate) fn flex(values: Vec<f32>, shape: &[usize]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape.to_vec()))
 }
 
 /// A layer op of an input and a weight, computed on f32 slices: what [`OpBackward`],
@@ -148,7 +149,7 @@ pub(crate) fn flex_forward<K: WeightOp>(
     weight: &FlexTensor,
     d: K::Dims,
 ) -> FlexTensor {
-    flex(K::forward(&values(x), &values(weight), d), K::shapes(d)[2])
+    flex(K::forward(&values(x), &values(weight), d), &K::shapes(d)[2])
 }
 
 /// The backward step of a [`WeightOp`].
@@ -171,10 +172,10 @@ impl<K: WeightOp> Backward<Flex, 2> for OpBackward<K> {
             node_x.is_some(),
         );
         if let (Some(node), Some(dx)) = (node_x, dx) {
-            grads.register::<Flex>(node.id, flex(dx, x_shape));
+            grads.register::<Flex>(node.id, flex(dx, &x_shape));
         }
         if let Some(node) = node_w {
-            grads.register::<Flex>(node.id, flex(dw, w_shape));
+            grads.register::<Flex>(node.id, flex(dw, &w_shape));
         }
     }
 }
