@@ -4,7 +4,7 @@
 Usage: scripts/plan_figure.py OUT.png SCALE FIGURE.png...
 Each FIGURE is an `occ eval` figure of the cpu grid (160 x 256 cells per panel); its
 bottom-left panel shows the plan (green), the expert (magenta), the oracle candidate (cyan)
-and the constant-speed-and-curvature prior (grey) over the last horizon's forecast. The
+and the planner's prior (grey; constant speed or constant acceleration, as the scorer ran) over the last horizon's forecast. The
 panel's forward half (the ego at the bottom edge) is cut out, scaled by SCALE and the
 panels are written next to each other. Standard library only (zlib PNG, 8-bit RGB).
 """

@@ -54,7 +54,7 @@ def main() -> None:
             if "model" in rows:
                 plan_row(m, rows["model"][part])
                 refs = rows
-        for name in ["constant", "oracle", "oracle_turns"]:
+        for name in ["constant", "constant_accel", "oracle", "oracle_turns"]:
             if refs and name in refs and refs[name][part]["samples"] > 0:
                 plan_row(name, refs[name][part])
     print()

@@ -3,24 +3,28 @@
 # training logs as scripts/train_shipped.sh), and after every epoch evaluates the model on
 # the validation logs and calibrates its thresholds there (`occ calibrate`), so that the
 # number of epochs is chosen on validation only. Writes OUT_DIR/VARIANT_e<K>.onnx,
-# VARIANT_e<K>_cal.onnx, eval_val_VARIANT_e<K>.json and a line per epoch in
+# VARIANT_e<K>_cal.onnx, the trainer's checkpoint VARIANT_e<K>.safetensors (and .adam),
+# eval_val_VARIANT_e<K>.json and a line per epoch in
 # OUT_DIR/VARIANT_epochs.txt (uncalibrated mean BCE, F1, AP, abs-rel; calibrated mean F1).
-# Usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO]
+# Usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO] [LR_DECAY_EVERY]
 #   VARIANT: ours, ff, il, or prior (ours with the forecaster's --present-prior, as in
 #   scripts/train_shipped.sh). The shipped ours.onnx and ff.onnx (RESULTS.md, 2026-12-20) are
 #   `scripts/train_by_epoch.sh runs/epochs ours 5` and `... ff 5`, epoch 5 of each.
 #   LOGS_PER_SCENARIO (default 3, seeds 101-109): training logs per scenario, seeds 101 on;
 #   at most 33, so that they stay below the validation seeds (201-203).
+#   LR_DECAY_EVERY (default 5, deploy/train.toml's schedule): epochs between the learning
+#   rate's divisions by 10 (the forecaster's --lr-decay-every).
 # Needs the release binaries (`cargo build --release`; OCC_BIN overrides target/release).
 # The logs are scripts/shipped_logs.sh's (the test logs are made too, never evaluated here).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-out=${1:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO]}
-variant=${2:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO]}
+out=${1:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO] [LR_DECAY_EVERY]}
+variant=${2:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO] [LR_DECAY_EVERY]}
 max_epochs=${3:-5}
 seconds=${4:-20}
 occ="${OCC_BIN:-target/release}/occ"
 per_scenario=${5:-3}
+decay_every=${6:-5}
 if [ "$per_scenario" -lt 1 ] || [ "$per_scenario" -gt 33 ]; then
     echo "LOGS_PER_SCENARIO must be 1 to 33 (training seeds stay below 201)" >&2
     exit 2
@@ -32,6 +36,11 @@ graph="$out/train_$variant.toml"
 method=$variant
 extra=""
 if [ "$variant" = prior ]; then method=ours; extra=', "--present-prior"'; fi
+if ! [[ "$decay_every" =~ ^[0-9]+$ ]]; then
+    echo "LR_DECAY_EVERY must be a whole number of epochs (0: never)" >&2
+    exit 2
+fi
+extra="$extra, \"--lr-decay-every\", \"$decay_every\""
 sed -e "s/^backend = \"trainable\"/backend = \"trainable\"\nvariant = \"$method\"/" \
     -e "s/prefix = \"occ_train_\"/prefix = \"occ_train_${variant}_epochs_\"/" \
     -e "s/\"--lr\", \"\([0-9.e-]*\)\"\]/\"--lr\", \"\1\"$extra]/" \
@@ -44,6 +53,8 @@ for e in $(seq 1 "$max_epochs"); do
         "$occ" train "$graph" "${train_logs[@]}" --out "$out/$variant" --epochs 1 "${resume[@]}" \
             > "$out/${variant}_train_e$e.txt"
         cp "$out/$variant/model.onnx" "$model"
+        cp "$out/$variant/checkpoint.safetensors" "$out/${variant}_e$e.safetensors"
+        cp "$out/$variant/checkpoint.safetensors.adam" "$out/${variant}_e$e.safetensors.adam"
     fi
     json="$out/eval_val_${variant}_e$e.json"
     [ -f "$json" ] || "$occ" eval deploy/replay.toml --model "$model" "${val_logs[@]}" \

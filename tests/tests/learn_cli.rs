@@ -257,11 +257,20 @@ fn eval_reports_the_papers_metrics_with_figures_and_a_recording() {
         .iter()
         .map(|row| row["name"].as_str().unwrap())
         .collect();
-    assert_eq!(names, ["model", "constant", "oracle", "oracle_turns"]);
+    assert_eq!(
+        names,
+        [
+            "model",
+            "constant",
+            "constant_accel",
+            "oracle",
+            "oracle_turns"
+        ]
+    );
     // the candidates cover the expert (the oracle), and persistence's cost is flat on the
     // free road, so its plans are the prior (the constant row)
     let l2 = |row: &serde_json::Value, h: usize| row["on_grid"]["l2_m"][h].as_f64().unwrap();
-    assert!(l2(&rows[2], 2) < 0.5, "{r}");
+    assert!(l2(&rows[3], 2) < 0.5, "{r}");
     for h in 0..3 {
         assert!((l2(&rows[0], h) - l2(&rows[1], h)).abs() < 0.05, "{r}");
     }

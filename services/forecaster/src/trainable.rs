@@ -64,9 +64,12 @@ pub struct TrainArgs {
     /// Frames whose gradients make one Adam step (the batch).
     #[arg(long, default_value_t = 8)]
     pub accumulate: usize,
-    /// Learning rate of epoch 0 (divided by 10 every 5 epochs).
+    /// Learning rate of epoch 0 (divided by 10 every `--lr-decay-every` epochs).
     #[arg(long, default_value_t = 5e-4)]
     pub lr: f64,
+    /// Epochs between the learning rate's divisions by 10 (0: never divided).
+    #[arg(long, default_value_t = 5)]
+    pub lr_decay_every: usize,
     /// The epoch, for the learning-rate schedule.
     #[arg(long, default_value_t = 0)]
     pub epoch: usize,
@@ -300,6 +303,7 @@ impl TrainableBackend {
         }
         let train = TrainConfig {
             lr: args.lr,
+            lr_decay_every_epochs: args.lr_decay_every,
             accumulate: args.accumulate,
             seed: args.seed,
             ..TrainConfig::default()

@@ -6,9 +6,8 @@ use std::collections::BTreeMap;
 use occ_geom::{Grid, Pose};
 use occ_plan::{
     Bank, Candidates, CostDims, CostSource, EgoState, Footprint, FootprintReach, Margin,
-    PRIOR_WEIGHT_PER_M, PlanError, Prior, Sampler, SamplerConfig, Trajectory, Waypoint,
-    constant_state_trajectory, ego_state_from_poses, expert_trajectory, horizon_stamps_s,
-    max_margin_loss,
+    PRIOR_WEIGHT_PER_M, PlanError, Prior, PriorModel, Sampler, SamplerConfig, Trajectory, Waypoint,
+    ego_state_from_poses, expert_trajectory, horizon_stamps_s, max_margin_loss, prior_trajectory,
 };
 
 pub use occ_plan::{MAX_POSE_SPAN_NS, frame_seed};
@@ -164,10 +163,13 @@ pub struct ScorerConfig {
     pub pose_history: usize,
     /// The cost the candidates are scored on.
     pub cost: PlanCost,
-    /// Weight of the tie-breaking prior toward the constant-speed-and-curvature trajectory,
-    /// cost per metre per waypoint ([`occ_plan::Prior`]); 0 turns it off (ties then go to the
-    /// lowest index, candidate 0, which the sampler makes the prior itself).
+    /// Weight of the tie-breaking prior toward the prior's trajectory, cost per metre per
+    /// waypoint ([`occ_plan::Prior`]); 0 turns it off (ties then go to the lowest index,
+    /// candidate 0, which the sampler makes the prior itself).
     pub prior_weight_per_m: f64,
+    /// The prior's motion model: constant speed and curvature (the default) or constant
+    /// acceleration and curvature.
+    pub prior_model: PriorModel,
 }
 
 impl Default for ScorerConfig {
@@ -180,6 +182,7 @@ impl Default for ScorerConfig {
             pose_history: POSE_HISTORY,
             cost: PlanCost::Heads,
             prior_weight_per_m: PRIOR_WEIGHT_PER_M,
+            prior_model: PriorModel::ConstantSpeed,
         }
     }
 }
@@ -365,6 +368,7 @@ pub struct Scorer {
     scores: Vec<f64>,
     cost: PlanCost,
     prior_weight_per_m: f64,
+    prior_model: PriorModel,
     prior: Trajectory,
     /// The footprint's reading on the grid (used by [`PlanCost::Footprint`]).
     reach: FootprintReach,
@@ -438,7 +442,10 @@ impl Scorer {
             candidates: Candidates::with_capacity(stamps_s.clone(), capacity),
             stamps_s,
             source: config.candidates,
-            sampler: Sampler::new(SamplerConfig::default())?,
+            sampler: Sampler::new(SamplerConfig {
+                prior_model: config.prior_model,
+                ..SamplerConfig::default()
+            })?,
             seed: config.seed,
             poses: BTreeMap::new(),
             pose_history: config.pose_history,
@@ -446,6 +453,7 @@ impl Scorer {
             scores: Vec::with_capacity(capacity),
             cost: config.cost,
             prior_weight_per_m: config.prior_weight_per_m,
+            prior_model: config.prior_model,
             prior: Vec::new(),
             reach,
             dilated: Vec::new(),
@@ -647,7 +655,7 @@ impl Scorer {
             )?,
             CandidateSource::Bank(bank) => self.candidates = bank.candidates(&ego.state, seed)?,
         }
-        self.prior = constant_state_trajectory(&ego.state, &self.stamps_s);
+        self.prior = prior_trajectory(self.prior_model, &ego.state, &self.stamps_s);
         let prior = Prior {
             reference: &self.prior,
             weight_per_m: self.prior_weight_per_m,

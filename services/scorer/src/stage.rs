@@ -45,7 +45,7 @@ use occ_clock::Stopwatch;
 use occ_geom::Grid;
 use occ_graph::{DEFAULT_MAX_POINTS, MessageType};
 use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
-use occ_plan::{Bank, Candidates, PRIOR_WEIGHT_PER_M, Trajectory};
+use occ_plan::{Bank, Candidates, PRIOR_WEIGHT_PER_M, PriorModel, Trajectory};
 use occ_stage::edges::{
     DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, grid_edge_spec, sweep_spec_depth,
 };
@@ -128,6 +128,10 @@ pub struct ScorerArgs {
     /// per metre per waypoint (0: off).
     #[arg(long, default_value_t = PRIOR_WEIGHT_PER_M)]
     pub prior_weight: f64,
+    /// The prior's motion model: `constant-speed` (keep the current speed and curvature) or
+    /// `constant-accel` (keep the current acceleration and curvature too).
+    #[arg(long, default_value_t = PriorModel::ConstantSpeed)]
+    pub prior: PriorModel,
     /// Where the occupancy term is read: `cell`, the cell under each waypoint (the paper's
     /// cost), or `footprint`, the most occupied cell under the ego's footprint posed at the
     /// waypoint (`occ_plan::FootprintReach`). IL reads no occupancy either way.
@@ -152,6 +156,7 @@ impl Default for ScorerArgs {
             lead_sweeps: None,
             variant: "ours".into(),
             prior_weight: PRIOR_WEIGHT_PER_M,
+            prior: PriorModel::ConstantSpeed,
             occupancy_read: "cell".into(),
             ego_box: None,
         }
@@ -196,6 +201,7 @@ impl ScorerArgs {
             pose_history,
             cost: PlanCost::of(&self.variant, &self.occupancy_read),
             prior_weight_per_m: self.prior_weight,
+            prior_model: self.prior,
         })
     }
 }

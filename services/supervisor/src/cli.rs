@@ -193,6 +193,11 @@ pub struct EvalArgs {
     /// else the scorer's default.
     #[arg(long)]
     pub prior_weight: Option<f64>,
+    /// The planner's prior (the scorer's `--prior`): `constant-speed`, keeping the current
+    /// speed and curvature, or `constant-accel`, keeping the current acceleration too.
+    /// Default: the graph file's scorer `args`, else `constant-speed`.
+    #[arg(long)]
+    pub prior: Option<occ_plan::PriorModel>,
     /// Keep the recording (forecasts and ground-truth freespace as foxglove.Grid, plans,
     /// metrics) here; with several logs, FILE_<k>.mcap per log.
     #[arg(long)]

@@ -121,6 +121,38 @@ fn set_prior_weight(
         .transpose()
 }
 
+/// Sets `--prior` on every scorer node of `graph` when `model` is given, and returns the
+/// prior the scorers run with (the graph file's `--prior`, else the scorer's default).
+fn set_prior_model(
+    graph: &mut occ_graph::Graph,
+    model: Option<occ_plan::PriorModel>,
+) -> anyhow::Result<occ_plan::PriorModel> {
+    const FLAG: &str = "--prior";
+    let scorers: Vec<String> = graph
+        .nodes()
+        .iter()
+        .filter(|n| n.kind == NodeKind::Scorer)
+        .map(|n| n.name.clone())
+        .collect();
+    if let Some(m) = model {
+        for name in &scorers {
+            graph.set_node_flag(name, FLAG, m.name());
+        }
+        return Ok(m);
+    }
+    let named = graph
+        .nodes()
+        .iter()
+        .filter(|n| n.kind == NodeKind::Scorer)
+        .find_map(|n| n.flag_value(FLAG));
+    match named {
+        Some(v) => v
+            .parse()
+            .map_err(|e| anyhow::anyhow!("the scorer's {FLAG} in the graph file: {e}")),
+        None => Ok(occ_plan::PriorModel::default()),
+    }
+}
+
 /// The variant an ONNX model says it is (`occ.variant` in its metadata), if any.
 pub(crate) fn stored_variant(path: &Path) -> anyhow::Result<Option<Variant>> {
     Ok(occ_onnx::read_metadata(path)?
@@ -489,6 +521,9 @@ pub struct EvalReport {
     /// The planner's prior weight (`--prior-weight`, else the graph file's scorer `args`,
     /// else the scorer's default).
     pub prior_weight_per_m: f64,
+    /// The planner's prior (`--prior`, else the graph file's scorer `args`, else
+    /// `constant-speed`).
+    pub prior: String,
     /// The logs, in order.
     pub logs: Vec<String>,
     /// Forecasts the critic evaluated (all logs).
@@ -562,13 +597,14 @@ impl EvalReport {
         }
         let m = |k: &str| f(self.mean.get(k).copied().flatten());
         s.push_str(&format!(
-            "{:>10}  {:>7}  {:>7}  {:>7}  {:>7}\n\nplanning (ALGORITHMS.md §7), {} plans, prior weight {}\n{}",
+            "{:>10}  {:>7}  {:>7}  {:>7}  {:>7}\n\nplanning (ALGORITHMS.md §7), {} plans, prior {} with weight {}\n{}",
             "mean",
             m("bce"),
             m("f1"),
             m("ap"),
             m("abs_rel"),
             self.planning.samples + self.planning_rows.expert_off_grid,
+            self.prior,
             self.prior_weight_per_m,
             self.planning_rows.table()
         ));
@@ -653,6 +689,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
     }
     crate::graph_run::fit_max_points(&mut base, &readers);
     let prior_weight_per_m = set_prior_weight(&mut base, args.prior_weight)?;
+    let prior = set_prior_model(&mut base, args.prior)?;
     let grid = base.grid().clone();
     let horizons_ms: Vec<u32> = grid
         .config()
@@ -779,6 +816,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
         model: model.label.clone(),
         variant: model.variant.name().to_string(),
         prior_weight_per_m: prior_weight_per_m.unwrap_or(occ_plan::PRIOR_WEIGHT_PER_M),
+        prior: prior.name().to_string(),
         logs: logs.iter().map(|l| l.display().to_string()).collect(),
         forecasts_evaluated: evaluated,
         forecasts_lost: runs.iter().map(|r| r.forecasts_lost).sum(),
@@ -931,6 +969,37 @@ mod tests {
     }
 
     use super::*;
+
+    #[test]
+    fn the_prior_comes_from_the_flag_else_the_graph_file_and_a_wrong_one_is_an_error() {
+        use occ_plan::PriorModel;
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/replay.toml");
+        let text = std::fs::read_to_string(&path).unwrap();
+        let mut graph = occ_graph::parse(&path, &text).unwrap();
+        // deploy/replay.toml names the prior chosen on validation
+        assert_eq!(
+            set_prior_model(&mut graph, None).unwrap(),
+            PriorModel::ConstantAccel
+        );
+        assert_eq!(
+            crate::plan_rows::ScorerDraw::of_graph(&graph).unwrap().prior,
+            PriorModel::ConstantAccel
+        );
+        // the flag overrides it on the scorer, and the oracle's draw follows
+        assert_eq!(
+            set_prior_model(&mut graph, Some(PriorModel::ConstantSpeed)).unwrap(),
+            PriorModel::ConstantSpeed
+        );
+        assert_eq!(
+            crate::plan_rows::ScorerDraw::of_graph(&graph).unwrap().prior,
+            PriorModel::ConstantSpeed
+        );
+        let bad = text.replace("constant-accel", "constant-jerk");
+        let mut graph = occ_graph::parse(&path, &bad).unwrap();
+        let err = set_prior_model(&mut graph, None).unwrap_err().to_string();
+        assert!(err.contains("constant-jerk") && err.contains("--prior"), "{err}");
+        assert!(crate::plan_rows::ScorerDraw::of_graph(&graph).is_err());
+    }
 
     #[test]
     fn records_go_where_asked_with_one_file_per_log() {

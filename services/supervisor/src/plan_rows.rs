@@ -3,8 +3,10 @@
 //! Every recorded plan is scored against the expert (the log's future poses), and beside it
 //! references computed from the log alone:
 //! - **constant**: the ego keeping its current speed and curvature
-//!   ([`occ_plan::constant_state_trajectory`]), the planner's prior and what a flat cost
-//!   plans;
+//!   ([`occ_plan::constant_state_trajectory`]), the planner's default prior and what a flat
+//!   cost plans with it;
+//! - **constant_accel**: the ego keeping its current acceleration and curvature
+//!   ([`occ_plan::constant_accel_spec`]), the scorer's `--prior constant-accel`;
 //! - **oracle**: the candidate nearest the expert (least summed L2 over the horizons) among
 //!   the candidates the scorer drew for that frame: the same sampler, the per-frame seed
 //!   [`occ_plan::frame_seed`] of the scorer's `--seed` and its `--candidates` count, from the
@@ -24,9 +26,9 @@ use occ_geom::{Grid, ObjectBox};
 use occ_graph::{Graph, NodeKind};
 use occ_log::LogReader;
 use occ_plan::{
-    Candidates, CostDims, EgoState, MAX_POSE_SPAN_NS, PlanningMetrics, PlanningReport, Sampler,
-    SamplerConfig, Waypoint, boxes_in_reference, constant_state_trajectory, ego_state_from_poses,
-    expert_trajectory, frame_seed, horizon_stamps_s,
+    Candidates, CostDims, EgoState, MAX_POSE_SPAN_NS, PlanningMetrics, PlanningReport, PriorModel,
+    Sampler, SamplerConfig, Waypoint, boxes_in_reference, ego_state_from_poses, expert_trajectory,
+    frame_seed, horizon_stamps_s, prior_trajectory,
 };
 use serde::Serialize;
 
@@ -35,14 +37,20 @@ const SCORER_DEFAULT_CANDIDATES: usize = 2000;
 
 /// The row names, in table order; `oracle_turns` is the oracle on the frames where the expert
 /// turns by more than [`TURN_RAD`] within 3 s.
-pub(crate) const ROWS: [&str; 4] = ["model", "constant", "oracle", "oracle_turns"];
+pub(crate) const ROWS: [&str; 5] = [
+    "model",
+    "constant",
+    "constant_accel",
+    "oracle",
+    "oracle_turns",
+];
 
 /// A frame is a turn when the expert's heading at the last horizon differs from the present
 /// one by more than this (about 17°).
 pub(crate) const TURN_RAD: f64 = 0.3;
 
-/// A frame's reference trajectories: the constant-state prior and the oracle candidate (none
-/// when the scorer reads a bank).
+/// A frame's reference trajectories: the scorer's prior and the oracle candidate (none when
+/// the scorer reads a bank).
 pub(crate) type References = (Vec<Waypoint>, Option<Vec<Waypoint>>);
 
 /// How the scorer of the graph draws its candidates.
@@ -52,6 +60,8 @@ pub(crate) struct ScorerDraw {
     pub count: Option<usize>,
     /// Base seed.
     pub seed: u64,
+    /// The scorer's prior (`--prior`), candidate 0 of its draw.
+    pub prior: PriorModel,
 }
 
 impl ScorerDraw {
@@ -72,9 +82,16 @@ impl ScorerDraw {
         let count = parse("--candidates")?
             .map_or(SCORER_DEFAULT_CANDIDATES, |c| c as usize)
             .max(1);
+        let prior = match node.flag_value("--prior") {
+            Some(v) => v
+                .parse::<PriorModel>()
+                .map_err(|e| anyhow::anyhow!("node {}: --prior: {e}", node.name))?,
+            None => PriorModel::default(),
+        };
         Ok(ScorerDraw {
             count: (!bank).then_some(count),
             seed: parse("--seed")?.unwrap_or(0),
+            prior,
         })
     }
 }
@@ -89,7 +106,7 @@ struct Row {
 /// One row of the report.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct PlanningRow {
-    /// `model`, `constant`, `oracle` or `oracle_turns`.
+    /// `model`, `constant`, `constant_accel`, `oracle` or `oracle_turns`.
     pub name: String,
     /// Frames whose expert stays on the grid at every horizon: the main table.
     pub on_grid: PlanningReport,
@@ -128,7 +145,7 @@ impl PlanningTables {
         let names: &[&'static str] = if draw.count.is_some() {
             &ROWS
         } else {
-            &ROWS[..2]
+            &ROWS[..3]
         };
         let mut rows = Vec::new();
         for &name in names {
@@ -141,10 +158,15 @@ impl PlanningTables {
             ));
         }
         let stamps_s = horizon_stamps_s(grid);
+        let sampler = Sampler::new(SamplerConfig {
+            prior_model: draw.prior,
+            ..SamplerConfig::default()
+        })
+        .context("the scorer's sampler")?;
         Ok(PlanningTables {
             rows,
             draw,
-            sampler: Sampler::new(SamplerConfig::default()).context("the scorer's sampler")?,
+            sampler,
             candidates: Candidates::new(stamps_s.clone()),
             stamps_s,
             expert_off_grid: 0,
@@ -212,7 +234,9 @@ impl PlanningTables {
                 self.without_reference += 1;
                 continue;
             };
-            let (constant, oracle) = self.references(&ego, sweep_id, &expert)?;
+            let (_, oracle) = self.references(&ego, sweep_id, &expert)?;
+            let constant = prior_trajectory(PriorModel::ConstantSpeed, &ego, &self.stamps_s);
+            let accel = prior_trajectory(PriorModel::ConstantAccel, &ego, &self.stamps_s);
             let off_grid = expert
                 .iter()
                 .any(|w| dims.cell_in_grid(w.x_m, w.y_m).is_none());
@@ -224,6 +248,7 @@ impl PlanningTables {
                 let trajectory: &[Waypoint] = match (*name, &oracle) {
                     ("model", _) => plan,
                     ("constant", _) => &constant,
+                    ("constant_accel", _) => &accel,
                     ("oracle", Some(oracle)) => oracle,
                     ("oracle_turns", Some(oracle)) if turn => oracle,
                     _ => continue,
@@ -241,7 +266,7 @@ impl PlanningTables {
         Ok(without)
     }
 
-    /// The constant-state trajectory and the oracle candidate of the plan of `sweep_id` (at
+    /// The scorer's prior trajectory and the oracle candidate of the plan of `sweep_id` (at
     /// `t0_ns`), for a figure; `None` without a pose at `t0_ns`.
     pub fn references_of(
         &mut self,
@@ -257,16 +282,16 @@ impl PlanningTables {
         }
     }
 
-    /// The constant-state trajectory and the oracle candidate of one frame.
+    /// The scorer's prior trajectory and the oracle candidate of one frame.
     fn references(
         &mut self,
         ego: &EgoState,
         sweep_id: u64,
         expert: &[Waypoint],
     ) -> anyhow::Result<References> {
-        let constant = constant_state_trajectory(ego, &self.stamps_s);
+        let prior = prior_trajectory(self.draw.prior, ego, &self.stamps_s);
         let Some(count) = self.draw.count else {
-            return Ok((constant, None));
+            return Ok((prior, None));
         };
         self.sampler
             .sample_into(
@@ -278,7 +303,7 @@ impl PlanningTables {
             )
             .context("drawing the scorer's candidates")?;
         let oracle = oracle_of(&self.candidates, expert);
-        Ok((constant, oracle))
+        Ok((prior, oracle))
     }
 
     /// The report.
@@ -319,7 +344,7 @@ impl PlanningRows {
             |v: Option<f64>, p: usize| v.map_or_else(|| "-".to_string(), |v| format!("{v:.p$}"));
         let mut s = String::new();
         let header = format!(
-            "{:>12}  {:>6}  {:>22}  {:>22}  {:>22}\n",
+            "{:>14}  {:>6}  {:>22}  {:>22}  {:>22}\n",
             "row", "plans", "l2_m at 1 / 2 / 3 s", "point_% at 1 / 2 / 3 s", "box_% at 1 / 2 / 3 s"
         );
         for (title, pick) in [
@@ -339,7 +364,7 @@ impl PlanningRows {
                     v.iter().map(|x| f(*x, p)).collect::<Vec<_>>().join(" / ")
                 };
                 s.push_str(&format!(
-                    "{:>12}  {:>6}  {:>22}  {:>22}  {:>22}\n",
+                    "{:>14}  {:>6}  {:>22}  {:>22}  {:>22}\n",
                     row.name,
                     rep.samples,
                     three(&rep.l2_m, 2),

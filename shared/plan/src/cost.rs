@@ -9,8 +9,9 @@
 //! chosen.
 //!
 //! **The prior** breaks ties toward the ego keeping its speed and curvature: each waypoint
-//! adds `weight · |w[t] - w_prior[t]|₂`, where `w_prior` is the constant-state trajectory
-//! ([`crate::constant_state_spec`], the sampler's candidate 0). It does not depend on the
+//! adds `weight · |w[t] - w_prior[t]|₂`, where `w_prior` is the prior's trajectory
+//! ([`crate::prior_spec`]: by default [`crate::constant_state_spec`], or keeping the
+//! acceleration too; the sampler's candidate 0). It does not depend on the
 //! network, so it adds nothing to the gradient; the max-margin loss adds the same term to
 //! the expert's and the candidates' costs, so the loss and the planner rank alike. With a
 //! flat cost map the plan is the prior itself.

@@ -55,8 +55,9 @@ pub use reach::{FootprintReach, MAX_REACH_POINTS};
 pub use rng::{SplitMix64, frame_seed};
 pub use sampler::{
     ACCEL_WINDOW_MPS2, CIRCLE_LATERAL_ACCEL_MPS2, CLOTHOID_JERK_MPS3, CandidateSpec,
-    SPEED_WINDOW_MPS, Sampler, SamplerConfig, Shape, constant_state_spec,
-    constant_state_trajectory, evaluate_specs, sample_candidates, sample_specs,
+    PRIOR_ACCEL_LIMIT_MPS2, PriorModel, SPEED_WINDOW_MPS, Sampler, SamplerConfig, Shape,
+    constant_accel_spec, constant_state_spec, constant_state_trajectory, evaluate_specs,
+    prior_spec, prior_trajectory, sample_candidates, sample_specs,
 };
 pub use trajectory::{
     Candidates, FINE_STEP_S, Trajectory, Waypoint, check_finite, fine_stamps_s, horizon_stamps_s,

@@ -42,9 +42,10 @@
 //! is outside the paper's 0-15 m/s).
 //!
 //! **The prior candidate** ([`SamplerConfig::prior_first`], occ's default): candidate 0 is
-//! [`constant_state_spec`], the ego keeping its speed and curvature (no draw). It is the
-//! reference of the planner's tie-breaking [`crate::Prior`], so with a flat cost the plan is
-//! this candidate.
+//! the prior's trajectory ([`prior_spec`] of [`SamplerConfig::prior_model`], no draw): by
+//! default [`constant_state_spec`], the ego keeping its speed and curvature, or with
+//! [`PriorModel::ConstantAccel`] keeping its acceleration too. It is the reference of the
+//! planner's tie-breaking [`crate::Prior`], so with a flat cost the plan is this candidate.
 //!
 //! Draws: one SplitMix64 stream seeded with the caller's seed, exactly six uniform draws
 //! per drawn candidate in this order: acceleration, keep-speed coin, speed, shape, clothoid
@@ -88,9 +89,12 @@ pub struct SamplerConfig {
     /// Probability that a clothoid relaxes the ego's curvature instead of tightening it.
     #[serde(default)]
     pub clothoid_relax_prob: f64,
-    /// Candidate 0 is the constant-speed-and-curvature prior ([`constant_state_spec`]).
+    /// Candidate 0 is the prior's trajectory ([`prior_spec`] of `prior_model`).
     #[serde(default)]
     pub prior_first: bool,
+    /// The prior's motion model (candidate 0 with `prior_first`).
+    #[serde(default)]
+    pub prior_model: PriorModel,
     /// Circles: curvature uniform in `κ₀ ± a / max(v₀², 1)` (a window of lateral
     /// acceleration `a` around the ego's curvature, drawn with the clothoid-scale draw, which
     /// a circle does not use); 0 keeps the paper's single circle of curvature κ₀ (at least
@@ -136,6 +140,7 @@ impl SamplerConfig {
             speed_window_mps: 0.0,
             clothoid_relax_prob: 0.0,
             prior_first: false,
+            prior_model: PriorModel::ConstantSpeed,
             circle_lateral_accel_mps2: 0.0,
             clothoid_jerk_mps3: 0.0,
             accel_window_mps2: 0.0,
@@ -342,6 +347,55 @@ impl CandidateSpec {
     }
 }
 
+/// The motion model of the planner's tie-breaking prior (the scorer's and `occ eval`'s
+/// `--prior`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PriorModel {
+    /// The ego keeps its speed and curvature ([`constant_state_spec`]), occ's default.
+    #[default]
+    ConstantSpeed,
+    /// The ego keeps its curvature and its forward acceleration, clamped to
+    /// ±[`PRIOR_ACCEL_LIMIT_MPS2`], until it stops ([`constant_accel_spec`]).
+    ConstantAccel,
+}
+
+impl PriorModel {
+    /// Both models, in the order of [`PriorModel::name`]'s list.
+    pub const ALL: [Self; 2] = [Self::ConstantSpeed, Self::ConstantAccel];
+
+    /// The command-line and report name: `constant-speed` or `constant-accel`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::ConstantSpeed => "constant-speed",
+            Self::ConstantAccel => "constant-accel",
+        }
+    }
+}
+
+impl std::fmt::Display for PriorModel {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for PriorModel {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| {
+                format!("unknown prior {s:?}: expected constant-speed or constant-accel")
+            })
+    }
+}
+
+/// The constant-acceleration prior's bound on the ego's measured acceleration, m/s²: the
+/// paper's sampler range, so that a noisy finite difference cannot send the prior off.
+pub const PRIOR_ACCEL_LIMIT_MPS2: f64 = 5.0;
+
 /// The prior: the ego keeping its current speed (never negative) and curvature for the
 /// whole horizon, a circle (a line when the curvature is exactly 0) at zero acceleration.
 pub fn constant_state_spec(ego: &EgoState) -> CandidateSpec {
@@ -361,14 +415,39 @@ pub fn constant_state_spec(ego: &EgoState) -> CandidateSpec {
     }
 }
 
-/// The prior's waypoints at `stamps_s` ([`constant_state_spec`] evaluated there).
+/// The constant-acceleration prior: [`constant_state_spec`] with the ego's forward
+/// acceleration (clamped to ±[`PRIOR_ACCEL_LIMIT_MPS2`]); a braking ego stops and stays.
+pub fn constant_accel_spec(ego: &EgoState) -> CandidateSpec {
+    CandidateSpec {
+        accel_mps2: ego
+            .accel_mps2
+            .clamp(-PRIOR_ACCEL_LIMIT_MPS2, PRIOR_ACCEL_LIMIT_MPS2),
+        ..constant_state_spec(ego)
+    }
+}
+
+/// The prior of `model` for this ego state.
+pub fn prior_spec(model: PriorModel, ego: &EgoState) -> CandidateSpec {
+    match model {
+        PriorModel::ConstantSpeed => constant_state_spec(ego),
+        PriorModel::ConstantAccel => constant_accel_spec(ego),
+    }
+}
+
+/// The constant-speed prior's waypoints at `stamps_s` ([`constant_state_spec`] evaluated
+/// there).
 pub fn constant_state_trajectory(ego: &EgoState, stamps_s: &[f64]) -> Vec<Waypoint> {
-    let spec = constant_state_spec(ego);
+    prior_trajectory(PriorModel::ConstantSpeed, ego, stamps_s)
+}
+
+/// The waypoints of the prior of `model` at `stamps_s`.
+pub fn prior_trajectory(model: PriorModel, ego: &EgoState, stamps_s: &[f64]) -> Vec<Waypoint> {
+    let spec = prior_spec(model, ego);
     stamps_s.iter().map(|&t| spec.waypoint_at(t)).collect()
 }
 
 /// Draws `count` candidate specs for this ego state into `out` (cleared first); with
-/// [`SamplerConfig::prior_first`] the first of them is [`constant_state_spec`].
+/// [`SamplerConfig::prior_first`] the first of them is the prior ([`prior_spec`]).
 pub fn sample_specs(
     config: &SamplerConfig,
     ego: &EgoState,
@@ -403,7 +482,7 @@ pub fn sample_specs(
         (0.0, config.speed_max_mps)
     };
     let drawn = if config.prior_first && count > 0 {
-        out.push(constant_state_spec(ego));
+        out.push(prior_spec(config.prior_model, ego));
         count - 1
     } else {
         count

@@ -436,6 +436,69 @@ fn the_prior_is_candidate_zero_and_wins_on_a_flat_cost() {
 }
 
 #[test]
+fn the_constant_accel_prior_keeps_the_acceleration_stops_and_is_candidate_zero() {
+    let grid = cpu();
+    let stamps = horizon_stamps_s(&grid);
+    // braking at 2 m/s² from 5 m/s: stops after 2.5 s, 6.25 m on
+    let braking = EgoState {
+        accel_mps2: -2.0,
+        ..ego(5.0, 0.0)
+    };
+    let ca = prior_trajectory(PriorModel::ConstantAccel, &braking, &stamps);
+    let cs = prior_trajectory(PriorModel::ConstantSpeed, &braking, &stamps);
+    for (&t, (a, c)) in stamps.iter().zip(ca.iter().zip(&cs)) {
+        let s = if t < 2.5 { 5.0 * t - t * t } else { 6.25 };
+        assert!(
+            (a.y_m - s).abs() < 1e-9 && a.x_m.abs() < 1e-12,
+            "{t}: {a:?}"
+        );
+        assert!((c.y_m - 5.0 * t).abs() < 1e-9, "{t}: {c:?}");
+    }
+    assert_eq!(cs, constant_state_trajectory(&braking, &stamps));
+    // a measured acceleration beyond the bound is clamped, so a noisy difference cannot fling
+    // the prior off
+    let wild = EgoState {
+        accel_mps2: 40.0,
+        ..ego(5.0, 0.0)
+    };
+    let spec = prior_spec(PriorModel::ConstantAccel, &wild);
+    assert_eq!(spec.accel_mps2, PRIOR_ACCEL_LIMIT_MPS2);
+    assert_eq!(prior_spec(PriorModel::ConstantSpeed, &wild).accel_mps2, 0.0);
+    // the sampler's candidate 0 is the configured prior, and the drawn ones do not change
+    let turning = EgoState {
+        accel_mps2: 1.2,
+        ..ego(9.0, 0.02)
+    };
+    let draw = |model| {
+        let mut s = Sampler::new(SamplerConfig {
+            prior_model: model,
+            ..SamplerConfig::default()
+        })
+        .unwrap();
+        let mut out = Candidates::default();
+        s.sample_into(&turning, 50, 3, &stamps, &mut out).unwrap();
+        out
+    };
+    let (with_ca, with_cs) = (
+        draw(PriorModel::ConstantAccel),
+        draw(PriorModel::ConstantSpeed),
+    );
+    assert_eq!(
+        with_ca.get(0).unwrap(),
+        prior_trajectory(PriorModel::ConstantAccel, &turning, &stamps).as_slice()
+    );
+    assert_ne!(with_ca.get(0), with_cs.get(0));
+    let per = stamps.len();
+    assert_eq!(&with_ca.waypoints()[per..], &with_cs.waypoints()[per..]);
+    // the names round-trip, and a wrong one says what is expected
+    for m in PriorModel::ALL {
+        assert_eq!(m.name().parse::<PriorModel>(), Ok(m));
+    }
+    let err = "constant-velocity".parse::<PriorModel>().unwrap_err();
+    assert!(err.contains("constant-speed or constant-accel"), "{err}");
+}
+
+#[test]
 fn the_loss_ranks_with_the_same_prior_as_the_planner() {
     let grid = cpu();
     let stamps = horizon_stamps_s(&grid);
