@@ -268,12 +268,15 @@ fn eval_reports_the_papers_metrics_with_figures_and_a_recording() {
         ]
     );
     // the candidates cover the expert (the oracle), and persistence's cost is flat on the
-    // free road, so its plans are the prior (the constant row)
+    // free road, so its plans are the graph's prior (deploy/replay.toml's constant-accel:
+    // the constant_accel row, not the constant-speed one)
+    assert_eq!(r["prior"], "constant-accel", "{r}");
     let l2 = |row: &serde_json::Value, h: usize| row["on_grid"]["l2_m"][h].as_f64().unwrap();
     assert!(l2(&rows[3], 2) < 0.5, "{r}");
     for h in 0..3 {
-        assert!((l2(&rows[0], h) - l2(&rows[1], h)).abs() < 0.05, "{r}");
+        assert!((l2(&rows[0], h) - l2(&rows[2], h)).abs() < 0.05, "{r}");
     }
+    assert!(l2(&rows[1], 2) > l2(&rows[2], 2) + 1.0, "{r}");
     assert!(
         floats(&r, "l2_m")
             .iter()
@@ -305,14 +308,32 @@ fn eval_reports_the_papers_metrics_with_figures_and_a_recording() {
     assert_eq!(counts["/occ/freespace"], 10, "{counts:?}");
     assert_eq!(counts["/occ/plan"], 40, "{counts:?}");
 
-    // the planner's prior weight: the scorer's default, else `--prior-weight`
-    assert_eq!(r["prior_weight_per_m"], 10.0, "{r}");
-    assert!(f.stdout.contains("prior weight 10"), "{}", f.stdout);
-    let (f, r) = persistence_eval(d, &g, &log, &["--prior-weight", "0"]);
-    assert_ok(&f, "occ eval --prior-weight 0");
+    // the planner's prior and its weight: the graph file's scorer args, else the flags
+    assert_eq!(r["prior_weight_per_m"], 50.0, "{r}");
+    assert!(
+        f.stdout.contains("prior constant-accel with weight 50"),
+        "{}",
+        f.stdout
+    );
+    let (f, r) = persistence_eval(
+        d,
+        &g,
+        &log,
+        &["--prior-weight", "0", "--prior", "constant-speed"],
+    );
+    assert_ok(&f, "occ eval --prior-weight 0 --prior constant-speed");
     let r = r.unwrap();
     assert_eq!(r["prior_weight_per_m"], 0.0, "{r}");
-    assert!(f.stdout.contains("prior weight 0"), "{}", f.stdout);
+    assert_eq!(r["prior"], "constant-speed", "{r}");
+    assert!(
+        f.stdout.contains("prior constant-speed with weight 0"),
+        "{}",
+        f.stdout
+    );
+    // with the constant-speed prior, persistence's flat cost plans the constant row
+    let rows = r["planning_rows"]["rows"].as_array().unwrap();
+    let l2 = |row: &serde_json::Value| row["on_grid"]["l2_m"][2].as_f64().unwrap();
+    assert!((l2(&rows[0]) - l2(&rows[1])).abs() < 0.05, "{r}");
     let (f, _) = persistence_eval(d, &g, &log, &["--prior-weight=-1"]);
     assert!(
         !f.ok && f.stderr.contains("--prior-weight -1"),

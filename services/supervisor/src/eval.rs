@@ -982,7 +982,9 @@ mod tests {
             PriorModel::ConstantAccel
         );
         assert_eq!(
-            crate::plan_rows::ScorerDraw::of_graph(&graph).unwrap().prior,
+            crate::plan_rows::ScorerDraw::of_graph(&graph)
+                .unwrap()
+                .prior,
             PriorModel::ConstantAccel
         );
         // the flag overrides it on the scorer, and the oracle's draw follows
@@ -991,13 +993,18 @@ mod tests {
             PriorModel::ConstantSpeed
         );
         assert_eq!(
-            crate::plan_rows::ScorerDraw::of_graph(&graph).unwrap().prior,
+            crate::plan_rows::ScorerDraw::of_graph(&graph)
+                .unwrap()
+                .prior,
             PriorModel::ConstantSpeed
         );
         let bad = text.replace("constant-accel", "constant-jerk");
         let mut graph = occ_graph::parse(&path, &bad).unwrap();
         let err = set_prior_model(&mut graph, None).unwrap_err().to_string();
-        assert!(err.contains("constant-jerk") && err.contains("--prior"), "{err}");
+        assert!(
+            err.contains("constant-jerk") && err.contains("--prior"),
+            "{err}"
+        );
         assert!(crate::plan_rows::ScorerDraw::of_graph(&graph).is_err());
     }
 
