@@ -6,7 +6,7 @@
 # VARIANT_e<K>_cal.onnx, the trainer's checkpoint VARIANT_e<K>.safetensors (and .adam),
 # eval_val_VARIANT_e<K>.json and a line per epoch in
 # OUT_DIR/VARIANT_epochs.txt (uncalibrated mean BCE, F1, AP, abs-rel; calibrated mean F1).
-# Usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO] [LR_DECAY_EVERY]
+# Usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO] [LR_DECAY_EVERY] [SEED]
 #   VARIANT: ours, ff, il, or prior (ours with the forecaster's --present-prior, as in
 #   scripts/train_shipped.sh). The shipped ours.onnx and ff.onnx (RESULTS.md, 2026-12-20) are
 #   `scripts/train_by_epoch.sh runs/epochs ours 5` and `... ff 5`, epoch 5 of each.
@@ -14,17 +14,19 @@
 #   at most 33, so that they stay below the validation seeds (201-203).
 #   LR_DECAY_EVERY (default 5, deploy/train.toml's schedule): epochs between the learning
 #   rate's divisions by 10 (the forecaster's --lr-decay-every).
+#   SEED (default 0, the shipped models'): the weight initialisation's seed (--seed).
 # Needs the release binaries (`cargo build --release`; OCC_BIN overrides target/release).
 # The logs are scripts/shipped_logs.sh's (the test logs are made too, never evaluated here).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-out=${1:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO] [LR_DECAY_EVERY]}
-variant=${2:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO] [LR_DECAY_EVERY]}
+out=${1:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO] [LR_DECAY_EVERY] [SEED]}
+variant=${2:?usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO] [LR_DECAY_EVERY] [SEED]}
 max_epochs=${3:-5}
 seconds=${4:-20}
 occ="${OCC_BIN:-target/release}/occ"
 per_scenario=${5:-3}
 decay_every=${6:-5}
+seed=${7:-0}
 if [ "$per_scenario" -lt 1 ] || [ "$per_scenario" -gt 33 ]; then
     echo "LOGS_PER_SCENARIO must be 1 to 33 (training seeds stay below 201)" >&2
     exit 2
@@ -40,7 +42,11 @@ if ! [[ "$decay_every" =~ ^[0-9]+$ ]]; then
     echo "LR_DECAY_EVERY must be a whole number of epochs (0: never)" >&2
     exit 2
 fi
-extra="$extra, \"--lr-decay-every\", \"$decay_every\""
+if ! [[ "$seed" =~ ^[0-9]+$ ]]; then
+    echo "SEED must be a whole number" >&2
+    exit 2
+fi
+extra="$extra, \"--lr-decay-every\", \"$decay_every\", \"--seed\", \"$seed\""
 sed -e "s/^backend = \"trainable\"/backend = \"trainable\"\nvariant = \"$method\"/" \
     -e "s/prefix = \"occ_train_\"/prefix = \"occ_train_${variant}_epochs_\"/" \
     -e "s/\"--lr\", \"\([0-9.e-]*\)\"\]/\"--lr\", \"\1\"$extra]/" \

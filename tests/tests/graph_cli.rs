@@ -1166,3 +1166,157 @@ fn points_beyond_max_points_are_counted_in_the_stage_table_and_the_json() {
         "the table does not show {want}:\n{text}"
     );
 }
+
+/// One `GET path` against `addr`; the whole response.
+fn http_get(addr: &str, path: &str) -> String {
+    use std::io::{Read as _, Write as _};
+    let mut s = std::net::TcpStream::connect(addr).expect("connect to the metrics server");
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: {addr}\r\n\r\n").unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    out
+}
+
+/// The samples of a Prometheus text body, `name{labels}` to value, after checking that
+/// every sample line parses and every family has a `# TYPE`.
+fn prometheus_samples(body: &str) -> BTreeMap<String, f64> {
+    let mut typed = Vec::new();
+    let mut out = BTreeMap::new();
+    for line in body.lines().filter(|l| !l.is_empty()) {
+        if let Some(rest) = line.strip_prefix("# TYPE ") {
+            typed.push(rest.split(' ').next().unwrap().to_string());
+            continue;
+        }
+        if line.starts_with('#') {
+            continue;
+        }
+        let (key, value) = line.rsplit_once(' ').unwrap_or_else(|| panic!("{line:?}"));
+        let value: f64 = value.parse().unwrap_or_else(|_| panic!("{line:?}"));
+        let name = key.split('{').next().unwrap();
+        assert!(
+            typed.iter().any(|t| name.starts_with(t.as_str())),
+            "{name} has no # TYPE line:\n{body}"
+        );
+        out.insert(key.to_string(), value);
+    }
+    out
+}
+
+#[test]
+fn metrics_are_scraped_in_the_prometheus_text_format_while_the_graph_runs() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    let log = simulate_for(dir.path(), "drive.mcap", 6);
+    let g = GraphFile::replay("metrics", "realtime", dir.path().join("metrics.mcap"));
+    let (mut occ, _) = start_replay(dir.path(), &g, &log, &["--metrics", "127.0.0.1:0"], false);
+    occ.wait_ready();
+    let stderr = occ.stderr_text();
+    let addr = stderr
+        .split("metrics (Prometheus text format) at http://")
+        .nth(1)
+        .and_then(|rest| rest.split("/metrics").next())
+        .unwrap_or_else(|| panic!("occ did not say where the metrics are:\n{stderr}"))
+        .to_string();
+    // scrape until the first sweeps completed their chains (refreshed once a second)
+    let watch = Stopwatch::start();
+    let samples = loop {
+        let response = http_get(&addr, "/metrics");
+        assert!(response.starts_with("HTTP/1.1 200 OK\r\n"), "{response}");
+        assert!(
+            response.contains("Content-Type: text/plain; version=0.0.4"),
+            "{response}"
+        );
+        let body = response.split("\r\n\r\n").nth(1).unwrap_or_default();
+        let samples = prometheus_samples(body);
+        let count = samples
+            .get("occ_chain_latency_seconds_count{chain=\"sweep_to_plan\"}")
+            .copied()
+            .unwrap_or(0.0);
+        if count >= 5.0 {
+            break samples;
+        }
+        assert!(
+            watch.elapsed() < Duration::from_secs(20),
+            "no completed chain in the metrics after 20 s:\n{body}"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(http_get(&addr, "/other").starts_with("HTTP/1.1 404"));
+    // the histogram's buckets are cumulative and end at the count
+    let chain = "chain=\"sweep_to_plan\"";
+    let buckets: Vec<(f64, f64)> = samples
+        .iter()
+        .filter(|(k, _)| k.starts_with("occ_chain_latency_seconds_bucket{") && k.contains(chain))
+        .map(|(k, v)| {
+            let le = k.split("le=\"").nth(1).unwrap().trim_end_matches("\"}");
+            let le = if le == "+Inf" {
+                f64::INFINITY
+            } else {
+                le.parse().unwrap()
+            };
+            (le, *v)
+        })
+        .collect();
+    let mut sorted = buckets.clone();
+    sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+    assert!(sorted.windows(2).all(|w| w[0].1 <= w[1].1), "{sorted:?}");
+    let count = samples[&format!("occ_chain_latency_seconds_count{{{chain}}}")];
+    assert_eq!(
+        sorted.last().unwrap(),
+        &(f64::INFINITY, count),
+        "{sorted:?}"
+    );
+    assert!(samples[&format!("occ_chain_latency_seconds_sum{{{chain}}}")] > 0.0);
+    assert_eq!(
+        samples[&format!("occ_chain_budget_seconds{{{chain}}}")],
+        0.1
+    );
+    for stage in [
+        "ingest",
+        "voxelizer",
+        "forecaster",
+        "critic",
+        "scorer",
+        "recorder",
+    ] {
+        let s = format!("{{stage=\"{stage}\"}}");
+        assert_eq!(samples[&format!("occ_stage_running{s}")], 1.0, "{stage}");
+        assert_eq!(
+            samples[&format!("occ_stage_restarts_total{s}")],
+            0.0,
+            "{stage}"
+        );
+        assert_eq!(
+            samples[&format!("occ_stage_hangs_total{s}")],
+            0.0,
+            "{stage}"
+        );
+        let age = samples[&format!("occ_stage_heartbeat_age_seconds{s}")];
+        assert!((0.0..3.0).contains(&age), "{stage}: heartbeat {age} s old");
+    }
+    assert!(samples.contains_key(&format!("occ_chain_misses_total{{{chain}}}")));
+    assert!(samples.contains_key(&format!("occ_chain_drops_total{{{chain}}}")));
+    let done = occ.finish();
+    done.assert_success("the replay with --metrics");
+    assert_no_shm(&g.prefix);
+}
+
+#[test]
+fn a_metrics_address_in_use_is_a_clear_error_before_the_graph_starts() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    let log = simulate(dir.path());
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = taken.local_addr().unwrap().to_string();
+    let g = GraphFile::replay("metricsbusy", "realtime", dir.path().join("busy.mcap"));
+    let (mut occ, _) = start_replay(dir.path(), &g, &log, &["--metrics", &addr], false);
+    let done = occ.finish();
+    assert!(!done.status.success(), "{}", done.stderr);
+    assert!(
+        done.stderr.contains(&format!("--metrics {addr}")),
+        "{}",
+        done.stderr
+    );
+    assert_no_shm(&g.prefix);
+}

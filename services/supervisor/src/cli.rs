@@ -133,6 +133,11 @@ pub struct GraphArgs {
     /// Folder of the stage binaries (default: next to `occ`).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
+    /// Serve the graph's health in the Prometheus text format at http://ADDR/metrics while
+    /// it runs (per-chain latency histograms, misses, drops; per-stage restarts, hangs,
+    /// heartbeats), e.g. 127.0.0.1:9464. Nothing listens without it.
+    #[arg(long, value_name = "ADDR")]
+    pub metrics: Option<std::net::SocketAddr>,
     #[command(flatten)]
     pub topics: TopicArgs,
 }

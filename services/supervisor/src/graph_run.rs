@@ -123,8 +123,21 @@ pub fn run_graph(
     json: Option<&Path>,
     plot: Option<&Path>,
     binaries: BinaryResolver,
+    metrics: Option<std::net::SocketAddr>,
 ) -> anyhow::Result<GraphOutcome> {
     occ_stage::install_stop_handlers().context("installing the SIGINT/SIGTERM handlers")?;
+    // bound before the graph starts, so that a taken address fails fast
+    let mut exporter = match metrics {
+        Some(addr) => {
+            let server = crate::metrics::MetricsServer::start(addr)?;
+            eprintln!(
+                "occ: metrics (Prometheus text format) at http://{}/metrics",
+                server.addr()
+            );
+            Some(server.exporter())
+        }
+        None => None,
+    };
     let clock: Arc<dyn Clock> = Arc::new(SystemMonotonicClock::new());
     let mut sup = Supervisor::new(graph, binaries, Arc::clone(&clock))
         .with_context(|| format!("graph {:?}", graph.name()))?
@@ -147,9 +160,27 @@ pub fn run_graph(
         shm.resident_bytes as f64 / 1048576.0
     );
     let timeout = duration_s.map_or(Duration::from_secs(u64::MAX / 4), Duration::from_secs_f64);
-    let stopped_early = sup
-        .watch_until(timeout, |_| occ_stage::stop_signalled())
-        .with_context(|| format!("graph {:?} failed", graph.name()))?;
+    let deadline_ns = clock
+        .now_ns()
+        .saturating_add(i64::try_from(timeout.as_nanos()).unwrap_or(i64::MAX));
+    // watched in slices of at most a second, so that the metrics stay fresh
+    let stopped_early = loop {
+        let left_ns = deadline_ns.saturating_sub(clock.now_ns()).max(0);
+        let slice = Duration::from_nanos(left_ns.unsigned_abs()).min(Duration::from_secs(1));
+        let stopped = sup
+            .watch_until(slice, |_| occ_stage::stop_signalled())
+            .with_context(|| format!("graph {:?} failed", graph.name()))?;
+        if let Some(e) = exporter.as_mut() {
+            e.refresh(&mut sup, clock.now_ns(), false);
+        }
+        let all_finished = sup
+            .stages()
+            .iter()
+            .all(|s| s.state == StageRunState::Finished);
+        if stopped || all_finished || clock.now_ns() >= deadline_ns {
+            break stopped;
+        }
+    };
     let finished = sup
         .stages()
         .iter()
@@ -160,6 +191,9 @@ pub fn run_graph(
         eprintln!("occ: duration reached; stopping");
     }
     sup.stop().context("stopping the graph")?;
+    if let Some(e) = exporter.as_mut() {
+        e.refresh(&mut sup, clock.now_ns(), true);
+    }
     let report = sup.latency_report();
     let series = sup.latency_series();
     output::line(&report.to_string());
@@ -313,6 +347,7 @@ pub fn run_mode(mode: Mode, args: &GraphArgs) -> anyhow::Result<()> {
         json.as_deref(),
         plot.as_deref(),
         binaries(args.bin_dir.as_ref()),
+        args.metrics,
     )?;
     Ok(())
 }

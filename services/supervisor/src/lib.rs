@@ -11,6 +11,7 @@ mod critic_table;
 mod eval;
 mod export;
 mod graph_run;
+mod metrics;
 mod output;
 mod plan_rows;
 mod recover;

@@ -258,6 +258,7 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<()> {
         Some(&json),
         Some(&plot),
         crate::graph_run::binaries(args.bin_dir.as_ref()),
+        None,
     )?;
     if !outcome.finished {
         output::line("the graph was stopped before the end of the log");
