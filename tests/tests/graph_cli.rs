@@ -1233,12 +1233,17 @@ fn metrics_are_scraped_in_the_prometheus_text_format_while_the_graph_runs() {
             .get("occ_chain_latency_seconds_count{chain=\"sweep_to_plan\"}")
             .copied()
             .unwrap_or(0.0);
-        if count >= 5.0 {
+        // the critic evaluates a forecast once its 3 s of future have arrived
+        let evaluated = samples
+            .get("occ_critic_evaluations_total")
+            .copied()
+            .unwrap_or(0.0);
+        if count >= 5.0 && evaluated >= 3.0 {
             break samples;
         }
         assert!(
             watch.elapsed() < Duration::from_secs(20),
-            "no completed chain in the metrics after 20 s:\n{body}"
+            "no completed chain or critic evaluation in the metrics after 20 s:\n{body}"
         );
         std::thread::sleep(Duration::from_millis(200));
     };
@@ -1294,6 +1299,13 @@ fn metrics_are_scraped_in_the_prometheus_text_format_while_the_graph_runs() {
         );
         let age = samples[&format!("occ_stage_heartbeat_age_seconds{s}")];
         assert!((0.0..3.0).contains(&age), "{stage}: heartbeat {age} s old");
+    }
+    // the online critic's F1 and AP per horizon, of the last evaluation and the run's mean
+    for h in ["0.0", "1.0", "3.0"] {
+        for key in ["f1", "ap", "f1_mean", "ap_mean"] {
+            let v = samples[&format!("occ_critic_{key}{{horizon_s=\"{h}\"}}")];
+            assert!(v > 0.0 && v <= 1.0, "{key} at {h} s: {v}");
+        }
     }
     assert!(samples.contains_key(&format!("occ_chain_misses_total{{{chain}}}")));
     assert!(samples.contains_key(&format!("occ_chain_drops_total{{{chain}}}")));

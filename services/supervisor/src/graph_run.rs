@@ -152,6 +152,9 @@ pub fn run_graph(
     sup.start()
         .with_context(|| format!("starting graph {:?}", graph.name()))?;
     eprintln!("occ: every stage is ready; Ctrl-C stops the graph");
+    if let Some(e) = exporter.as_mut() {
+        e.attach_critic(graph, &mut sup);
+    }
     let shm = shm_usage(&sup.transport_config().prefix);
     eprintln!(
         "occ: shared memory of the graph: {:.1} MiB mapped in {} files under /dev/shm ({:.1} MiB resident)",
@@ -189,6 +192,10 @@ pub fn run_graph(
         eprintln!("occ: stop requested");
     } else if !finished {
         eprintln!("occ: duration reached; stopping");
+    }
+    if let Some(e) = exporter.as_mut() {
+        // the critic's last evaluations (the stop closes the supervisor's subscriber)
+        e.refresh(&mut sup, clock.now_ns(), true);
     }
     sup.stop().context("stopping the graph")?;
     if let Some(e) = exporter.as_mut() {

@@ -5,7 +5,10 @@
 //! sweeps that completed it (`occ_chain_latency_seconds`, buckets from 5 ms to 1 s around
 //! the budgets), the budget, misses, drops and the sweeps in flight; per stage (label
 //! `stage`): restarts, hangs, input drops, whether it runs, the age of its last heartbeat, and
-//! its processing time p50 and p99 over the stage's window. Any other path is a 404. The
+//! its processing time p50 and p99 over the stage's window; and the online critic's F1 and AP
+//! per horizon (label `horizon_s`), of its last evaluation and averaged over the run (read
+//! from the critic's `metrics` service by a subscriber of the supervisor's, which drops the
+//! oldest samples rather than ever holding the critic back). Any other path is a 404. The
 //! values are those of the supervisor's last pass, refreshed about once a second
 //! ([`REFRESH_NS`]); a scrape never waits for the graph. The server is a plain blocking
 //! listener on its own thread: one short request at a time, each read bounded by
@@ -18,7 +21,11 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::Context as _;
-use occ_supervise::{StageRunState, Supervisor};
+use occ_graph::{Graph, METRICS_VALUES_PER_HORIZON, MessageType, NodeKind};
+use occ_msg::FrameFlags;
+use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, grid_edge_spec};
+use occ_supervise::{StageRunState, Supervisor, TapId};
+use occ_transport::WireHeader as _;
 use prometheus_client::encoding::prometheus_text;
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
@@ -67,6 +74,17 @@ impl Totals {
     }
 }
 
+/// The online critic's evaluations, as they arrive on its `metrics` service.
+struct CriticFeed {
+    /// The supervisor's subscriber of the critic's `metrics` service.
+    tap: TapId,
+    /// `horizon_s` label per row.
+    horizons: Vec<String>,
+    /// Per horizon: (sum, count) of F1 and of AP over the evaluations with a value.
+    f1: Vec<(f64, u64)>,
+    ap: Vec<(f64, u64)>,
+}
+
 /// The metrics of one graph, and the text the server hands out.
 pub struct Exporter {
     registry: Registry,
@@ -82,6 +100,12 @@ pub struct Exporter {
     heartbeat_age: Family<Labels, FloatGauge>,
     processing_p50: Family<Labels, FloatGauge>,
     processing_p99: Family<Labels, FloatGauge>,
+    critic_f1: Family<Labels, FloatGauge>,
+    critic_ap: Family<Labels, FloatGauge>,
+    critic_f1_mean: Family<Labels, FloatGauge>,
+    critic_ap_mean: Family<Labels, FloatGauge>,
+    critic_evaluations: Counter,
+    critic: Option<CriticFeed>,
     /// Latency points already observed, per chain.
     seen: std::collections::HashMap<String, usize>,
     last_refresh_ns: Option<i64>,
@@ -161,9 +185,43 @@ impl Exporter {
             "99th-percentile processing time over the stage's window",
             processing_p99.clone(),
         );
+        let (critic_f1, critic_ap) = (Family::default(), Family::default());
+        let (critic_f1_mean, critic_ap_mean) = (Family::default(), Family::default());
+        let critic_evaluations = Counter::default();
+        registry.register(
+            "critic_f1",
+            "The online critic's F1 of its last evaluation, per horizon",
+            critic_f1.clone(),
+        );
+        registry.register(
+            "critic_ap",
+            "The online critic's AP of its last evaluation, per horizon",
+            critic_ap.clone(),
+        );
+        registry.register(
+            "critic_f1_mean",
+            "The online critic's F1 averaged over the run's evaluations, per horizon",
+            critic_f1_mean.clone(),
+        );
+        registry.register(
+            "critic_ap_mean",
+            "The online critic's AP averaged over the run's evaluations, per horizon",
+            critic_ap_mean.clone(),
+        );
+        registry.register(
+            "critic_evaluations",
+            "Forecasts the online critic evaluated and the supervisor received",
+            critic_evaluations.clone(),
+        );
         Self {
             registry,
             latency,
+            critic_f1,
+            critic_ap,
+            critic_f1_mean,
+            critic_ap_mean,
+            critic_evaluations,
+            critic: None,
             budget,
             pending,
             misses,
@@ -181,6 +239,111 @@ impl Exporter {
         }
     }
 
+    /// Subscribes to the critic's `metrics` service of the started `graph` (the first critic
+    /// node's). Without a critic there is nothing to do; a subscriber that cannot be opened
+    /// is a warning, and the critic's rows stay out of the text.
+    pub fn attach_critic(&mut self, graph: &Graph, sup: &mut Supervisor) {
+        let Some(service) = graph
+            .nodes()
+            .iter()
+            .filter(|n| n.kind == NodeKind::Critic)
+            .flat_map(|n| n.outputs.iter())
+            .find(|e| e.message == MessageType::Metrics)
+            .map(|e| e.service.clone())
+        else {
+            return;
+        };
+        let grid = graph.grid();
+        let spec = grid_edge_spec(
+            MessageType::Metrics,
+            &service,
+            grid,
+            &graph.graph_hash_hex(),
+            DEFAULT_EDGE_SUBSCRIBERS,
+            DEFAULT_QUEUE_DEPTH,
+        );
+        match sup.tap(&spec) {
+            Ok(tap) => {
+                let horizons: Vec<String> = grid
+                    .config()
+                    .horizons_ms
+                    .iter()
+                    .map(|&ms| format!("{:.1}", ms as f64 / 1000.0))
+                    .collect();
+                let n = horizons.len();
+                self.critic = Some(CriticFeed {
+                    tap,
+                    horizons,
+                    f1: vec![(0.0, 0); n],
+                    ap: vec![(0.0, 0); n],
+                });
+            }
+            Err(e) => tracing::warn!(
+                error = %e,
+                service,
+                "cannot subscribe to the critic's metrics; they are not exported"
+            ),
+        }
+    }
+
+    /// Takes every critic evaluation that arrived into the critic's gauges.
+    fn drain_critic(&mut self, sup: &Supervisor) {
+        let Some(feed) = self.critic.as_mut() else {
+            return;
+        };
+        // after the stop the supervisor has closed the subscriber; the last values stay
+        let Some(subscriber) = sup.tapped(feed.tap) else {
+            return;
+        };
+        loop {
+            let sample = match subscriber.try_receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = %e, "reading the critic's metrics; no longer exported");
+                    self.critic = None;
+                    return;
+                }
+            };
+            // the last sample is the run's summary, not an evaluation
+            if sample.header().frame().flags & FrameFlags::END_OF_LOG != 0 {
+                continue;
+            }
+            let Ok(values) = sample.payload_f32() else {
+                continue;
+            };
+            self.critic_evaluations.inc();
+            for (h, row) in values.chunks_exact(METRICS_VALUES_PER_HORIZON).enumerate() {
+                let Some(horizon) = feed.horizons.get(h) else {
+                    break;
+                };
+                let labels = label("horizon_s", horizon);
+                for (value, last, mean, acc) in [
+                    (
+                        row[1],
+                        &self.critic_f1,
+                        &self.critic_f1_mean,
+                        &mut feed.f1[h],
+                    ),
+                    (
+                        row[2],
+                        &self.critic_ap,
+                        &self.critic_ap_mean,
+                        &mut feed.ap[h],
+                    ),
+                ] {
+                    if !value.is_finite() {
+                        continue;
+                    }
+                    last.get_or_create(&labels).set(f64::from(value));
+                    acc.0 += f64::from(value);
+                    acc.1 += 1;
+                    mean.get_or_create(&labels).set(acc.0 / acc.1 as f64);
+                }
+            }
+        }
+    }
+
     /// Refreshes the values from `sup` when [`REFRESH_NS`] passed since the last refresh (or
     /// `force`), and re-encodes the text.
     pub fn refresh(&mut self, sup: &mut Supervisor, now_ns: i64, force: bool) {
@@ -192,6 +355,7 @@ impl Exporter {
             return;
         }
         self.last_refresh_ns = Some(now_ns);
+        self.drain_critic(sup);
         let report = sup.latency_report();
         for chain in &report.chains {
             let labels = label("chain", &chain.name);

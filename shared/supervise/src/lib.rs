@@ -56,4 +56,6 @@ mod supervisor;
 pub use error::{FailureReason, SuperviseError};
 pub use flags::{service_flag, stage_flags, train_lead_sweeps};
 pub use resolve::BinaryResolver;
-pub use supervisor::{ExitInfo, StageReport, StageRunState, StopEscalation, Supervisor, WatchEnd};
+pub use supervisor::{
+    ExitInfo, StageReport, StageRunState, StopEscalation, Supervisor, TapId, WatchEnd,
+};

@@ -17,7 +17,7 @@ use occ_telemetry::{
     ChainSpec, LatencyRecorder, LatencyReport, LatencySeries, RecorderConfig, Stamp,
 };
 use occ_transport::{
-    Subscriber, Transport, TransportConfig, cleanup_dead_nodes, remove_graph_remnants,
+    ServiceSpec, Subscriber, Transport, TransportConfig, cleanup_dead_nodes, remove_graph_remnants,
 };
 
 use crate::error::{FailureReason, SuperviseError};
@@ -181,7 +181,14 @@ pub struct Supervisor {
     stamps: Vec<Option<Subscriber<LineageStamp>>>,
     /// The prefix's lock, held while started.
     prefix_lock: Option<crate::prefix_lock::PrefixLock>,
+    /// Extra tensor subscribers on the supervisor's own node ([`Self::tap`]), closed before
+    /// the graph's shared memory is removed.
+    taps: Vec<Option<Subscriber<occ_msg::TensorHeader>>>,
 }
+
+/// A subscriber opened by [`Supervisor::tap`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TapId(usize);
 
 fn ms_to_ns(ms: u64) -> i64 {
     i64::try_from(ms)
@@ -301,6 +308,7 @@ impl Supervisor {
             stage_log: None,
             stamps,
             prefix_lock: None,
+            taps: Vec::new(),
         })
     }
 
@@ -362,6 +370,32 @@ impl Supervisor {
                 }
             }
         }
+    }
+
+    /// Subscribes the supervisor's own node to a tensor service of the started graph (the
+    /// `--metrics` exporter reads the critic's `metrics` this way). The subscriber lives until
+    /// [`Self::stop`], which closes it before it removes the graph's shared memory.
+    pub fn tap(&mut self, spec: &ServiceSpec) -> Result<TapId, SuperviseError> {
+        let transport = self
+            .transport
+            .as_ref()
+            .ok_or_else(|| SuperviseError::NotStarted {
+                graph: self.graph_name.clone(),
+            })?;
+        let subscriber = transport
+            .subscriber::<occ_msg::TensorHeader>(spec)
+            .map_err(|source| SuperviseError::Transport {
+                op: "subscribe to a service for the supervisor",
+                prefix: self.config.prefix.clone(),
+                source: Box::new(source),
+            })?;
+        self.taps.push(Some(subscriber));
+        Ok(TapId(self.taps.len() - 1))
+    }
+
+    /// The subscriber of `id`, until [`Self::stop`].
+    pub fn tapped(&self, id: TapId) -> Option<&Subscriber<occ_msg::TensorHeader>> {
+        self.taps.get(id.0).and_then(Option::as_ref)
     }
 
     /// The latency report so far: chains rebuilt from the stages' lineage stamps, per-stage
@@ -1042,6 +1076,7 @@ impl Supervisor {
         for sub in &mut self.stamps {
             *sub = None;
         }
+        self.taps.clear();
         // the supervisor's own node goes last, then the prefix's remnants
         self.transport = None;
         if let Err(source) = remove_graph_remnants(&self.config) {
