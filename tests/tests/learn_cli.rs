@@ -828,3 +828,50 @@ fn training_skips_and_counts_the_frames_a_restarted_critic_lost() {
     );
     assert!(out.join("checkpoint.safetensors").exists());
 }
+
+#[test]
+fn an_eval_over_several_workers_merges_to_the_single_workers_report() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let logs: Vec<PathBuf> = ["3", "4", "5"]
+        .iter()
+        .map(|seed| simulate(d, "4", seed))
+        .collect();
+    let g = graph(d, "replay.toml", "evalworkers");
+    let report = |workers: &str| {
+        let json = d.join(format!("eval_{workers}.json"));
+        let mut args = vec!["eval", g.to_str().unwrap(), "--model", "persistence"];
+        args.extend(logs.iter().map(|l| l.to_str().unwrap()));
+        args.extend(["--json", json.to_str().unwrap(), "--workers", workers]);
+        let f = occ(d, &args);
+        assert_ok(&f, &format!("occ eval --workers {workers}"));
+        let mut r = read_json(&json);
+        // the only field that may differ: how long it took
+        r.as_object_mut().unwrap().remove("wall_s");
+        r
+    };
+    let one = report("1");
+    let two = report("2");
+    assert_eq!(one["forecasts_evaluated"], 30, "{one}");
+    assert_eq!(
+        one["runs"].as_array().unwrap().len(),
+        3,
+        "one run per log: {one}"
+    );
+    assert_eq!(one, two, "the report depends on the number of workers");
+    // more workers than logs is fine; none is an error
+    assert_eq!(report("8"), one);
+    let f = occ(
+        d,
+        &[
+            "eval",
+            g.to_str().unwrap(),
+            "--model",
+            "persistence",
+            logs[0].to_str().unwrap(),
+            "--workers",
+            "0",
+        ],
+    );
+    assert!(!f.ok && f.stderr.contains("--workers 0"), "{}", f.stderr);
+}

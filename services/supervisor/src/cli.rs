@@ -210,6 +210,11 @@ pub struct EvalArgs {
     /// Folder of the stage binaries (default: next to `occ`).
     #[arg(long)]
     pub bin_dir: Option<PathBuf>,
+    /// Graphs run at once, one log each (each with its own transport prefix). The logs'
+    /// results are merged in the order given, so the report is the one a single worker
+    /// writes.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
     #[command(flatten)]
     pub topics: TopicArgs,
 }

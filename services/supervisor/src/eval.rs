@@ -711,7 +711,6 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let mut plans_without_expert = 0u64;
     let mut recordings = Vec::new();
     let mut figures = Vec::new();
-    let mut done_before = 0u64;
     let mut evaluated = 0u64;
     let mut runs = Vec::new();
     let max_horizon_ns =
@@ -721,16 +720,38 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
     let tolerance_ns = i64::try_from(grid.config().sweep_period_ms)
         .unwrap_or(0)
         .saturating_mul(500_000);
-    for (k, (log, reader)) in logs.iter().zip(&readers).enumerate() {
-        bar.set_prefix(format!("eval {}/{} {}", k + 1, logs.len(), log.display()));
-        let rec_path = record_path(args.record.as_deref(), tmp.path(), k, logs.len());
-        let rec_path = std::path::absolute(&rec_path).unwrap_or(rec_path);
+    // The graphs first, `--workers` at a time (one log each, each under its own prefix),
+    // then the logs' results in the order given, so that the report does not depend on
+    // which graph ended first.
+    anyhow::ensure!(
+        args.workers >= 1,
+        "--workers {}: at least one graph must run",
+        args.workers
+    );
+    let workers = args.workers.min(logs.len().max(1));
+    let rec_paths: Vec<PathBuf> = (0..logs.len())
+        .map(|k| {
+            let p = record_path(args.record.as_deref(), tmp.path(), k, logs.len());
+            std::path::absolute(&p).unwrap_or(p)
+        })
+        .collect();
+    let processed: Vec<std::sync::atomic::AtomicU64> = (0..logs.len())
+        .map(|_| std::sync::atomic::AtomicU64::new(0))
+        .collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let failed = std::sync::atomic::AtomicBool::new(false);
+    let base_prefix = base.transport_prefix();
+    let run_log = |k: usize, worker: usize| -> anyhow::Result<crate::graph_run::RunEnd> {
+        let log = &logs[k];
         let mut graph = base.clone();
+        if workers > 1 {
+            graph.set_transport_prefix(format!("{base_prefix}w{worker}_"));
+        }
         graph.set_ingest_pace(Pace::Lockstep);
         graph.set_ingest_log(std::path::absolute(log).unwrap_or_else(|_| log.clone()));
         graph.set_forecaster_model(model.backend, model.path.clone());
         graph.set_forecaster_variant(model.variant);
-        graph.set_node_flag(&recorder, "--out", &rec_path.display().to_string());
+        graph.set_node_flag(&recorder, "--out", &rec_paths[k].display().to_string());
         // every forecast's grids: the figures and the recording need them
         graph.set_node_flag(&recorder, "--grids-every", "1");
         let forecaster = graph
@@ -739,23 +760,78 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
             .find(|n| n.kind == NodeKind::Forecaster)
             .map(|n| n.name.clone())
             .unwrap_or_default();
-        let sweeps = reader.cloud_count() as u64;
+        let sweeps = readers[k].cloud_count() as u64;
         let end = crate::graph_run::run_to_end(
             &graph,
             crate::graph_run::binaries(args.bin_dir.as_ref()),
             Arc::clone(&clock),
             "eval",
             |sup| {
-                let processed = sup
+                let done = sup
                     .stage(&forecaster)
                     .and_then(|s| s.last_status)
                     .map_or(0, |s| s.processed);
-                bar.set_position(done_before + processed.min(sweeps));
+                processed[k].store(done.min(sweeps), std::sync::atomic::Ordering::Relaxed);
+                let all: u64 = processed
+                    .iter()
+                    .map(|p| p.load(std::sync::atomic::Ordering::Relaxed))
+                    .sum();
+                bar.set_position(all);
             },
         )
         .with_context(|| format!("evaluating on {}", log.display()))?;
         anyhow::ensure!(!end.stopped, "stopped before the end of {}", log.display());
-        done_before += sweeps;
+        processed[k].store(sweeps, std::sync::atomic::Ordering::Relaxed);
+        Ok(end)
+    };
+    let mut ends: Vec<Option<anyhow::Result<crate::graph_run::RunEnd>>> =
+        (0..logs.len()).map(|_| None).collect();
+    bar.set_prefix(format!(
+        "eval {} log(s), {workers} graph(s) at a time",
+        logs.len()
+    ));
+    let n_logs = logs.len();
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..workers)
+            .map(|worker| {
+                let (next, failed, run_log) = (&next, &failed, &run_log);
+                scope.spawn(move || {
+                    let mut out = Vec::new();
+                    while !failed.load(std::sync::atomic::Ordering::Relaxed) {
+                        let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        if k >= n_logs {
+                            break;
+                        }
+                        let end = run_log(k, worker);
+                        if end.is_err() {
+                            failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                        }
+                        out.push((k, end));
+                    }
+                    out
+                })
+            })
+            .collect();
+        for h in handles {
+            match h.join() {
+                Ok(out) => {
+                    for (k, end) in out {
+                        ends[k] = Some(end);
+                    }
+                }
+                Err(_) => failed.store(true, std::sync::atomic::Ordering::Relaxed),
+            }
+        }
+    });
+    for (k, (log, reader)) in logs.iter().zip(&readers).enumerate() {
+        let rec_path = rec_paths[k].clone();
+        let end = match ends[k].take() {
+            Some(end) => end?,
+            None => anyhow::bail!(
+                "{}: not evaluated (another log's graph failed first)",
+                log.display()
+            ),
+        };
         // one read of the recording serves the tables and the figures
         let recorded =
             std::fs::read(&rec_path).with_context(|| format!("reading {}", rec_path.display()))?;

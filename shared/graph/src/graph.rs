@@ -127,6 +127,11 @@ impl Graph {
         }
     }
 
+    /// Sets the iceoryx2 prefix (`occ eval --workers` gives each concurrent graph its own).
+    pub fn set_transport_prefix(&mut self, prefix: impl Into<String>) {
+        self.transport.prefix = Some(prefix.into());
+    }
+
     /// The nodes, in file order.
     pub fn nodes(&self) -> &[Node] {
         &self.nodes
