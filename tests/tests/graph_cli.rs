@@ -1332,3 +1332,124 @@ fn a_metrics_address_in_use_is_a_clear_error_before_the_graph_starts() {
     );
     assert_no_shm(&g.prefix);
 }
+
+#[test]
+fn the_live_view_streams_forecast_grids_to_a_websocket_client() {
+    use prost::Message as _;
+    use tungstenite::client::IntoClientRequest as _;
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    let log = simulate_for(dir.path(), "drive.mcap", 6);
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let addr = format!("127.0.0.1:{port}");
+    let g = GraphFile::replay("live", "realtime", dir.path().join("live.mcap"));
+    let (mut occ, _) = start_replay(dir.path(), &g, &log, &["--live", &addr], false);
+    occ.wait_ready();
+    let mut request = format!("ws://{addr}").into_client_request().unwrap();
+    request
+        .headers_mut()
+        .insert("Sec-WebSocket-Protocol", "foxglove.sdk.v1".parse().unwrap());
+    let (mut ws, response) = tungstenite::connect(request).expect("connect to the live view");
+    assert_eq!(
+        response.headers()["sec-websocket-protocol"],
+        "foxglove.sdk.v1"
+    );
+    if let tungstenite::stream::MaybeTlsStream::Plain(s) = ws.get_mut() {
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    }
+    // the server advertises every recorded topic; subscribe to the occupancy grids
+    let watch = Stopwatch::start();
+    let channel = loop {
+        assert!(
+            watch.elapsed() < Duration::from_secs(20),
+            "no advertisement"
+        );
+        let tungstenite::Message::Text(text) = ws.read().expect("a message from the server") else {
+            continue;
+        };
+        let msg: serde_json::Value = serde_json::from_str(&text).unwrap();
+        if msg["op"] != "advertise" {
+            continue;
+        }
+        let channels = msg["channels"].as_array().unwrap();
+        let topics: Vec<&str> = channels
+            .iter()
+            .map(|c| c["topic"].as_str().unwrap())
+            .collect();
+        for topic in [TOPIC_OCCUPANCY, TOPIC_PLAN, TOPIC_METRICS, TOPIC_LATENCY] {
+            assert!(
+                topics.contains(&topic),
+                "{topic} not advertised: {topics:?}"
+            );
+        }
+        let grid = channels
+            .iter()
+            .find(|c| c["topic"] == TOPIC_OCCUPANCY)
+            .unwrap();
+        assert_eq!(grid["schemaName"], "foxglove.Grid", "{grid}");
+        assert_eq!(grid["encoding"], "protobuf", "{grid}");
+        break grid["id"].as_u64().unwrap();
+    };
+    let subscribe = serde_json::json!({
+        "op": "subscribe",
+        "subscriptions": [{ "id": 7, "channelId": channel }],
+    });
+    ws.send(tungstenite::Message::Text(subscribe.to_string().into()))
+        .unwrap();
+    // a message: opcode 1, subscription id (u32 LE), log time (u64 LE), the encoded Grid
+    let grid = loop {
+        assert!(watch.elapsed() < Duration::from_secs(30), "no grid arrived");
+        let tungstenite::Message::Binary(bytes) = ws.read().expect("a message from the server")
+        else {
+            continue;
+        };
+        if bytes.first() != Some(&1) {
+            continue;
+        }
+        assert_eq!(u32::from_le_bytes(bytes[1..5].try_into().unwrap()), 7);
+        let log_time_ns = u64::from_le_bytes(bytes[5..13].try_into().unwrap());
+        assert!(log_time_ns > 0);
+        break foxglove::messages::Grid::decode(&bytes[13..]).expect("a foxglove.Grid");
+    };
+    let cpu = occ_geom::Grid::profile(occ_geom::Profile::Cpu);
+    assert_eq!(grid.column_count as usize, cpu.width);
+    assert_eq!(grid.fields.len(), cpu.horizons(), "{:?}", grid.fields);
+    assert_eq!(grid.fields[0].name, "p_0.0s", "{:?}", grid.fields);
+    assert_eq!(
+        grid.data.len(),
+        grid.row_stride as usize * cpu.length,
+        "one row of cells per grid row"
+    );
+    drop(ws);
+    let done = occ.finish();
+    done.assert_success("the replay with --live");
+    assert_no_shm(&g.prefix);
+}
+
+#[test]
+fn the_live_view_needs_a_recorder() {
+    let dir = tempfile::tempdir().unwrap();
+    let graph = Path::new(env!("CARGO_MANIFEST_DIR")).join("../deploy/onboard.toml");
+    let done = run_occ(
+        dir.path(),
+        "livenorec",
+        &[
+            "run",
+            graph.to_str().unwrap(),
+            "--live",
+            "127.0.0.1:0",
+            "--duration",
+            "1",
+        ],
+    );
+    assert!(!done.status.success(), "{}", done.stderr);
+    assert!(
+        done.stderr.contains("has no recorder node"),
+        "{}",
+        done.stderr
+    );
+}

@@ -40,6 +40,7 @@
 //! `occ.metrics.summary` (when the critic's summary arrives): `sweep_id`, `horizons_ms`, `bce`,
 //! `f1`, `ap`, `abs_rel`, comma-separated per horizon.
 
+mod live;
 pub mod proto;
 mod quantize;
 pub mod stage;

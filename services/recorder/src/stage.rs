@@ -91,6 +91,10 @@ pub struct RecorderArgs {
     /// Residual-cost grids of every N-th sweep (sweep_id % N == 0); 0 writes none, 1 all.
     #[arg(long, value_name = "N", default_value_t = DEFAULT_COST_EVERY)]
     pub cost_every: u64,
+    /// Stream every recorded message to a Foxglove WebSocket server at this address too
+    /// (the live view; open `ws://ADDR` in Foxglove).
+    #[arg(long, value_name = "ADDR")]
+    pub live: Option<std::net::SocketAddr>,
 }
 
 impl RecorderArgs {
@@ -111,6 +115,7 @@ impl RecorderArgs {
             end_grace_ms: 30_000,
             grids_every: 1,
             cost_every: DEFAULT_COST_EVERY,
+            live: None,
         }
     }
 
@@ -560,6 +565,12 @@ impl Stage for RecorderStage {
                 RecorderError::Create { .. } => StageError::config("--out", e),
                 other => StageError::runtime("recording", other),
             })?;
+        let writer = match args.live {
+            Some(addr) => writer
+                .with_live(addr)
+                .map_err(|e| StageError::config("--live", e))?,
+            None => writer,
+        };
         tracing::info!(
             out = %args.out.display(),
             profile = crate::writer::profile_name(&grid),
@@ -567,6 +578,7 @@ impl Stage for RecorderStage {
             inputs = ?inputs.iter().map(|i| i.kind.name()).collect::<Vec<_>>(),
             grids_every = options.grids_every,
             cost_every = options.cost_every,
+            live = ?writer.live_addr(),
             "recorder ready"
         );
         Ok(Self {

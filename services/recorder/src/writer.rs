@@ -152,6 +152,14 @@ pub enum RecorderError {
         /// The encoder's error.
         reason: String,
     },
+    /// The live view's server or a channel of it could not be started.
+    #[error("--live {addr}: the Foxglove WebSocket server did not start: {reason}")]
+    Live {
+        /// The address asked for.
+        addr: String,
+        /// Why.
+        reason: String,
+    },
     /// An input sample does not fit the recording's grid or contract; it is skipped.
     #[error("{topic}: sample of sweep {sweep_id} skipped: {reason}")]
     BadInput {
@@ -236,6 +244,8 @@ pub struct RecordingWriter {
     channels: [Channel; 6],
     buf: Vec<u8>,
     counts: RecordingCounts,
+    /// The live view (`--live`), fed every message as it is written.
+    live: Option<crate::live::LiveSink>,
 }
 
 impl std::fmt::Debug for RecordingWriter {
@@ -436,7 +446,29 @@ impl RecordingWriter {
             channels: ids,
             buf: Vec::new(),
             counts: RecordingCounts::default(),
+            live: None,
         })
+    }
+
+    /// Streams every message written from now on to a Foxglove WebSocket server at `addr`
+    /// as well ([`crate::live`]): one channel per recorded topic, with its schema.
+    pub fn with_live(mut self, addr: std::net::SocketAddr) -> Result<Self, RecorderError> {
+        let ctx = foxglove::Context::new();
+        let channels = vec![
+            crate::live::channel_of::<fg::Grid>(&ctx, TOPIC_OCCUPANCY)?,
+            crate::live::channel_of::<fg::Grid>(&ctx, TOPIC_COST)?,
+            crate::live::channel_of::<fg::Grid>(&ctx, TOPIC_FREESPACE)?,
+            crate::live::channel_of::<fg::SceneUpdate>(&ctx, TOPIC_PLAN)?,
+            crate::live::channel_of::<ForecastMetrics>(&ctx, TOPIC_METRICS)?,
+            crate::live::channel_of::<PlanLatency>(&ctx, TOPIC_LATENCY)?,
+        ];
+        self.live = Some(crate::live::LiveSink::start(addr, &ctx, channels)?);
+        Ok(self)
+    }
+
+    /// Where the live view listens, when it runs.
+    pub fn live_addr(&self) -> Option<std::net::SocketAddr> {
+        self.live.as_ref().map(crate::live::LiveSink::addr)
     }
 
     /// The recording's path.
@@ -499,6 +531,9 @@ impl RecordingWriter {
         ch.sequence = ch.sequence.wrapping_add(1);
         if let Err(e) = self.mcap.write_to_known_channel(&header, &self.buf) {
             return Err(self.write_error(format!("message on {topic} at {time_ns} ns"), e));
+        }
+        if let Some(live) = &self.live {
+            live.log(channel, &self.buf, log_time);
         }
         Ok(())
     }

@@ -138,6 +138,13 @@ pub struct GraphArgs {
     /// heartbeats), e.g. 127.0.0.1:9464. Nothing listens without it.
     #[arg(long, value_name = "ADDR")]
     pub metrics: Option<std::net::SocketAddr>,
+    /// Stream the graph live to Foxglove: the recorder node serves what it records
+    /// (forecasts and freespace as `foxglove.Grid`, plans as `SceneUpdate`, the critic's
+    /// metrics, the per-plan latency) over a Foxglove WebSocket server at ADDR; `--live`
+    /// alone binds the loopback's 127.0.0.1:8765. Open `ws://ADDR` in Foxglove. The graph
+    /// needs a recorder node.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = "127.0.0.1:8765")]
+    pub live: Option<std::net::SocketAddr>,
     #[command(flatten)]
     pub topics: TopicArgs,
 }

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use anyhow::Context as _;
 use occ_clock::{Clock, SystemMonotonicClock};
-use occ_graph::{Graph, Mode, Pace};
+use occ_graph::{Graph, Mode, NodeKind, Pace};
 use occ_supervise::{BinaryResolver, StageRunState, Supervisor};
 use occ_telemetry::LatencyReport;
 
@@ -84,6 +84,31 @@ pub fn load_graph(path: &Path, mode: Mode, args: &GraphArgs) -> anyhow::Result<G
         readers.push(reader);
     }
     fit_max_points(&mut graph, &readers);
+    if let Some(addr) = args.live {
+        let recorders: Vec<String> = graph
+            .nodes()
+            .iter()
+            .filter(|n| n.kind == NodeKind::Recorder)
+            .map(|n| n.name.clone())
+            .collect();
+        anyhow::ensure!(
+            !recorders.is_empty(),
+            "--live {addr}: {} has no recorder node, and the live view streams what the recorder records",
+            path.display()
+        );
+        anyhow::ensure!(
+            recorders.len() == 1,
+            "--live {addr}: {} has {} recorder nodes; the live view needs exactly one",
+            path.display(),
+            recorders.len()
+        );
+        for name in &recorders {
+            graph.set_node_flag(name, "--live", &addr.to_string());
+        }
+        if !addr.ip().is_loopback() {
+            tracing::warn!(%addr, "the live view listens beyond this machine (not a loopback address)");
+        }
+    }
     if let Some(pace) = &args.pace {
         let pace = Pace::parse(pace).ok_or_else(|| {
             anyhow::anyhow!("--pace {pace:?}: expected realtime, lockstep or x<N>")
