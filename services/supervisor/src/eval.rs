@@ -23,6 +23,8 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::sync::atomic::Ordering::Relaxed;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize};
 
 use anyhow::Context as _;
 use foxglove::messages as fg;
@@ -84,6 +86,16 @@ fn model_choice(args: &EvalArgs) -> anyhow::Result<ModelChoice> {
     })
 }
 
+/// The names of `graph`'s scorer nodes.
+fn scorer_names(graph: &occ_graph::Graph) -> Vec<String> {
+    graph
+        .nodes()
+        .iter()
+        .filter(|n| n.kind == NodeKind::Scorer)
+        .map(|n| n.name.clone())
+        .collect()
+}
+
 /// Sets `--prior-weight` on every scorer node of `graph` when `weight` is given, and
 /// returns the weight the scorers run with where a flag names it (`None`: their default).
 fn set_prior_weight(
@@ -91,18 +103,12 @@ fn set_prior_weight(
     weight: Option<f64>,
 ) -> anyhow::Result<Option<f64>> {
     const FLAG: &str = "--prior-weight";
-    let scorers: Vec<String> = graph
-        .nodes()
-        .iter()
-        .filter(|n| n.kind == NodeKind::Scorer)
-        .map(|n| n.name.clone())
-        .collect();
     if let Some(w) = weight {
         anyhow::ensure!(
             w.is_finite() && w >= 0.0,
             "--prior-weight {w}: a weight must be finite and at least 0"
         );
-        for name in &scorers {
+        for name in &scorer_names(graph) {
             graph.set_node_flag(name, FLAG, &w.to_string());
         }
         return Ok(Some(w));
@@ -122,35 +128,18 @@ fn set_prior_weight(
 }
 
 /// Sets `--prior` on every scorer node of `graph` when `model` is given, and returns the
-/// prior the scorers run with (the graph file's `--prior`, else the scorer's default).
+/// prior the scorers run with (the graph file's `--prior`, else the scorer's default), as
+/// the oracle's draw reads it ([`crate::plan_rows::scorer_prior`]).
 fn set_prior_model(
     graph: &mut occ_graph::Graph,
     model: Option<occ_plan::PriorModel>,
 ) -> anyhow::Result<occ_plan::PriorModel> {
-    const FLAG: &str = "--prior";
-    let scorers: Vec<String> = graph
-        .nodes()
-        .iter()
-        .filter(|n| n.kind == NodeKind::Scorer)
-        .map(|n| n.name.clone())
-        .collect();
     if let Some(m) = model {
-        for name in &scorers {
-            graph.set_node_flag(name, FLAG, m.name());
+        for name in &scorer_names(graph) {
+            graph.set_node_flag(name, "--prior", m.name());
         }
-        return Ok(m);
     }
-    let named = graph
-        .nodes()
-        .iter()
-        .filter(|n| n.kind == NodeKind::Scorer)
-        .find_map(|n| n.flag_value(FLAG));
-    match named {
-        Some(v) => v
-            .parse()
-            .map_err(|e| anyhow::anyhow!("the scorer's {FLAG} in the graph file: {e}")),
-        None => Ok(occ_plan::PriorModel::default()),
-    }
+    crate::plan_rows::scorer_prior(graph)
 }
 
 /// The variant an ONNX model says it is (`occ.variant` in its metadata), if any.
@@ -735,11 +724,9 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
             std::path::absolute(&p).unwrap_or(p)
         })
         .collect();
-    let processed: Vec<std::sync::atomic::AtomicU64> = (0..logs.len())
-        .map(|_| std::sync::atomic::AtomicU64::new(0))
-        .collect();
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let failed = std::sync::atomic::AtomicBool::new(false);
+    let processed: Vec<AtomicU64> = (0..logs.len()).map(|_| AtomicU64::new(0)).collect();
+    let next = AtomicUsize::new(0);
+    let failed = AtomicBool::new(false);
     let base_prefix = base.transport_prefix();
     let run_log = |k: usize, worker: usize| -> anyhow::Result<crate::graph_run::RunEnd> {
         let log = &logs[k];
@@ -771,17 +758,14 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
                     .stage(&forecaster)
                     .and_then(|s| s.last_status)
                     .map_or(0, |s| s.processed);
-                processed[k].store(done.min(sweeps), std::sync::atomic::Ordering::Relaxed);
-                let all: u64 = processed
-                    .iter()
-                    .map(|p| p.load(std::sync::atomic::Ordering::Relaxed))
-                    .sum();
+                processed[k].store(done.min(sweeps), Relaxed);
+                let all: u64 = processed.iter().map(|p| p.load(Relaxed)).sum();
                 bar.set_position(all);
             },
         )
         .with_context(|| format!("evaluating on {}", log.display()))?;
         anyhow::ensure!(!end.stopped, "stopped before the end of {}", log.display());
-        processed[k].store(sweeps, std::sync::atomic::Ordering::Relaxed);
+        processed[k].store(sweeps, Relaxed);
         Ok(end)
     };
     let mut ends: Vec<Option<anyhow::Result<crate::graph_run::RunEnd>>> =
@@ -797,14 +781,14 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
                 let (next, failed, run_log) = (&next, &failed, &run_log);
                 scope.spawn(move || {
                     let mut out = Vec::new();
-                    while !failed.load(std::sync::atomic::Ordering::Relaxed) {
-                        let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    while !failed.load(Relaxed) {
+                        let k = next.fetch_add(1, Relaxed);
                         if k >= n_logs {
                             break;
                         }
                         let end = run_log(k, worker);
                         if end.is_err() {
-                            failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                            failed.store(true, Relaxed);
                         }
                         out.push((k, end));
                     }
@@ -819,7 +803,7 @@ pub fn run_eval(args: &EvalArgs) -> anyhow::Result<()> {
                         ends[k] = Some(end);
                     }
                 }
-                Err(_) => failed.store(true, std::sync::atomic::Ordering::Relaxed),
+                Err(_) => failed.store(true, Relaxed),
             }
         }
     });

@@ -91,20 +91,20 @@ pub fn load_graph(path: &Path, mode: Mode, args: &GraphArgs) -> anyhow::Result<G
             .filter(|n| n.kind == NodeKind::Recorder)
             .map(|n| n.name.clone())
             .collect();
-        anyhow::ensure!(
-            !recorders.is_empty(),
-            "--live {addr}: {} has no recorder node, and the live view streams what the recorder records",
-            path.display()
-        );
-        anyhow::ensure!(
-            recorders.len() == 1,
-            "--live {addr}: {} has {} recorder nodes; the live view needs exactly one",
-            path.display(),
-            recorders.len()
-        );
-        for name in &recorders {
-            graph.set_node_flag(name, "--live", &addr.to_string());
-        }
+        let [recorder] = recorders.as_slice() else {
+            if recorders.is_empty() {
+                anyhow::bail!(
+                    "--live {addr}: {} has no recorder node, and the live view streams what the recorder records",
+                    path.display()
+                );
+            }
+            anyhow::bail!(
+                "--live {addr}: {} has {} recorder nodes; the live view needs exactly one",
+                path.display(),
+                recorders.len()
+            );
+        };
+        graph.set_node_flag(recorder, "--live", &addr.to_string());
         if !addr.ip().is_loopback() {
             tracing::warn!(%addr, "the live view listens beyond this machine (not a loopback address)");
         }

@@ -82,17 +82,25 @@ impl ScorerDraw {
         let count = parse("--candidates")?
             .map_or(SCORER_DEFAULT_CANDIDATES, |c| c as usize)
             .max(1);
-        let prior = match node.flag_value("--prior") {
-            Some(v) => v
-                .parse::<PriorModel>()
-                .map_err(|e| anyhow::anyhow!("node {}: --prior: {e}", node.name))?,
-            None => PriorModel::default(),
-        };
         Ok(ScorerDraw {
             count: (!bank).then_some(count),
             seed: parse("--seed")?.unwrap_or(0),
-            prior,
+            prior: scorer_prior(graph)?,
         })
+    }
+}
+
+/// The prior the graph's first scorer node plans with: its `--prior`, else the scorer's
+/// default.
+pub(crate) fn scorer_prior(graph: &Graph) -> anyhow::Result<PriorModel> {
+    let Some(node) = graph.nodes().iter().find(|n| n.kind == NodeKind::Scorer) else {
+        return Ok(PriorModel::default());
+    };
+    match node.flag_value("--prior") {
+        Some(v) => v
+            .parse::<PriorModel>()
+            .map_err(|e| anyhow::anyhow!("node {}: the scorer's --prior: {e}", node.name)),
+        None => Ok(PriorModel::default()),
     }
 }
 
@@ -234,7 +242,7 @@ impl PlanningTables {
                 self.without_reference += 1;
                 continue;
             };
-            let (_, oracle) = self.references(&ego, sweep_id, &expert)?;
+            let oracle = self.oracle(&ego, sweep_id, &expert)?;
             let constant = prior_trajectory(PriorModel::ConstantSpeed, &ego, &self.stamps_s);
             let accel = prior_trajectory(PriorModel::ConstantAccel, &ego, &self.stamps_s);
             let off_grid = expert
@@ -290,8 +298,18 @@ impl PlanningTables {
         expert: &[Waypoint],
     ) -> anyhow::Result<References> {
         let prior = prior_trajectory(self.draw.prior, ego, &self.stamps_s);
+        Ok((prior, self.oracle(ego, sweep_id, expert)?))
+    }
+
+    /// The oracle candidate of one frame (none when the scorer reads a bank).
+    fn oracle(
+        &mut self,
+        ego: &EgoState,
+        sweep_id: u64,
+        expert: &[Waypoint],
+    ) -> anyhow::Result<Option<Vec<Waypoint>>> {
         let Some(count) = self.draw.count else {
-            return Ok((prior, None));
+            return Ok(None);
         };
         self.sampler
             .sample_into(
@@ -302,8 +320,7 @@ impl PlanningTables {
                 &mut self.candidates,
             )
             .context("drawing the scorer's candidates")?;
-        let oracle = oracle_of(&self.candidates, expert);
-        Ok((prior, oracle))
+        Ok(oracle_of(&self.candidates, expert))
     }
 
     /// The report.

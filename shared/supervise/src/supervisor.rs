@@ -372,16 +372,20 @@ impl Supervisor {
         }
     }
 
+    /// The supervisor's own transport node, while started.
+    fn started_transport(&self) -> Result<&Transport, SuperviseError> {
+        self.transport
+            .as_ref()
+            .ok_or_else(|| SuperviseError::NotStarted {
+                graph: self.graph_name.clone(),
+            })
+    }
+
     /// Subscribes the supervisor's own node to a tensor service of the started graph (the
     /// `--metrics` exporter reads the critic's `metrics` this way). The subscriber lives until
     /// [`Self::stop`], which closes it before it removes the graph's shared memory.
     pub fn tap(&mut self, spec: &ServiceSpec) -> Result<TapId, SuperviseError> {
-        let transport = self
-            .transport
-            .as_ref()
-            .ok_or_else(|| SuperviseError::NotStarted {
-                graph: self.graph_name.clone(),
-            })?;
+        let transport = self.started_transport()?;
         let subscriber = transport
             .subscriber::<occ_msg::TensorHeader>(spec)
             .map_err(|source| SuperviseError::Transport {
@@ -602,12 +606,7 @@ impl Supervisor {
 
     /// Open stage `i`'s status watcher and spawn its process (from the spawner thread).
     fn launch(&mut self, i: usize) -> Result<(), SuperviseError> {
-        let transport = self
-            .transport
-            .as_ref()
-            .ok_or_else(|| SuperviseError::NotStarted {
-                graph: self.graph_name.clone(),
-            })?;
+        let transport = self.started_transport()?;
         let slot = &self.slots[i];
         let node = slot.node.name.clone();
         if !slot.binary.is_file() {
