@@ -10,13 +10,16 @@
 //! from the critic's `metrics` service by a subscriber of the supervisor's, which drops the
 //! oldest samples rather than ever holding the critic back). Any other path is a 404. The
 //! values are those of the supervisor's last pass, refreshed about once a second
-//! ([`REFRESH_NS`]); a scrape never waits for the graph. The server is a plain blocking
+//! ([`REFRESH_NS`]) while someone scrapes: the refresh rebuilds the supervisor's latency
+//! report and series, whose cost grows with the run, so with no scraper nothing is
+//! recomputed, and a scrape gets the text of the refresh its predecessor asked for (at
+//! most a scrape interval plus a second old). A scrape never waits for the graph. The server is a plain blocking
 //! listener on its own thread: one short request at a time, each read bounded by
 //! [`READ_TIMEOUT`] and [`MAX_REQUEST_BYTES`].
 
 use std::io::{Read as _, Write as _};
 use std::net::{SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::AtomicU64;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -110,11 +113,14 @@ pub struct Exporter {
     seen: std::collections::HashMap<String, usize>,
     last_refresh_ns: Option<i64>,
     text: Arc<Mutex<String>>,
+    /// Set by the server on every scrape, cleared by each refresh.
+    scraped: Arc<AtomicBool>,
 }
 
 impl Exporter {
-    /// An exporter whose text `text` holds (the server's).
-    pub fn new(text: Arc<Mutex<String>>) -> Self {
+    /// An exporter whose text `text` holds (the server's), refreshed when `scraped` says a
+    /// scrape came.
+    pub fn new(text: Arc<Mutex<String>>, scraped: Arc<AtomicBool>) -> Self {
         let mut registry = Registry::with_prefix("occ");
         let latency: Family<Labels, Histogram, fn() -> Histogram> =
             Family::new_with_constructor(latency_histogram);
@@ -236,6 +242,7 @@ impl Exporter {
             seen: std::collections::HashMap::new(),
             last_refresh_ns: None,
             text,
+            scraped,
         }
     }
 
@@ -344,16 +351,16 @@ impl Exporter {
         }
     }
 
-    /// Refreshes the values from `sup` when [`REFRESH_NS`] passed since the last refresh (or
-    /// `force`), and re-encodes the text.
+    /// Refreshes the values from `sup` and re-encodes the text: on the first call, when
+    /// `force`, or when a scrape came and [`REFRESH_NS`] passed since the last refresh.
     pub fn refresh(&mut self, sup: &mut Supervisor, now_ns: i64, force: bool) {
         if !force
-            && self
-                .last_refresh_ns
-                .is_some_and(|t| now_ns.saturating_sub(t) < REFRESH_NS)
+            && let Some(t) = self.last_refresh_ns
+            && (now_ns.saturating_sub(t) < REFRESH_NS || !self.scraped.load(Ordering::Relaxed))
         {
             return;
         }
+        self.scraped.store(false, Ordering::Relaxed);
         self.last_refresh_ns = Some(now_ns);
         self.drain_critic(sup);
         let report = sup.latency_report();
@@ -422,6 +429,7 @@ impl Exporter {
 pub struct MetricsServer {
     addr: SocketAddr,
     text: Arc<Mutex<String>>,
+    scraped: Arc<AtomicBool>,
 }
 
 impl MetricsServer {
@@ -434,13 +442,15 @@ impl MetricsServer {
             .context("the metrics listener's address")?;
         let text = Arc::new(Mutex::new(String::from("# EOF\n")));
         let shared = Arc::clone(&text);
+        let scraped = Arc::new(AtomicBool::new(false));
+        let asked = Arc::clone(&scraped);
         std::thread::Builder::new()
             .name("occ-metrics".into())
             .spawn(move || {
                 for stream in listener.incoming() {
                     match stream {
                         Ok(s) => {
-                            if let Err(e) = answer(s, &shared) {
+                            if let Err(e) = answer(s, &shared, &asked) {
                                 tracing::debug!(error = %e, "a metrics request failed");
                             }
                         }
@@ -449,7 +459,11 @@ impl MetricsServer {
                 }
             })
             .context("starting the metrics thread")?;
-        Ok(Self { addr, text })
+        Ok(Self {
+            addr,
+            text,
+            scraped,
+        })
     }
 
     /// The address it listens on (the port chosen when 0 was asked).
@@ -459,12 +473,16 @@ impl MetricsServer {
 
     /// An exporter that feeds this server.
     pub fn exporter(&self) -> Exporter {
-        Exporter::new(Arc::clone(&self.text))
+        Exporter::new(Arc::clone(&self.text), Arc::clone(&self.scraped))
     }
 }
 
 /// Reads one request head and answers it.
-fn answer(mut stream: TcpStream, text: &Mutex<String>) -> std::io::Result<()> {
+fn answer(
+    mut stream: TcpStream,
+    text: &Mutex<String>,
+    scraped: &AtomicBool,
+) -> std::io::Result<()> {
     stream.set_read_timeout(Some(READ_TIMEOUT))?;
     stream.set_write_timeout(Some(READ_TIMEOUT))?;
     let mut head = Vec::new();
@@ -495,6 +513,7 @@ fn answer(mut stream: TcpStream, text: &Mutex<String>) -> std::io::Result<()> {
     let (method, path) = (parts.next(), parts.next());
     match (method, path) {
         (Some(b"GET"), Some(b"/metrics")) => {
+            scraped.store(true, Ordering::Relaxed);
             let body = text.lock().map(|t| t.clone()).unwrap_or_default();
             respond(&mut stream, "200 OK", prometheus_text::CONTENT_TYPE, &body)
         }
