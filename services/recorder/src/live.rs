@@ -39,6 +39,7 @@ impl std::fmt::Debug for LiveSink {
 /// A topic's schema and message encoding, from its message type.
 pub(crate) fn channel_of<M: Encode>(
     ctx: &Arc<Context>,
+    addr: SocketAddr,
     topic: &str,
 ) -> Result<Arc<RawChannel>, RecorderError> {
     ChannelBuilder::new(topic)
@@ -47,7 +48,7 @@ pub(crate) fn channel_of<M: Encode>(
         .context(ctx)
         .build_raw()
         .map_err(|e| RecorderError::Live {
-            addr: String::new(),
+            addr: addr.to_string(),
             reason: format!("channel {topic}: {e}"),
         })
 }

@@ -455,12 +455,12 @@ impl RecordingWriter {
     pub fn with_live(mut self, addr: std::net::SocketAddr) -> Result<Self, RecorderError> {
         let ctx = foxglove::Context::new();
         let channels = vec![
-            crate::live::channel_of::<fg::Grid>(&ctx, TOPIC_OCCUPANCY)?,
-            crate::live::channel_of::<fg::Grid>(&ctx, TOPIC_COST)?,
-            crate::live::channel_of::<fg::Grid>(&ctx, TOPIC_FREESPACE)?,
-            crate::live::channel_of::<fg::SceneUpdate>(&ctx, TOPIC_PLAN)?,
-            crate::live::channel_of::<ForecastMetrics>(&ctx, TOPIC_METRICS)?,
-            crate::live::channel_of::<PlanLatency>(&ctx, TOPIC_LATENCY)?,
+            crate::live::channel_of::<fg::Grid>(&ctx, addr, TOPIC_OCCUPANCY)?,
+            crate::live::channel_of::<fg::Grid>(&ctx, addr, TOPIC_COST)?,
+            crate::live::channel_of::<fg::Grid>(&ctx, addr, TOPIC_FREESPACE)?,
+            crate::live::channel_of::<fg::SceneUpdate>(&ctx, addr, TOPIC_PLAN)?,
+            crate::live::channel_of::<ForecastMetrics>(&ctx, addr, TOPIC_METRICS)?,
+            crate::live::channel_of::<PlanLatency>(&ctx, addr, TOPIC_LATENCY)?,
         ];
         self.live = Some(crate::live::LiveSink::start(addr, &ctx, channels)?);
         Ok(self)
