@@ -1225,7 +1225,7 @@ impl OnlineCritic {
             }
             (LossVariant::Ours, false) => self
                 .evaluator
-                .prepare_loss(&self.dims, Head::Occupancy, &f.logits, &self.rays)
+                .prepare_loss(&self.dims, &f.logits, &self.rays)
                 .map(|()| Vec::new()),
             (LossVariant::Ff, false) => self
                 .ff_evaluator
@@ -1249,7 +1249,9 @@ impl OnlineCritic {
                         .backward(gt, &mut grad_occ)
                         .map(|loss| (loss, raymax.traversed()))
                 }
-                LossVariant::Ff => freespace_bce(gt, &f.logits, &mut grad_occ),
+                LossVariant::Ff => {
+                    freespace_bce(gt, self.ff_evaluator.traversed(), &f.logits, &mut grad_occ)
+                }
             };
             let (loss, cells) = loss.map_err(|e| CriticError::Evaluate {
                 sweep_id,

@@ -174,15 +174,24 @@ fn check_finite_differences(variant: LossVariant) {
         "{variant}: {nonzero} of {checked}"
     );
     match variant {
-        // FF: a gradient exactly on the labelled cells
+        // FF: a gradient on every traversed cell, the unseen ones among them (the
+        // raymax BCE's cells and target), and on every labelled cell
         LossVariant::Ff => {
+            let with_gradient = g.grad_occ.iter().filter(|&&v| v != 0.0).count();
+            assert_eq!(with_gradient, g.cells);
+            let labelled = e.freespace.iter().filter(|&&v| v != UNKNOWN).count();
+            assert!(g.cells > labelled, "{} vs {labelled}", g.cells);
             for (&gr, &gt) in g.grad_occ.iter().zip(&e.freespace) {
-                assert_eq!(gr != 0.0, gt != UNKNOWN);
+                if gt != UNKNOWN {
+                    assert_ne!(gr, 0.0);
+                }
             }
-            assert_eq!(
-                g.cells,
-                e.freespace.iter().filter(|&&v| v != UNKNOWN).count()
-            );
+            let mut ours = with_sweeps(LossVariant::Ours);
+            let cells_ours = evaluate(&mut ours, &spread_logits())
+                .gradient
+                .unwrap()
+                .cells;
+            assert_eq!(g.cells, cells_ours, "the same cells as the raymax loss");
         }
         // raymax: the gradient sums to the mean of (sigmoid - target) over traversed cells,
         // and flows to argmax cells only (fewer than the traversed cells)
@@ -236,7 +245,7 @@ fn a_perfect_forecast_has_a_lower_loss_and_a_smaller_gradient_than_a_wrong_one()
     }
 
     // ff: freespace +12 where free, -12 elsewhere: near zero loss and gradient (unknown
-    // cells take no part in the loss; the metrics count them as not free)
+    // cells count as not free, in the loss as in the metrics)
     let mut c = with_sweeps(LossVariant::Ff);
     let perfect: Vec<f32> = gt
         .iter()
@@ -244,11 +253,8 @@ fn a_perfect_forecast_has_a_lower_loss_and_a_smaller_gradient_than_a_wrong_one()
         .collect();
     let good = evaluate(&mut c, &perfect);
     assert_eq!(good.freespace, gt, "same sweeps, same ground truth");
-    let wrong: Vec<f32> = gt
-        .iter()
-        .map(|&g| if g == OCCUPIED { 12.0 } else { -12.0 })
-        .collect();
-    let wrong = evaluate(&mut c, &wrong);
+    // every traversed cell wrong: free called not free, the rest (unseen ones too) free
+    let wrong = evaluate(&mut c, &perfect.iter().map(|&x| -x).collect::<Vec<_>>());
     let (gg, wg) = (good.gradient.unwrap(), wrong.gradient.unwrap());
     assert!(gg.loss < 1e-4, "ff: {}", gg.loss);
     assert!(gg.grad_occ.iter().all(|v| v.abs() < 1e-6));

@@ -27,6 +27,11 @@
 //!   sent but had not yet stamped comes again, and every stage skips a repeat of its
 //!   newest primary input (occ-stage's `StageContext::receive`).
 //!
+//! - Poses from outside (`--pose-service NAME`): each sweep's `world_from_sensor` comes
+//!   from the poses a localization process publishes on that service, matched to the
+//!   sweep's time (module [`pose`]), instead of the source's own; until the first pose the
+//!   sensor is taken as stationary, and says so.
+//!
 //! Reading (decompressing a log, raycasting the simulator) runs on a source thread that hands
 //! sweeps over through a bounded channel, so the stage loop keeps its heartbeats.
 
@@ -37,12 +42,16 @@ use std::time::Duration;
 
 use occ_geom::Pose;
 use occ_graph::{DEFAULT_MAX_POINTS, MAX_POINTS_LIMIT, Pace};
-use occ_msg::{FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader};
+use occ_msg::{FrameFlags, FrameHeader, PoseHeader, SWEEP_POINT_VALUES, SweepHeader};
 pub use occ_stage::edges::{
-    DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, edge_qos, sweep_spec, sweep_spec_depth,
+    DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, edge_qos, pose_spec, sweep_spec,
+    sweep_spec_depth,
 };
+
+pub mod pose;
 use occ_stage::{LineageStamp, Stage, StageContext, StageError, Step, stamps_spec};
 use occ_transport::{Publisher, Subscriber};
+use pose::{DEFAULT_POSE_MAX_AGE_MS, PoseMatch, PoseTrack};
 
 /// Sweeps the source thread may read ahead of the publisher.
 const READ_AHEAD_SWEEPS: usize = 2;
@@ -141,6 +150,66 @@ pub struct IngestArgs {
     /// A restart: the sweep id (and sequence) of the first sweep this process publishes.
     #[arg(long, requires = "resume_after_ns")]
     pub resume_sweep_id: Option<u64>,
+    /// Poses from outside: the service (under the graph's prefix, `occ_stage::edges::
+    /// pose_spec`) a localization publishes `occ_msg::PoseHeader`s on; each sweep takes
+    /// the pose at its time from them instead of the source's (module `pose`).
+    #[arg(long)]
+    pub pose_service: Option<String>,
+    /// With `--pose-service`: a sweep whose matched pose is further than this from its
+    /// time is counted stale.
+    #[arg(long, default_value_t = DEFAULT_POSE_MAX_AGE_MS)]
+    pub pose_max_age_ms: u64,
+}
+
+/// Ingest's pose input: the subscriber, the kept poses, and whether the first stale match
+/// and stationary-sensor mode were said.
+#[derive(Debug)]
+struct PoseInput {
+    service: String,
+    subscriber: Subscriber<PoseHeader>,
+    track: PoseTrack,
+    said_stationary: bool,
+    said_stale: bool,
+    said_first: bool,
+}
+
+impl PoseInput {
+    /// Takes every pose that arrived, then the pose of a sweep at `time_ns`.
+    fn pose_at(&mut self, time_ns: i64, sweep_id: u64) -> Result<Pose, StageError> {
+        while let Some(sample) = self.subscriber.try_receive()? {
+            let header = *sample.header();
+            if !self.track.push(&header) {
+                tracing::debug!(service = %self.service, time_ns = header.frame.sensor_time_ns, "pose skipped (malformed or not newer)");
+            }
+        }
+        let found = self.track.pose_at(time_ns);
+        match found {
+            PoseMatch::Stationary if !self.said_stationary => {
+                self.said_stationary = true;
+                tracing::warn!(
+                    service = %self.service,
+                    sweep_id,
+                    "no pose received yet: stationary-sensor mode (the world frame is the \
+                     sensor's own) until the localization publishes"
+                );
+            }
+            PoseMatch::Interpolated { .. } | PoseMatch::Held { .. } if !self.said_first => {
+                self.said_first = true;
+                tracing::info!(service = %self.service, sweep_id, "poses from outside: sweeps take the pose at their time");
+            }
+            _ => {}
+        }
+        if self.track.is_stale(&found) && !self.said_stale {
+            self.said_stale = true;
+            tracing::warn!(
+                service = %self.service,
+                sweep_id,
+                ?found,
+                "stale pose: the nearest pose is older than --pose-max-age-ms (counted; said once)"
+            );
+        }
+        Ok(found.pose())
+    }
 }
 
 /// Lock-step credits: the highest sweep each credit node has stamped.
@@ -418,6 +487,7 @@ pub struct IngestStage {
     /// Started with `--resume-sweep-id`: a source with nothing left is done, not empty.
     resumed: bool,
     dropped_points_total: u64,
+    poses: Option<PoseInput>,
 }
 
 fn sim_source(args: &IngestArgs) -> Result<occ_sim::World, StageError> {
@@ -535,7 +605,35 @@ impl Stage for IngestStage {
                 "resuming after the last sweep the previous process published"
             );
         }
+        let poses = match &args.pose_service {
+            None => None,
+            Some(service) if service.trim().is_empty() => {
+                return Err(StageError::config(
+                    "--pose-service",
+                    "an empty service name",
+                ));
+            }
+            Some(service) => {
+                let subscriber = ctx
+                    .transport()
+                    .subscriber::<PoseHeader>(&pose_spec(service))?;
+                tracing::info!(service = %service, max_age_ms = args.pose_max_age_ms, "poses from outside");
+                Some(PoseInput {
+                    service: service.clone(),
+                    subscriber,
+                    track: PoseTrack::new(
+                        i64::try_from(args.pose_max_age_ms)
+                            .unwrap_or(i64::MAX / 1_000_000)
+                            .saturating_mul(1_000_000),
+                    ),
+                    said_stationary: false,
+                    said_stale: false,
+                    said_first: false,
+                })
+            }
+        };
         Ok(Self {
+            poses,
             publisher,
             max_points: args.max_points,
             items: Some(rx),
@@ -618,6 +716,20 @@ impl Stage for IngestStage {
                 "points beyond max_points were dropped from the sweeps"
             );
         }
+        if let Some(p) = &self.poses {
+            let c = p.track.counters();
+            tracing::info!(
+                service = %p.service,
+                received = c.received,
+                malformed = c.malformed,
+                out_of_order = c.out_of_order,
+                interpolated = c.interpolated,
+                held = c.held,
+                stale = c.stale,
+                stationary = c.stationary,
+                "poses from outside"
+            );
+        }
         tracing::info!(
             sweeps = self.sequence,
             dropped_points = self.dropped_points_total,
@@ -668,8 +780,12 @@ impl IngestStage {
             reserved: 0,
         };
         ctx.stamp_publish(&mut frame);
-        let t = sweep.world_from_sensor.translation.vector;
-        let q = sweep.world_from_sensor.rotation.coords;
+        let world_from_sensor = match &mut self.poses {
+            Some(p) => p.pose_at(sweep.time_ns, self.sequence)?,
+            None => sweep.world_from_sensor,
+        };
+        let t = world_from_sensor.translation.vector;
+        let q = world_from_sensor.rotation.coords;
         *loan.header_mut() = SweepHeader {
             frame,
             world_from_sensor_translation_m: [t.x, t.y, t.z],

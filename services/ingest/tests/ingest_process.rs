@@ -6,8 +6,8 @@
 use std::process::{Child, Command};
 use std::time::Duration;
 
-use occ_ingest::{DEFAULT_EDGE_SUBSCRIBERS, sweep_spec};
-use occ_msg::{FrameFlags, SweepHeader};
+use occ_ingest::{DEFAULT_EDGE_SUBSCRIBERS, pose_spec, sweep_spec};
+use occ_msg::{FrameFlags, PoseHeader, SweepHeader};
 use occ_transport::{Transport, TransportConfig};
 
 const INGEST: &str = env!("CARGO_BIN_EXE_occ-ingest");
@@ -181,4 +181,103 @@ fn a_resumed_ingest_starts_after_the_sweep_it_is_given() {
         .status()
         .expect("run occ-ingest");
     assert_eq!(status.code(), Some(i32::from(occ_stage::EXIT_CONFIG)));
+}
+
+/// The translations of the sweeps received from a run of [`spawn_simulated`] with `extra`
+/// flags, by sensor time, and the exit code; `publish` runs on this thread between
+/// receives (a localization that keeps its connections up).
+fn poses_of_run(
+    prefix: &str,
+    extra: &[&str],
+    mut publish: impl FnMut(),
+) -> (Vec<(i64, [f64; 3], [f64; 4])>, Option<i32>) {
+    let (transport, sub, mut child) = spawn_simulated(prefix, extra);
+    let mut seen = Vec::new();
+    let mut status = None;
+    for _ in 0..500 {
+        publish();
+        if let Some(s) = sub
+            .receive_timeout(Duration::from_millis(10))
+            .expect("receive")
+        {
+            let h = *s.header();
+            seen.push((
+                h.frame.sensor_time_ns,
+                h.world_from_sensor_translation_m,
+                h.world_from_sensor_rotation_xyzw,
+            ));
+        } else if let Some(exit) = child.try_wait().expect("try_wait") {
+            status = Some(exit);
+            break;
+        }
+    }
+    let status = match status {
+        Some(s) => s,
+        None => child.wait().expect("wait"),
+    };
+    drop(sub);
+    drop(transport);
+    (seen, status.code())
+}
+
+#[test]
+fn sweeps_take_the_pose_at_their_time_from_the_pose_service() {
+    let prefix = format!("oing_pose_{}_", std::process::id());
+    // the localization: x = 10 m/s * t, yaw 0.1 rad/s, every 50 ms over the 1 s drive,
+    // published before ingest starts (the service hands a late subscriber its history)
+    let transport = Transport::new(&TransportConfig::new(&prefix), "loc").expect("node");
+    let publisher = transport
+        .publisher::<PoseHeader>(&pose_spec("loc/pose"))
+        .expect("pose publisher");
+    // the simulator's clock starts at START_TIME_NS
+    let at = |t_ns: i64| {
+        let t = (t_ns - occ_sim::START_TIME_NS) as f64 * 1e-9;
+        let (s, c) = (0.05 * t).sin_cos();
+        ([10.0 * t, 1.0, 2.0], [0.0, 0.0, s, c])
+    };
+    // a malformed pose and a repeated stamp among them are skipped, not fatal
+    for k in 0..=21i64 {
+        let t_ns = occ_sim::START_TIME_NS + k.min(20) * 50_000_000;
+        let (xyz, q) = at(t_ns);
+        publisher
+            .publish_with(0, |h, _| {
+                h.frame.sequence = k as u64;
+                h.frame.sensor_time_ns = t_ns;
+                h.world_from_sensor_translation_m = xyz;
+                h.world_from_sensor_rotation_xyzw = if k == 7 { [0.0; 4] } else { q };
+            })
+            .expect("publish a pose");
+    }
+    let (seen, code) = poses_of_run(&prefix, &["--pose-service", "loc/pose"], || {
+        publisher.update_connections().expect("connections");
+    });
+    assert_eq!(code, Some(0));
+    assert!(seen.len() >= 5, "{seen:?}");
+    for (t_ns, xyz, q) in &seen {
+        let (want_xyz, want_q) = at(*t_ns);
+        for (got, want) in xyz.iter().zip(&want_xyz).chain(q.iter().zip(&want_q)) {
+            assert!((got - want).abs() < 1e-9, "t {t_ns}: {xyz:?} {q:?}");
+        }
+    }
+    drop(publisher);
+    drop(transport);
+    assert_no_remnants(&prefix);
+}
+
+#[test]
+fn without_poses_the_sensor_is_stationary_at_the_identity() {
+    let prefix = format!("oing_nopose_{}_", std::process::id());
+    let (seen, code) = poses_of_run(&prefix, &["--pose-service", "pose"], || {});
+    assert_eq!(code, Some(0));
+    assert!(seen.len() >= 5, "{seen:?}");
+    for (t_ns, xyz, q) in &seen {
+        assert_eq!((xyz, q), (&[0.0; 3], &[0.0, 0.0, 0.0, 1.0]), "t {t_ns}");
+    }
+    // the simulator's own poses move: the pose service replaced them
+    let plain = format!("oing_simpose_{}_", std::process::id());
+    let (own, code) = poses_of_run(&plain, &[], || {});
+    assert_eq!(code, Some(0));
+    assert!(own.iter().any(|(_, xyz, _)| xyz[0].abs() > 0.5), "{own:?}");
+    assert_no_remnants(&prefix);
+    assert_no_remnants(&plain);
 }

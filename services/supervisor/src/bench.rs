@@ -146,6 +146,12 @@ fn transport(args: &TransportBenchArgs) -> anyhow::Result<()> {
         "uds_copy_us_p50": result.uds_copy_us_p50,
         "uds_copy_us_p99": result.uds_copy_us_p99,
         "copy_over_handoff_p50": result.uds_copy_us_p50 / result.handoff_us_p50,
+        "breakdown_us_p50": {
+            "deliver": result.breakdown_us_p50.deliver_us,
+            "notify": result.breakdown_us_p50.notify_us,
+            "wake": result.breakdown_us_p50.wake_us,
+            "receive": result.breakdown_us_p50.receive_us,
+        },
     }));
     Ok(())
 }

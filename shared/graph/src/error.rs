@@ -228,6 +228,9 @@ pub enum ErrorKind {
     /// A name that must not be empty (a topic, a frame).
     #[error("must not be empty")]
     EmptyName,
+    /// `pose_max_age_ms` without a `pose_service` to take poses from.
+    #[error("applies to poses from outside: set pose_service = \"pose\" too, or drop it")]
+    PoseAgeWithoutService,
     /// The onnx backend without a model.
     #[error("backend \"onnx\" needs a model path (model = \"path/to/model.onnx\")")]
     MissingModel,

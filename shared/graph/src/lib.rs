@@ -45,6 +45,9 @@
 //! # sensor_frame = "lidar"          # and the LiDAR's frame (defaults shown)
 //! # sensor_height_m = 1.84  # the sensor above the road; default: the log's base_link ->
 //! #                         # sensor transform, else estimated from each sweep
+//! # pose_service = "pose"   # poses from a localization process (occ_msg::PoseHeader) replace
+//! #                         # the source's; stationary sensor until the first arrives
+//! # pose_max_age_ms = 200   # with pose_service: a matched pose further away is stale (default 200)
 //!
 //! [[node]]
 //! name = "forecaster"

@@ -335,6 +335,12 @@ pub struct IngestConfig {
     /// The sensor's height above the road, metres, when set: it wins over the log's
     /// transforms and the per-sweep estimate (`--sensor-height-m` of ingest).
     pub sensor_height_m: Option<f64>,
+    /// Poses from outside: the service a localization process publishes on (ingest's
+    /// `--pose-service`); `None`: the source's own poses.
+    pub pose_service: Option<String>,
+    /// With `pose_service`: the age beyond which a matched pose is counted stale, ms
+    /// (ingest's `--pose-max-age-ms`); `None`: ingest's default.
+    pub pose_max_age_ms: Option<u64>,
 }
 
 /// The topics and frames of a log (`[node.ingest]`, or `--points-topic` ... on the command

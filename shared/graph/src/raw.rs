@@ -60,6 +60,8 @@ pub(crate) struct RawIngest {
     pub world_frame: Option<String>,
     pub sensor_frame: Option<String>,
     pub sensor_height_m: Option<f64>,
+    pub pose_service: Option<String>,
+    pub pose_max_age_ms: Option<u64>,
 }
 
 impl RawIngest {
@@ -82,6 +84,11 @@ impl RawIngest {
                 .clone()
                 .or_else(|| self.sensor_frame.clone()),
             sensor_height_m: top.sensor_height_m.or(self.sensor_height_m),
+            pose_service: top
+                .pose_service
+                .clone()
+                .or_else(|| self.pose_service.clone()),
+            pose_max_age_ms: top.pose_max_age_ms.or(self.pose_max_age_ms),
         }
     }
 }

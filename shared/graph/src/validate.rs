@@ -35,6 +35,8 @@ pub const DEFAULT_MAX_POINTS: u64 = 131_072;
 pub const MAX_POINTS_LIMIT: u64 = 1 << 24;
 /// Largest forecaster thread count accepted.
 pub const MAX_THREADS: u64 = 1024;
+/// Largest `pose_max_age_ms` accepted: a minute.
+pub const MAX_POSE_AGE_MS: u64 = 60_000;
 
 fn valid_name(name: &str, max_len: usize) -> bool {
     !name.is_empty()
@@ -647,7 +649,31 @@ fn resolve_node(cx: &mut Ctx<'_>, i: usize, raw: &RawNode) -> Option<Node> {
                     ErrorKind::SensorHeight { value },
                 );
             }
+            if r.pose_service.as_ref().is_some_and(|v| v.trim().is_empty()) {
+                cx.node(i, Some(n), "ingest.pose_service", ErrorKind::EmptyName);
+            }
+            if let Some(ms) = r.pose_max_age_ms {
+                if ms == 0 {
+                    cx.node(i, Some(n), "ingest.pose_max_age_ms", ErrorKind::Zero);
+                } else if ms > MAX_POSE_AGE_MS {
+                    let e = ErrorKind::TooLarge {
+                        value: ms,
+                        limit: MAX_POSE_AGE_MS,
+                    };
+                    cx.node(i, Some(n), "ingest.pose_max_age_ms", e);
+                }
+                if r.pose_service.is_none() {
+                    cx.node(
+                        i,
+                        Some(n),
+                        "ingest.pose_max_age_ms",
+                        ErrorKind::PoseAgeWithoutService,
+                    );
+                }
+            }
             ingest = Some(IngestConfig {
+                pose_service: r.pose_service,
+                pose_max_age_ms: r.pose_max_age_ms,
                 source: r.source.unwrap_or(Source::Sim),
                 log: r.log,
                 pace,

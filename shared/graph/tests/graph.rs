@@ -437,6 +437,65 @@ fn log_names_in_the_ingest_section_are_kept_and_an_empty_one_is_refused() {
 }
 
 #[test]
+fn poses_from_outside_are_named_and_bounded() {
+    let with = |extra: &str| {
+        BASE.replace(
+            "pace = \"realtime\"",
+            &format!("pace = \"realtime\"\n{extra}"),
+        )
+    };
+    let g = parse(
+        Path::new(FILE),
+        &with("pose_service = \"pose\"\npose_max_age_ms = 150"),
+    )
+    .unwrap();
+    let ingest = g.nodes().iter().find_map(|n| n.ingest.as_ref()).unwrap();
+    assert_eq!(ingest.pose_service.as_deref(), Some("pose"));
+    assert_eq!(ingest.pose_max_age_ms, Some(150));
+    let g = parse(Path::new(FILE), BASE).unwrap();
+    let ingest = g.nodes().iter().find_map(|n| n.ingest.as_ref()).unwrap();
+    assert_eq!(
+        (ingest.pose_service.as_deref(), ingest.pose_max_age_ms),
+        (None, None)
+    );
+
+    let text = with("pose_service = \"\"");
+    let e = find(&errors(&text), |k| matches!(k, ErrorKind::EmptyName));
+    assert_at(
+        &e,
+        "ingest",
+        "ingest.pose_service",
+        line_of(&text, "pose_service = "),
+    );
+    let text = with("pose_service = \"pose\"\npose_max_age_ms = 0");
+    let e = find(&errors(&text), |k| matches!(k, ErrorKind::Zero));
+    assert_at(
+        &e,
+        "ingest",
+        "ingest.pose_max_age_ms",
+        line_of(&text, "pose_max_age_ms = "),
+    );
+    let text = with("pose_service = \"pose\"\npose_max_age_ms = 3600000");
+    let e = find(&errors(&text), |k| matches!(k, ErrorKind::TooLarge { .. }));
+    assert_at(
+        &e,
+        "ingest",
+        "ingest.pose_max_age_ms",
+        line_of(&text, "pose_max_age_ms = "),
+    );
+    let text = with("pose_max_age_ms = 100");
+    let e = find(&errors(&text), |k| {
+        matches!(k, ErrorKind::PoseAgeWithoutService)
+    });
+    assert_at(
+        &e,
+        "ingest",
+        "ingest.pose_max_age_ms",
+        line_of(&text, "pose_max_age_ms = "),
+    );
+}
+
+#[test]
 fn a_graph_file_cannot_name_a_program_to_run() {
     for bad in ["/bin/sh", "../../../bin/sh", "occ-forecaster", "my-ingest"] {
         let text = BASE.replacen(

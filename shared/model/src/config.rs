@@ -58,11 +58,13 @@ pub const HEAD_KERNEL: usize = 1;
 /// one random bias deciding a horizon ([`crate::ForecastNet::new_seeded`]).
 pub const OCCUPANCY_PRIOR: f32 = 0.006;
 
-/// The fraction of labelled cells (free or occupied) that are free: 0.969, 0.965 and 0.976
-/// on the training logs urban 101, highway 102 and parking 103 (the critic's ground truth
-/// of every forecast, recorded by `occ eval --record`). The start of the FF head, which
-/// holds freespace logits.
-pub const FREESPACE_PRIOR: f32 = 0.97;
+/// The fraction of traversed cells that are free, the cells and the target of the FF loss
+/// (unseen cells behind obstacles count as not free): about 0.18 on the training logs
+/// urban 101, highway 102 and parking 103 (the all-free forecast's mean F1 there is 0.308,
+/// `2p / (1 + p)`; 0.17 to 0.20 per horizon, `occ eval` of the 12-20 all-free `ff.onnx`).
+/// The start of the FF head, which holds freespace logits. (0.97, the free fraction of the
+/// labelled cells, was the start while the FF loss took the labelled cells only.)
+pub const FREESPACE_PRIOR: f32 = 0.18;
 
 /// The read-out weights of both heads start at this fraction of the usual
 /// `1/sqrt(fan_in)` bound, so the heads start at their bias everywhere.

@@ -16,6 +16,8 @@ pub const FRAME_HEADER_TYPE: &str = "occ.FrameHeader.v1";
 pub const TENSOR_HEADER_TYPE: &str = "occ.TensorHeader.v1";
 /// Versioned type name of [`SweepHeader`]; bump the suffix on any layout change.
 pub const SWEEP_HEADER_TYPE: &str = "occ.SweepHeader.v1";
+/// Versioned type name of [`PoseHeader`]; bump the suffix on any layout change.
+pub const POSE_HEADER_TYPE: &str = "occ.PoseHeader.v1";
 
 /// Values per point of a sweep payload: x, y, z (sensor frame, metres), intensity.
 pub const SWEEP_POINT_VALUES: usize = 4;
@@ -292,6 +294,46 @@ impl SweepHeader {
 }
 
 // Layouts are part of the wire contract between processes: assert them here.
+/// One ego pose from outside the graph (a localization process), published on ingest's
+/// pose service (`[node.ingest] pose_service`) with no payload: the header is the message.
+///
+/// - `frame.sensor_time_ns`: the time the pose is valid at, on the **sensor's clock**, the
+///   clock of the sweeps' `sensor_time_ns` (a LiDAR driver stamps sweeps with its packet
+///   time; the localization must stamp on the same clock, as PTP or gPTP give both).
+/// - `frame.sequence`: the publisher's own count, from 0; `frame.publish_mono_ns`: when it
+///   was sent (host-monotonic; informational). The other frame fields are zero.
+/// - `world_from_sensor_*`: the LiDAR's pose in the fixed world frame, metres and a unit
+///   quaternion `[x, y, z, w]` (compose the vehicle's pose with the LiDAR's mounting
+///   before publishing). A pose with a non-finite value or a rotation whose norm is not
+///   within 1e-3 of 1 is skipped and counted by ingest.
+///
+/// `#[repr(C)]`, 128 bytes, no implicit padding (asserted below), so a C or C++ publisher
+/// can write it with the same layout.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseHeader {
+    /// Time and sequence, see above.
+    pub frame: FrameHeader,
+    /// Translation of `world_from_sensor`, metres.
+    pub world_from_sensor_translation_m: [f64; 3],
+    /// Rotation of `world_from_sensor`, unit quaternion `[x, y, z, w]`.
+    pub world_from_sensor_rotation_xyzw: [f64; 4],
+    /// Reserved, zero.
+    pub reserved: [u64; 3],
+}
+
+impl Default for PoseHeader {
+    /// The identity pose at time 0.
+    fn default() -> Self {
+        Self {
+            frame: FrameHeader::default(),
+            world_from_sensor_translation_m: [0.0; 3],
+            world_from_sensor_rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+            reserved: [0; 3],
+        }
+    }
+}
+
 const _: () = {
     assert!(size_of::<FrameHeader>() == 48);
     assert!(align_of::<FrameHeader>() == 8);
@@ -321,6 +363,13 @@ const _: () = {
     assert!(offset_of!(SweepHeader, dropped_points) == 108);
     assert!(offset_of!(SweepHeader, sensor_height_m) == 112);
     assert!(offset_of!(SweepHeader, reserved) == 116);
+
+    assert!(size_of::<PoseHeader>() == 128);
+    assert!(align_of::<PoseHeader>() == 8);
+    assert!(offset_of!(PoseHeader, frame) == 0);
+    assert!(offset_of!(PoseHeader, world_from_sensor_translation_m) == 48);
+    assert!(offset_of!(PoseHeader, world_from_sensor_rotation_xyzw) == 72);
+    assert!(offset_of!(PoseHeader, reserved) == 104);
 };
 
 #[cfg(test)]

@@ -99,26 +99,24 @@ impl ForecastEvaluator {
         self.evaluate_head(dims, Head::Occupancy, occ_logits, rays, acc)
     }
 
-    /// What a training loss needs and no more: the ground-truth freespace of `rays` and,
-    /// for [`Head::Occupancy`], the raymax forward of `logits` (so that
-    /// [`Raymax::backward`] can follow); no rendering and no metrics. Afterwards
+    /// What a training loss needs and no more: the ground-truth freespace of `rays` and
+    /// the raymax forward of `logits` (so that [`Raymax::backward`] can follow, and the
+    /// traversed cells, which a freespace head's loss also covers); no rendering and no
+    /// metrics. Afterwards
     /// [`ForecastEvaluator::gt_freespace`] and [`ForecastEvaluator::raymax`] hold exactly
     /// what [`ForecastEvaluator::evaluate_head`] would have left there.
     pub fn prepare_loss(
         &mut self,
         dims: &GridDims,
-        head: Head,
         logits: &[f32],
         rays: &[Rays],
     ) -> Result<(), EvaluateError> {
         let horizons = rays.len();
         self.gt.resize(dims.cells() * horizons, 0);
         gt_freespace_with(dims, rays, &mut self.gt_ws, &mut self.gt)?;
-        if head == Head::Occupancy {
-            self.raymax.forward(dims, logits, rays)?;
-        } else {
-            crate::check_tensor("freespace logits", logits.len(), dims, horizons)?;
-        }
+        // Either head: the raymax forward marks the traversed cells, the cells of the
+        // loss (for a freespace head its logits are not used).
+        self.raymax.forward(dims, logits, rays)?;
         Ok(())
     }
 

@@ -81,6 +81,33 @@ pub fn sweep_spec_depth(
     )
 }
 
+/// Poses ingest's pose service queues: a localization at up to 100 Hz against 10 Hz
+/// sweeps, with room for a sweep that waits (ingest drains the queue before each sweep).
+pub const POSE_QUEUE_DEPTH: usize = 64;
+
+/// The contract string of the pose service, in place of a graph hash: a process outside
+/// the graph publishes on it and cannot know the graph's hash. The layout is pinned by
+/// `occ_msg::POSE_HEADER_TYPE`, which the transport checks at open.
+pub const POSE_CONTRACT: &str = "occ.pose.v1";
+
+/// The pose service ingest subscribes to (`[node.ingest] pose_service`, DESIGN-level in
+/// ARCHITECTURE.md "Poses from outside"): `occ_msg::PoseHeader` messages without payload,
+/// one publisher (the localization), [`POSE_QUEUE_DEPTH`] deep for each of up to
+/// [`DEFAULT_EDGE_SUBSCRIBERS`] subscribers, the oldest pose overwritten when full, and
+/// the last [`POSE_QUEUE_DEPTH`] poses handed to a subscriber that joins late (an ingest
+/// started, or restarted, after the localization). Publisher and subscriber build it with
+/// this function, under the graph's transport prefix.
+pub fn pose_spec(service: &str) -> ServiceSpec {
+    ServiceSpec::tensor(
+        service,
+        occ_msg::DType::U8,
+        &[0],
+        POSE_CONTRACT,
+        edge_qos_depth(DEFAULT_EDGE_SUBSCRIBERS, POSE_QUEUE_DEPTH),
+    )
+    .with_history(POSE_QUEUE_DEPTH)
+}
+
 /// The critic's outputs (freespace, metrics) queue at least this many samples per
 /// subscriber. They come in bursts, not at the sweep rate: the evaluations that a stall held
 /// back, and those left at the end of the log, go out one right after the other, and a

@@ -126,6 +126,12 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
         if let Some(h) = ingest.sensor_height_m {
             flags.push(("--sensor-height-m".into(), h.to_string()));
         }
+        if let Some(service) = &ingest.pose_service {
+            flags.push(("--pose-service".into(), service.clone()));
+        }
+        if let Some(ms) = ingest.pose_max_age_ms {
+            flags.push(("--pose-max-age-ms".into(), ms.to_string()));
+        }
         if ingest.pace == Pace::Lockstep {
             let others: Vec<&str> = graph
                 .nodes()
@@ -409,5 +415,22 @@ outputs = [{ service = "g_cost", message = "grad_cost" }]
         assert!(flags("il", "scorer").contains("--variant il"));
         assert!(!flags("il", "critic").contains("--variant"));
         assert!(!flags("ours", "scorer").contains("--variant"));
+    }
+
+    #[test]
+    fn poses_from_outside_reach_ingest_and_only_when_set() {
+        let plain = graph(GRAPH);
+        let f = stage_flags(&plain, plain.node("ingest").expect("ingest")).join(" ");
+        assert!(!f.contains("--pose-service"), "{f}");
+        let text = GRAPH.replace(
+            "pace = \"lockstep\"",
+            "pace = \"lockstep\"\npose_service = \"loc/pose\"\npose_max_age_ms = 150",
+        );
+        let g = graph(&text);
+        let f = stage_flags(&g, g.node("ingest").expect("ingest")).join(" ");
+        assert!(
+            f.contains("--pose-service loc/pose") && f.contains("--pose-max-age-ms 150"),
+            "{f}"
+        );
     }
 }

@@ -35,6 +35,24 @@ pub struct HandoffResult {
     pub uds_copy_us_p50: f64,
     /// 99th percentile of the same.
     pub uds_copy_us_p99: f64,
+    /// Where the median hand-off goes, each part's own median: [`HandoffBreakdown`].
+    pub breakdown_us_p50: HandoffBreakdown,
+}
+
+/// The hand-off cut at four instants: the publisher's stamp, the sample delivered into the
+/// subscriber's queue, the event sent, the subscriber's wait returned, and the sample held.
+/// Times in microseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct HandoffBreakdown {
+    /// Stamp to delivered: iceoryx2's `send` of the sample (the queue's bookkeeping).
+    pub deliver_us: f64,
+    /// Delivered to notified: the event's `notify` (a datagram to the listener's socket).
+    pub notify_us: f64,
+    /// Notified to the subscriber's wait returning: the kernel's wake-up of the blocked
+    /// thread and the scheduler.
+    pub wake_us: f64,
+    /// Wait returned to sample held: iceoryx2's `receive` and the checks of occ's path.
+    pub receive_us: f64,
 }
 
 fn bench_err(cause: impl Into<String>) -> TransportError {
@@ -70,11 +88,24 @@ pub fn bench_handoff(
     if let Err(e) = crate::node::remove_graph_remnants(&config) {
         tracing::debug!(error = %e, "benchmark remnants not removed");
     }
-    let mut handoff = handoff?;
+    let stamps = handoff?;
+    let mut handoff: Vec<i64> = stamps.iter().map(|t| t.held - t.stamped).collect();
+    let part = |f: fn(&Stamps) -> i64| {
+        let mut v: Vec<i64> = stamps.iter().map(f).collect();
+        v.sort_unstable();
+        percentile_us(&v, 0.50)
+    };
+    let breakdown_us_p50 = HandoffBreakdown {
+        deliver_us: part(|t| t.delivered - t.stamped),
+        notify_us: part(|t| t.notified - t.delivered),
+        wake_us: part(|t| t.woke - t.notified),
+        receive_us: part(|t| t.held - t.woke),
+    };
     let mut uds = uds_copy(bytes, iters, clock)?;
     handoff.sort_unstable();
     uds.sort_unstable();
     Ok(HandoffResult {
+        breakdown_us_p50,
         bytes,
         iters,
         handoff_us_p50: percentile_us(&handoff, 0.50),
@@ -84,12 +115,22 @@ pub fn bench_handoff(
     })
 }
 
+/// One measured hand-off's instants (monotonic ns): [`HandoffBreakdown`].
+#[derive(Debug, Clone, Copy, Default)]
+struct Stamps {
+    stamped: i64,
+    delivered: i64,
+    notified: i64,
+    woke: i64,
+    held: i64,
+}
+
 fn transport_handoff(
     bytes: usize,
     iters: usize,
     config: &TransportConfig,
     clock: MonotonicClock,
-) -> Result<Vec<i64>, TransportError> {
+) -> Result<Vec<Stamps>, TransportError> {
     let spec = ServiceSpec::tensor(
         "occ/bench/handoff",
         DType::U8,
@@ -103,56 +144,79 @@ fn transport_handoff(
 
     let sub_config = config.clone();
     let sub_spec = spec.clone();
-    let consumer = thread::spawn(move || -> Result<Vec<i64>, TransportError> {
+    // (stamped, woke, held) of each hand-off, as the subscriber saw it
+    let consumer = thread::spawn(move || -> Result<Vec<[i64; 3]>, TransportError> {
         let transport = Transport::new(&sub_config, "bench_sub")?;
         let subscriber = transport.subscriber::<FrameHeader>(&sub_spec)?;
         ready_tx
             .send(())
             .map_err(|_| bench_err("publisher thread gone"))?;
-        let mut latencies = Vec::with_capacity(iters);
+        let mut seen = Vec::with_capacity(iters);
         for i in 0..total {
+            // the last return of the wait before the sample came (none: it was queued)
+            let mut woke = None;
             let sample = subscriber
-                .receive_timeout(WAIT)?
+                .receive_timeout_with(WAIT, || woke = Some(clock.now_ns()))?
                 .ok_or_else(|| bench_err(format!("no sample within {WAIT:?}")))?;
             let now = clock.now_ns();
             let payload = sample.payload();
             std::hint::black_box((payload.first(), payload.last()));
             if i >= WARMUP {
-                latencies.push(now - sample.header().publish_mono_ns);
+                seen.push([sample.header().publish_mono_ns, woke.unwrap_or(now), now]);
             }
             drop(sample);
             ack_tx
                 .send(())
                 .map_err(|_| bench_err("publisher thread gone"))?;
         }
-        Ok(latencies)
+        Ok(seen)
     });
 
-    let produce = || -> Result<(), TransportError> {
+    // (delivered, notified) of each hand-off, as the publisher saw it
+    let produce = || -> Result<Vec<[i64; 2]>, TransportError> {
         let transport = Transport::new(config, "bench_pub")?;
         let publisher = transport.publisher::<FrameHeader>(&spec)?;
         ready_rx
             .recv_timeout(WAIT)
             .map_err(|_| bench_err("subscriber not ready"))?;
+        let mut sent = Vec::with_capacity(iters);
         for i in 0..total {
             let mut loan = publisher.loan(bytes)?;
             loan.payload_mut().fill(i as u8);
             let header = loan.header_mut();
             header.sequence = i as u64;
             header.publish_mono_ns = clock.now_ns();
-            loan.send()?;
+            let mut delivered = 0;
+            loan.send_with(|| delivered = clock.now_ns())?;
+            let notified = clock.now_ns();
+            if i >= WARMUP {
+                sent.push([delivered, notified]);
+            }
             ack_rx
                 .recv_timeout(WAIT)
                 .map_err(|_| bench_err("no acknowledgement from the subscriber"))?;
         }
-        Ok(())
+        Ok(sent)
     };
     let produced = produce();
     let consumed = consumer
         .join()
         .map_err(|_| bench_err("subscriber thread panicked"))?;
-    produced?;
-    consumed
+    let produced = produced?;
+    let consumed = consumed?;
+    Ok(produced
+        .iter()
+        .zip(&consumed)
+        .map(|(&[delivered, notified], &[stamped, woke, held])| Stamps {
+            stamped,
+            delivered,
+            notified,
+            // a wait that returned before the event was sent (a stale notification) or a
+            // sample already queued: the whole wait counts as wake-up
+            woke: woke.max(notified).min(held),
+            held,
+        })
+        .collect())
 }
 
 fn uds_copy(bytes: usize, iters: usize, clock: MonotonicClock) -> Result<Vec<i64>, TransportError> {

@@ -3,7 +3,7 @@
 use core::fmt::Debug;
 
 use iceoryx2::prelude::ZeroCopySend;
-use occ_msg::{FrameHeader, SweepHeader, TensorHeader};
+use occ_msg::{FrameHeader, PoseHeader, SweepHeader, TensorHeader};
 
 /// Payload alignment in bytes: every payload starts at a multiple of this in shared memory.
 pub const PAYLOAD_ALIGN: usize = occ_msg::TENSOR_ALIGN_BYTES;
@@ -112,6 +112,26 @@ unsafe impl WireHeader for SweepHeader {
     }
 }
 
+// SAFETY: PoseHeader is #[repr(C)] plain data of integers and f64s (layout asserted in
+// occ_msg, no implicit padding), so every bit pattern is a valid value; the name carries
+// occ_msg's versioned type name.
+unsafe impl WireHeader for PoseHeader {
+    const WIRE_TYPE_NAME: &'static str = "occ.transport.Envelope.v1<occ.PoseHeader.v1>";
+    const HEADER_TYPE_NAME: &'static str = occ_msg::POSE_HEADER_TYPE;
+
+    fn empty() -> Self {
+        PoseHeader::default()
+    }
+
+    fn frame(&self) -> &FrameHeader {
+        &self.frame
+    }
+
+    fn frame_mut(&mut self) -> &mut FrameHeader {
+        &mut self.frame
+    }
+}
+
 /// What iceoryx2 carries as the user header: the caller's header plus the exact payload length
 /// in bytes (the payload itself is a whole number of 64-byte lines).
 #[repr(C)]
@@ -147,6 +167,7 @@ mod tests {
         assert!(FrameHeader::WIRE_TYPE_NAME.contains(occ_msg::FRAME_HEADER_TYPE));
         assert!(TensorHeader::WIRE_TYPE_NAME.contains(occ_msg::TENSOR_HEADER_TYPE));
         assert!(SweepHeader::WIRE_TYPE_NAME.contains(occ_msg::SWEEP_HEADER_TYPE));
+        assert!(PoseHeader::WIRE_TYPE_NAME.contains(occ_msg::POSE_HEADER_TYPE));
         assert_eq!(core::mem::size_of::<Line>(), PAYLOAD_ALIGN);
     }
 }

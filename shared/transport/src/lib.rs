@@ -66,7 +66,7 @@ mod node;
 mod pubsub;
 mod spec;
 
-pub use bench::{HandoffResult, bench_handoff};
+pub use bench::{HandoffBreakdown, HandoffResult, bench_handoff};
 pub use error::TransportError;
 pub use header::{PAYLOAD_ALIGN, WireHeader};
 pub use node::{

@@ -543,11 +543,18 @@ impl<H: WireHeader> Loan<'_, H> {
     /// Send the sample and wake the subscribers. Returns the number of subscribers that
     /// received it.
     pub fn send(self) -> Result<usize, TransportError> {
+        self.send_with(|| {})
+    }
+
+    /// [`Loan::send`], calling `between` after the sample is delivered and before the
+    /// subscribers are woken (the hand-off benchmark's breakdown).
+    pub(crate) fn send_with(self, between: impl FnOnce()) -> Result<usize, TransportError> {
         let publisher = self.publisher;
         let delivered = self
             .sample
             .send()
             .map_err(|e| ice_err(&publisher.service, "send", e))?;
+        between();
         publisher
             .notifier
             .notify()
@@ -596,6 +603,16 @@ impl<H: WireHeader> Subscriber<H> {
         &self,
         timeout: Duration,
     ) -> Result<Option<Received<H>>, TransportError> {
+        self.receive_timeout_with(timeout, || {})
+    }
+
+    /// [`Subscriber::receive_timeout`], calling `on_wake` each time the wait on the event
+    /// returns (the hand-off benchmark's breakdown).
+    pub(crate) fn receive_timeout_with(
+        &self,
+        timeout: Duration,
+        mut on_wake: impl FnMut(),
+    ) -> Result<Option<Received<H>>, TransportError> {
         let watch = Stopwatch::start();
         loop {
             if let Some(sample) = self.try_receive()? {
@@ -607,7 +624,9 @@ impl<H: WireHeader> Subscriber<H> {
             }
             // A notification that arrived after the receive above is still pending, so this
             // returns at once; stale notifications only cost one more turn of the loop.
-            match self.listener.timed_wait(|_| {}, left) {
+            let waited = self.listener.timed_wait(|_| {}, left);
+            on_wake();
+            match waited {
                 Ok(_) => {}
                 Err(ListenerWaitError::InterruptSignal) => {
                     return Err(TransportError::Interrupted {
