@@ -8,16 +8,18 @@
 # OUT_DIR/VARIANT_epochs.txt (uncalibrated mean BCE, F1, AP, abs-rel; calibrated mean F1).
 # Usage: scripts/train_by_epoch.sh OUT_DIR VARIANT [MAX_EPOCHS] [LOG_SECONDS] [LOGS_PER_SCENARIO] [LR_DECAY_EVERY] [SEED] [COST_WEIGHT]
 #   VARIANT: ours, ff, il, or prior (ours with the forecaster's --present-prior, as in
-#   scripts/train_shipped.sh). The shipped ours.onnx (RESULTS.md, 2026-12-20) is
-#   `scripts/train_by_epoch.sh runs/epochs ours 5`, epoch 5; ff.onnx (2026-12-25) is
-#   `scripts/train_by_epoch.sh runs/ff25 ff 6`, epoch 3 (the best calibrated validation F1).
+#   scripts/train_shipped.sh). The shipped models (RESULTS.md) are epochs of these runs:
+#   cpu.onnx (2026-12-25) `scripts/train_by_epoch.sh runs/prior_cw prior 6`, epoch 6;
+#   ours.onnx (2026-12-20) `scripts/train_by_epoch.sh runs/epochs ours 5 20 3 5 0 0.03`,
+#   epoch 5; ff.onnx (2026-12-25) `scripts/train_by_epoch.sh runs/ff25 ff 6 20 3 5 0 0.03`,
+#   epoch 3 (each the best calibrated validation F1).
 #   LOGS_PER_SCENARIO (default 3, seeds 101-109): training logs per scenario, seeds 101 on;
 #   at most 33, so that they stay below the validation seeds (201-203).
 #   LR_DECAY_EVERY (default 5, deploy/train.toml's schedule): epochs between the learning
 #   rate's divisions by 10 (the forecaster's --lr-decay-every).
 #   SEED (default 0, the shipped models'): the weight initialisation's seed (--seed).
-#   COST_WEIGHT (default deploy/train.toml's 0.03): the planner's loss weight
-#   (--cost-weight), against the critic's 1.
+#   COST_WEIGHT (default deploy/train.toml's, 1e-4 since 2026-12-25, 0.03 before): the
+#   planner's loss weight (--cost-weight), against the critic's 1.
 # Needs the release binaries (`cargo build --release`; OCC_BIN overrides target/release).
 # The logs are scripts/shipped_logs.sh's (the test logs are made too, never evaluated here).
 set -euo pipefail

@@ -15,7 +15,7 @@
 # cpu.onnx = OUT_DIR/prior/model.onnx, il.onnx = OUT_DIR/il/model.onnx and cpu_cal.onnx =
 # OUT_DIR/prior/model_cal.onnx. ours.onnx and ours_cal.onnx were retrained on 2026-12-20,
 # ff.onnx on 2026-12-25 (its loss over every traversed cell), with scripts/train_by_epoch.sh
-# (chosen on validation; RESULTS.md); cpu.onnx and cpu_cal.onnx on 2026-12-22.
+# (chosen on validation; RESULTS.md); cpu.onnx and cpu_cal.onnx on 2026-12-25.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:?usage: scripts/train_shipped.sh OUT_DIR [EPOCHS] [LOG_SECONDS] [TRAIN_LOGS_PER_SCENARIO] [VARIANTS]}

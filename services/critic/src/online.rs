@@ -52,7 +52,7 @@ use occ_geom::{Grid, Pose, ref_from_sweep};
 use occ_ground::{GroundConfig, GroundError, GroundSegmenter};
 use occ_metrics::{HorizonReport, MetricsAccumulator, MetricsError, MetricsReport, SampleMetrics};
 use occ_msg::{DType, FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader, TensorHeader};
-use occ_raycast::evaluate::{EvaluateError, ForecastEvaluator, Head};
+use occ_raycast::evaluate::{EvaluateError, ForecastEvaluator};
 use occ_raycast::{GridDims, RaycastError, Rays, build_rays};
 
 use crate::loss::{FreespaceEvaluator, Gradient, LossVariant, freespace_bce};

@@ -14,10 +14,11 @@
 //! the localization's own time on the LiDAR's clock (PTP), and the pose is the LiDAR's:
 //! the vehicle pose composed with the LiDAR's mounting.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::{Context, bail};
 use clap::Parser;
+use occ_clock::{Clock, MonotonicClock};
 use occ_msg::PoseHeader;
 use occ_stage::edges::pose_spec;
 use occ_transport::{Transport, TransportConfig};
@@ -63,11 +64,14 @@ fn main() -> anyhow::Result<()> {
     let publisher = transport
         .publisher::<PoseHeader>(&pose_spec(&args.service))
         .with_context(|| format!("publishing on the pose service {:?}", args.service))?;
-    let period = Duration::from_secs_f64(1.0 / args.rate_hz);
-    let start = Instant::now();
+    let period_ns = (1e9 / args.rate_hz) as i64;
+    let clock = MonotonicClock::new();
+    let start_ns = clock.now_ns();
+    let end_ns = start_ns.saturating_add((args.duration_s * 1e9) as i64);
     let mut sequence = 0u64;
-    while start.elapsed().as_secs_f64() < args.duration_s {
-        let t_s = start.elapsed().as_secs_f64();
+    let mut due_ns = start_ns;
+    while clock.now_ns() < end_ns {
+        let t_s = (clock.now_ns() - start_ns) as f64 * 1e-9;
         let yaw = 0.02 * t_s;
         let (s, c) = (0.5 * yaw).sin_cos();
         let stamp_ns = args.start_ns.saturating_add((t_s * 1e9) as i64);
@@ -80,9 +84,9 @@ fn main() -> anyhow::Result<()> {
             })
             .context("publishing a pose")?;
         sequence += 1;
-        std::thread::sleep(period.saturating_sub(Duration::from_secs_f64(
-            (start.elapsed().as_secs_f64() - t_s).max(0.0),
-        )));
+        due_ns = due_ns.saturating_add(period_ns);
+        let wait_ns = due_ns.saturating_sub(clock.now_ns()).max(0);
+        std::thread::sleep(Duration::from_nanos(wait_ns as u64));
     }
     Ok(())
 }

@@ -183,14 +183,17 @@ fn a_resumed_ingest_starts_after_the_sweep_it_is_given() {
     assert_eq!(status.code(), Some(i32::from(occ_stage::EXIT_CONFIG)));
 }
 
-/// The translations of the sweeps received from a run of [`spawn_simulated`] with `extra`
-/// flags, by sensor time, and the exit code; `publish` runs on this thread between
-/// receives (a localization that keeps its connections up).
+/// A received sweep's sensor time, translation and rotation (`[x, y, z, w]`).
+type SweepPose = (i64, [f64; 3], [f64; 4]);
+
+/// The poses of the sweeps received from a run of [`spawn_simulated`] with `extra` flags,
+/// and the exit code; `publish` runs on this thread between receives (a localization that
+/// keeps its connections up).
 fn poses_of_run(
     prefix: &str,
     extra: &[&str],
     mut publish: impl FnMut(),
-) -> (Vec<(i64, [f64; 3], [f64; 4])>, Option<i32>) {
+) -> (Vec<SweepPose>, Option<i32>) {
     let (transport, sub, mut child) = spawn_simulated(prefix, extra);
     let mut seen = Vec::new();
     let mut status = None;
