@@ -148,9 +148,9 @@ fn transport(args: &TransportBenchArgs) -> anyhow::Result<()> {
         "copy_over_handoff_p50": result.uds_copy_us_p50 / result.handoff_us_p50,
         "breakdown_us_p50": {
             "deliver": result.breakdown_us_p50.deliver_us,
-            "notify": result.breakdown_us_p50.notify_us,
             "wake": result.breakdown_us_p50.wake_us,
             "receive": result.breakdown_us_p50.receive_us,
+            "notify_call": result.breakdown_us_p50.notify_call_us,
         },
     }));
     Ok(())

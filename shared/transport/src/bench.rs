@@ -39,20 +39,21 @@ pub struct HandoffResult {
     pub breakdown_us_p50: HandoffBreakdown,
 }
 
-/// The hand-off cut at four instants: the publisher's stamp, the sample delivered into the
-/// subscriber's queue, the event sent, the subscriber's wait returned, and the sample held.
-/// Times in microseconds.
+/// The hand-off cut at the publisher's stamp, the sample delivered into the subscriber's
+/// queue, the subscriber's wait returning, and the sample held; and the publisher's
+/// `notify` call, which overlaps the wake-up (the woken thread often holds the sample
+/// before `notify` has returned). Times in microseconds, each part's own median.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct HandoffBreakdown {
     /// Stamp to delivered: iceoryx2's `send` of the sample (the queue's bookkeeping).
     pub deliver_us: f64,
-    /// Delivered to notified: the event's `notify` (a datagram to the listener's socket).
-    pub notify_us: f64,
-    /// Notified to the subscriber's wait returning: the kernel's wake-up of the blocked
-    /// thread and the scheduler.
+    /// Delivered to the subscriber's wait returning: the event (a datagram to the
+    /// listener's socket), the kernel's wake-up of the blocked thread and the scheduler.
     pub wake_us: f64,
     /// Wait returned to sample held: iceoryx2's `receive` and the checks of occ's path.
     pub receive_us: f64,
+    /// The publisher's `notify` call alone, from delivered to its return.
+    pub notify_call_us: f64,
 }
 
 fn bench_err(cause: impl Into<String>) -> TransportError {
@@ -97,9 +98,9 @@ pub fn bench_handoff(
     };
     let breakdown_us_p50 = HandoffBreakdown {
         deliver_us: part(|t| t.delivered - t.stamped),
-        notify_us: part(|t| t.notified - t.delivered),
-        wake_us: part(|t| t.woke - t.notified),
+        wake_us: part(|t| t.woke - t.delivered),
         receive_us: part(|t| t.held - t.woke),
+        notify_call_us: part(|t| t.notified - t.delivered),
     };
     let mut uds = uds_copy(bytes, iters, clock)?;
     handoff.sort_unstable();
@@ -211,9 +212,10 @@ fn transport_handoff(
             stamped,
             delivered,
             notified,
-            // a wait that returned before the event was sent (a stale notification) or a
-            // sample already queued: the whole wait counts as wake-up
-            woke: woke.max(notified).min(held),
+            // a wait that returned before the sample was delivered (a stale notification),
+            // or a sample already queued (no wait): the whole hand-off after the delivery
+            // counts as wake-up
+            woke: if woke < delivered { held } else { woke.min(held) },
             held,
         })
         .collect())
