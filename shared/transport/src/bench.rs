@@ -215,7 +215,11 @@ fn transport_handoff(
             // a wait that returned before the sample was delivered (a stale notification),
             // or a sample already queued (no wait): the whole hand-off after the delivery
             // counts as wake-up
-            woke: if woke < delivered { held } else { woke.min(held) },
+            woke: if woke < delivered {
+                held
+            } else {
+                woke.min(held)
+            },
             held,
         })
         .collect())
