@@ -47,11 +47,11 @@ pub use occ_stage::edges::{
     DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, edge_qos, pose_spec, sweep_spec,
     sweep_spec_depth,
 };
-
-pub mod pose;
 use occ_stage::{LineageStamp, Stage, StageContext, StageError, Step, stamps_spec};
 use occ_transport::{Publisher, Subscriber};
 use pose::{DEFAULT_POSE_MAX_AGE_MS, PoseMatch, PoseTrack};
+
+pub mod pose;
 
 /// Sweeps the source thread may read ahead of the publisher.
 const READ_AHEAD_SWEEPS: usize = 2;

@@ -103,21 +103,25 @@ fn spawn_simulated(
     (transport, sub, child)
 }
 
-/// Runs [`spawn_simulated`]; every frame it published as `(sweep_id, sensor_time_ns)`,
-/// and its exit code.
-fn simulated_run(tag: &str, extra: &[&str]) -> (Vec<(u64, i64)>, Option<i32>) {
-    let prefix = format!("oing_{tag}_{}_", std::process::id());
-    let (transport, sub, mut child) = spawn_simulated(&prefix, extra);
-    let mut frames = Vec::new();
+/// Runs [`spawn_simulated`] under `prefix` until it exits; `take` maps every sweep header
+/// received, and `between` runs on this thread between receives. The mapped sweeps and the
+/// exit code.
+fn collect_run<T>(
+    prefix: &str,
+    extra: &[&str],
+    mut between: impl FnMut(),
+    mut take: impl FnMut(&SweepHeader) -> T,
+) -> (Vec<T>, Option<i32>) {
+    let (transport, sub, mut child) = spawn_simulated(prefix, extra);
+    let mut seen = Vec::new();
     let mut status = None;
     for _ in 0..300 {
+        between();
         if let Some(s) = sub
             .receive_timeout(Duration::from_millis(20))
             .expect("receive")
         {
-            let h = *s.header();
-            assert_eq!(h.frame.sweep_id, h.frame.sequence);
-            frames.push((h.frame.sweep_id, h.frame.sensor_time_ns));
+            seen.push(take(s.header()));
         } else if let Some(exit) = child.try_wait().expect("try_wait") {
             status = Some(exit);
             break;
@@ -129,8 +133,24 @@ fn simulated_run(tag: &str, extra: &[&str]) -> (Vec<(u64, i64)>, Option<i32>) {
     };
     drop(sub);
     drop(transport);
+    (seen, status.code())
+}
+
+/// Runs [`spawn_simulated`]; every frame it published as `(sweep_id, sensor_time_ns)`,
+/// and its exit code.
+fn simulated_run(tag: &str, extra: &[&str]) -> (Vec<(u64, i64)>, Option<i32>) {
+    let prefix = format!("oing_{tag}_{}_", std::process::id());
+    let run = collect_run(
+        &prefix,
+        extra,
+        || {},
+        |h| {
+            assert_eq!(h.frame.sweep_id, h.frame.sequence);
+            (h.frame.sweep_id, h.frame.sensor_time_ns)
+        },
+    );
     assert_no_remnants(&prefix);
-    (frames, status.code())
+    run
 }
 
 #[test]
@@ -192,35 +212,15 @@ type SweepPose = (i64, [f64; 3], [f64; 4]);
 fn poses_of_run(
     prefix: &str,
     extra: &[&str],
-    mut publish: impl FnMut(),
+    publish: impl FnMut(),
 ) -> (Vec<SweepPose>, Option<i32>) {
-    let (transport, sub, mut child) = spawn_simulated(prefix, extra);
-    let mut seen = Vec::new();
-    let mut status = None;
-    for _ in 0..500 {
-        publish();
-        if let Some(s) = sub
-            .receive_timeout(Duration::from_millis(10))
-            .expect("receive")
-        {
-            let h = *s.header();
-            seen.push((
-                h.frame.sensor_time_ns,
-                h.world_from_sensor_translation_m,
-                h.world_from_sensor_rotation_xyzw,
-            ));
-        } else if let Some(exit) = child.try_wait().expect("try_wait") {
-            status = Some(exit);
-            break;
-        }
-    }
-    let status = match status {
-        Some(s) => s,
-        None => child.wait().expect("wait"),
-    };
-    drop(sub);
-    drop(transport);
-    (seen, status.code())
+    collect_run(prefix, extra, publish, |h| {
+        (
+            h.frame.sensor_time_ns,
+            h.world_from_sensor_translation_m,
+            h.world_from_sensor_rotation_xyzw,
+        )
+    })
 }
 
 #[test]
