@@ -255,8 +255,18 @@ fn sweeps_take_the_pose_at_their_time_from_the_pose_service() {
         publisher.update_connections().expect("connections");
     });
     assert_eq!(code, Some(0));
-    assert!(seen.len() >= 5, "{seen:?}");
-    for (t_ns, xyz, q) in &seen {
+    // The history reaches the new subscriber when the publisher next updates its
+    // connections (here every 20 ms): a sweep that goes out before that is stationary,
+    // at the identity. After the first pose every sweep matches.
+    let identity = ([0.0; 3], [0.0, 0.0, 0.0, 1.0]);
+    let stationary = seen
+        .iter()
+        .take_while(|(_, xyz, q)| (*xyz, *q) == identity)
+        .count();
+    assert!(stationary <= 5, "{stationary} stationary sweeps: {seen:?}");
+    let matched = &seen[stationary..];
+    assert!(matched.len() >= 5, "{seen:?}");
+    for (t_ns, xyz, q) in matched {
         let (want_xyz, want_q) = at(*t_ns);
         for (got, want) in xyz.iter().zip(&want_xyz).chain(q.iter().zip(&want_q)) {
             assert!((got - want).abs() < 1e-9, "t {t_ns}: {xyz:?} {q:?}");
