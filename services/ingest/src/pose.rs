@@ -79,6 +79,16 @@ impl PoseMatch {
             PoseMatch::Stationary => Pose::identity(),
         }
     }
+
+    /// How far the matched pose is from the sweep's time; `None` when stationary.
+    pub fn age_ns(&self) -> Option<i64> {
+        match self {
+            PoseMatch::Interpolated { age_ns, .. } | PoseMatch::Held { age_ns, .. } => {
+                Some(*age_ns)
+            }
+            PoseMatch::Stationary => None,
+        }
+    }
 }
 
 /// The kept poses and the counters (module documentation).
@@ -170,18 +180,12 @@ impl PoseTrack {
                 age_ns: (time_ns - t0).max(t1 - time_ns),
             }
         };
-        let age_ns = match found {
-            PoseMatch::Interpolated { age_ns, .. } => {
-                self.counters.interpolated += 1;
-                age_ns
-            }
-            PoseMatch::Held { age_ns, .. } => {
-                self.counters.held += 1;
-                age_ns
-            }
-            PoseMatch::Stationary => 0,
-        };
-        if age_ns > self.max_age_ns {
+        match found {
+            PoseMatch::Interpolated { .. } => self.counters.interpolated += 1,
+            PoseMatch::Held { .. } => self.counters.held += 1,
+            PoseMatch::Stationary => {}
+        }
+        if self.is_stale(&found) {
             self.counters.stale += 1;
         }
         found
@@ -189,12 +193,7 @@ impl PoseTrack {
 
     /// Whether a match is stale (for the caller's warning).
     pub fn is_stale(&self, found: &PoseMatch) -> bool {
-        match found {
-            PoseMatch::Interpolated { age_ns, .. } | PoseMatch::Held { age_ns, .. } => {
-                *age_ns > self.max_age_ns
-            }
-            PoseMatch::Stationary => false,
-        }
+        found.age_ns().is_some_and(|age| age > self.max_age_ns)
     }
 }
 
