@@ -56,8 +56,8 @@ fn occ_run_sends_ready_watchdog_and_stopping() {
     // the graph's model path is relative to the graph file: ship the model beside it
     std::fs::create_dir_all(dir.path().join("models")).unwrap();
     std::fs::copy(
-        deploy("models/cpu.onnx"),
-        dir.path().join("models/cpu.onnx"),
+        deploy("models/cpu_cal.onnx"),
+        dir.path().join("models/cpu_cal.onnx"),
     )
     .unwrap();
     let socket_path = dir.path().join("notify.sock");

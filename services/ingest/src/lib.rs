@@ -32,8 +32,13 @@
 //!   sweep's time (module [`pose`]), instead of the source's own; until the first pose the
 //!   sensor is taken as stationary, and says so.
 //!
-//! Reading (decompressing a log, raycasting the simulator) runs on a source thread that hands
-//! sweeps over through a bounded channel, so the stage loop keeps its heartbeats.
+//! - A live LiDAR (`--source udp --udp-bind ADDR --sensor-metadata SENSOR.json`): an Ouster
+//!   sensor's lidar packets over UDP, one sweep per rotation (module [`udp`]); without
+//!   `--pose-service` the sensor is stationary, and the stage says so.
+//!
+//! Reading (decompressing a log, raycasting the simulator, receiving packets) runs on a
+//! source thread that hands sweeps over through a bounded channel, so the stage loop keeps
+//! its heartbeats.
 
 use std::path::PathBuf;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
@@ -52,6 +57,7 @@ use occ_transport::{Publisher, Subscriber};
 use pose::{DEFAULT_POSE_MAX_AGE_MS, PoseMatch, PoseTrack};
 
 pub mod pose;
+pub mod udp;
 
 /// Sweeps the source thread may read ahead of the publisher.
 const READ_AHEAD_SWEEPS: usize = 2;
@@ -63,6 +69,8 @@ pub enum SourceKind {
     Log,
     /// The simulator as a live sensor (`--scenario`, `--seed`, `--duration`).
     Sim,
+    /// A live Ouster LiDAR over UDP (`--udp-bind`, `--sensor-metadata`).
+    Udp,
 }
 
 /// Parses a duration in seconds: `20`, `2.5` or `20s`.
@@ -159,6 +167,13 @@ pub struct IngestArgs {
     /// time is counted stale.
     #[arg(long, default_value_t = DEFAULT_POSE_MAX_AGE_MS)]
     pub pose_max_age_ms: u64,
+    /// `--source udp`: the address and port to receive the sensor's lidar packets on.
+    #[arg(long, default_value = udp::DEFAULT_UDP_BIND)]
+    pub udp_bind: String,
+    /// `--source udp`: the sensor's metadata JSON (what the Ouster sensor serves at
+    /// `/api/v1/sensor/metadata`, or what its SDK saved beside a capture).
+    #[arg(long)]
+    pub sensor_metadata: Option<PathBuf>,
 }
 
 /// Ingest's pose input: the subscriber, the kept poses, and whether the first stale match
@@ -488,6 +503,9 @@ pub struct IngestStage {
     resumed: bool,
     dropped_points_total: u64,
     poses: Option<PoseInput>,
+    /// `--source udp`: tells the source thread to stop (it waits on the socket, not on the
+    /// channel).
+    udp_stop: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 fn sim_source(args: &IngestArgs) -> Result<occ_sim::World, StageError> {
@@ -518,6 +536,7 @@ impl Stage for IngestStage {
         }
         let setting_m = args.sensor_height_m;
         let (tx, rx) = sync_channel(READ_AHEAD_SWEEPS);
+        let mut udp_stop = None;
         let thread = match args.source {
             SourceKind::Log => {
                 let path = args
@@ -584,6 +603,28 @@ impl Stage for IngestStage {
                     tx,
                 )?
             }
+            SourceKind::Udp => {
+                let bind: std::net::SocketAddr = args.udp_bind.parse().map_err(|e| {
+                    StageError::config(
+                        "--udp-bind",
+                        format!("{:?} is not an address and port: {e}", args.udp_bind),
+                    )
+                })?;
+                let path = args.sensor_metadata.as_deref().ok_or_else(|| {
+                    StageError::config("--sensor-metadata", "required with --source udp")
+                })?;
+                let meta = udp::read_metadata(path)?;
+                tracing::info!(bind = %bind, sensor = %meta.prod_line, serial = ?meta.prod_sn, profile = ?meta.profile, port = meta.udp_port_lidar, columns = meta.columns_per_frame, beams = meta.pixels_per_column, "receiving the sensor's lidar packets");
+                if args.pose_service.is_none() {
+                    tracing::warn!(
+                        "no --pose-service: stationary-sensor mode (every sweep's pose is the \
+                         identity; the world frame is the sensor's own)"
+                    );
+                }
+                let source = udp::spawn(bind, meta, setting_m, tx)?;
+                udp_stop = Some(source.stop);
+                source.thread
+            }
         };
         let spec = sweep_spec_depth(
             &args.sweep,
@@ -639,7 +680,13 @@ impl Stage for IngestStage {
             items: Some(rx),
             thread: Some(thread),
             pending: None,
-            pacer: Pacer::new(args.pace),
+            // a live sensor's sweeps go out as they come; their time is their arrival
+            pacer: Pacer::new(if args.source == SourceKind::Udp {
+                Pace::Lockstep
+            } else {
+                args.pace
+            }),
+            udp_stop,
             credits,
             sequence: args.resume_sweep_id.unwrap_or(0),
             resumed: args.resume_sweep_id.is_some(),
@@ -699,7 +746,11 @@ impl Stage for IngestStage {
     }
 
     fn stop(&mut self, _ctx: &mut StageContext) -> Result<(), StageError> {
-        // Dropping the receiver ends the source thread at its next hand-over.
+        // Dropping the receiver ends the source thread at its next hand-over; the UDP
+        // source waits on its socket and looks at its flag instead.
+        if let Some(stop) = &self.udp_stop {
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
         drop(self.items.take());
         if let Some(thread) = self.thread.take()
             && thread.join().is_err()

@@ -54,6 +54,46 @@ pub enum Command {
     Chart(ChartArgs),
     /// Benchmarks; each prints one JSON object per line.
     Bench(BenchArgs),
+    /// A LiDAR without the sensor: send a capture's packets over UDP at its own timing.
+    Sensor(SensorArgs),
+}
+
+/// `occ sensor ...`.
+#[derive(Debug, Args)]
+pub struct SensorArgs {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: SensorCommand,
+}
+
+/// `occ sensor` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum SensorCommand {
+    /// Send the LiDAR packets of a pcap capture to a UDP address, at the capture's timing
+    /// (times `--rate`), so that `source = "udp"` ingest can run without a sensor.
+    Replay(SensorReplayArgs),
+}
+
+/// `occ sensor replay CAPTURE.pcap [--to HOST:PORT] [--rate x1]`.
+#[derive(Debug, Args)]
+pub struct SensorReplayArgs {
+    /// The capture (classic pcap; `tcpdump -w` or the vendor's tools write it).
+    pub capture: PathBuf,
+    /// Where to send the lidar packets.
+    #[arg(long, default_value = "127.0.0.1:7502")]
+    pub to: std::net::SocketAddr,
+    /// How fast: x1 is the capture's own timing, x2 twice as fast, `max` as fast as the
+    /// socket takes them.
+    #[arg(long, default_value = "x1", value_parser = crate::sensor::parse_rate)]
+    pub rate: crate::sensor::Rate,
+    /// The capture's destination port that carries the lidar packets; default: the port
+    /// most of the capture's UDP datagrams go to (an Ouster's IMU packets and a Velodyne's
+    /// position packets are then left out and counted).
+    #[arg(long)]
+    pub port: Option<u16>,
+    /// Send the capture this many times in a row (its timing continues across).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    pub repeat: u32,
 }
 
 /// Where a log keeps its sweeps and poses, on every command that reads a log; each one
@@ -382,7 +422,7 @@ pub struct DemoArgs {
     #[arg(long)]
     pub mount_height_m: Option<f64>,
     /// The forecaster's ONNX model, or `persistence`; default: the shipped `cpu` model
-    /// (deploy/models/cpu.onnx, built into occ).
+    /// (deploy/models/cpu_cal.onnx, built into occ).
     #[arg(long)]
     pub model: Option<String>,
     /// Folder of the stage binaries (default: next to `occ`).

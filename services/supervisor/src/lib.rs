@@ -16,6 +16,7 @@ mod output;
 mod plan_rows;
 mod recover;
 mod render;
+mod sensor;
 mod sim;
 mod train;
 
@@ -125,5 +126,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bank(args) => bank::run(&args),
         Command::Chart(args) => chart::run(&args),
         Command::Bench(args) => bench::run(&args),
+        Command::Sensor(args) => match &args.command {
+            cli::SensorCommand::Replay(a) => sensor::run_replay(a),
+        },
     }
 }

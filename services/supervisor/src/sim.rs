@@ -154,9 +154,9 @@ pub fn run_inspect(args: &InspectArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The shipped `cpu` model (RESULTS.md; `scripts/train_shipped.sh` trained it), which
-/// `occ demo` writes next to its recording and runs.
-const SHIPPED_MODEL: &[u8] = include_bytes!("../../../deploy/models/cpu.onnx");
+/// The shipped `cpu` model with its thresholds chosen on validation (RESULTS.md;
+/// `scripts/train_by_epoch.sh` trained it and `occ calibrate` set them), which `occ demo` writes next to its recording and runs.
+const SHIPPED_MODEL: &[u8] = include_bytes!("../../../deploy/models/cpu_cal.onnx");
 
 /// The graph `occ demo` runs, with `@LOG@`, `@RECORDING@`, `@PREFIX@`, `@PACE@` and `@MODEL@`
 /// to fill.

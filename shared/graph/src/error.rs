@@ -228,6 +228,17 @@ pub enum ErrorKind {
     /// A name that must not be empty (a topic, a frame).
     #[error("must not be empty")]
     EmptyName,
+    /// `udp_bind` that is not an address and port.
+    #[error("{text:?} is not an address and port (\"127.0.0.1:7502\", \"0.0.0.0:7502\")")]
+    UdpAddress {
+        /// The value as written.
+        text: String,
+    },
+    /// Source `udp` without the sensor's metadata.
+    #[error(
+        "source \"udp\" needs the sensor's metadata JSON (sensor_metadata = \"sensor.json\", relative to the graph file)"
+    )]
+    MissingSensorMetadata,
     /// `pose_max_age_ms` without a `pose_service` to take poses from.
     #[error("applies to poses from outside: set pose_service = \"pose\" too, or drop it")]
     PoseAgeWithoutService,

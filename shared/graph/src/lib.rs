@@ -35,7 +35,7 @@
 //! backoff_ms = 100          # default 100, doubling per restart ...
 //! backoff_max_ms = 5000     # ... capped here (default max(5000, backoff_ms)), >= backoff_ms
 //! [node.ingest]             # ingest nodes only
-//! source = "sim"            # log | sim (default sim)
+//! source = "sim"            # log | sim | udp (default sim)
 //! # log = "drive.mcap"      # source = log; else --log on the command line
 //! pace = "realtime"         # realtime | lockstep | x<factor> such as "x2.0" (default realtime)
 //! # points_topic = "/lidar/points"  # source = log: where the log keeps its sweeps ...
@@ -48,6 +48,8 @@
 //! # pose_service = "pose"   # poses from a localization process (occ_msg::PoseHeader) replace
 //! #                         # the source's; stationary sensor until the first arrives
 //! # pose_max_age_ms = 200   # with pose_service: a matched pose further away is stale (default 200)
+//! # udp_bind = "127.0.0.1:7502"      # source = udp: where the sensor's lidar packets come
+//! # sensor_metadata = "sensor.json"  # source = udp: the Ouster metadata JSON (relative to this file)
 //!
 //! [[node]]
 //! name = "forecaster"

@@ -270,6 +270,8 @@ pub enum Source {
     Log,
     /// The simulator as a live sensor.
     Sim,
+    /// A live Ouster LiDAR over UDP (`udp_bind`, `sensor_metadata`).
+    Udp,
 }
 
 impl Source {
@@ -278,6 +280,7 @@ impl Source {
         match self {
             Source::Log => "log",
             Source::Sim => "sim",
+            Source::Udp => "udp",
         }
     }
 }
@@ -341,6 +344,12 @@ pub struct IngestConfig {
     /// With `pose_service`: the age beyond which a matched pose is counted stale, ms
     /// (ingest's `--pose-max-age-ms`); `None`: ingest's default.
     pub pose_max_age_ms: Option<u64>,
+    /// Source `udp`: the address and port the sensor's lidar packets come to (ingest's
+    /// `--udp-bind`); `None`: ingest's default, `127.0.0.1:7502`.
+    pub udp_bind: Option<std::net::SocketAddr>,
+    /// Source `udp`: the sensor's metadata JSON (ingest's `--sensor-metadata`), relative to
+    /// the graph file.
+    pub sensor_metadata: Option<PathBuf>,
 }
 
 /// The topics and frames of a log (`[node.ingest]`, or `--points-topic` ... on the command

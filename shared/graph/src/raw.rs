@@ -62,6 +62,8 @@ pub(crate) struct RawIngest {
     pub sensor_height_m: Option<f64>,
     pub pose_service: Option<String>,
     pub pose_max_age_ms: Option<u64>,
+    pub udp_bind: Option<String>,
+    pub sensor_metadata: Option<PathBuf>,
 }
 
 impl RawIngest {
@@ -89,6 +91,11 @@ impl RawIngest {
                 .clone()
                 .or_else(|| self.pose_service.clone()),
             pose_max_age_ms: top.pose_max_age_ms.or(self.pose_max_age_ms),
+            udp_bind: top.udp_bind.clone().or_else(|| self.udp_bind.clone()),
+            sensor_metadata: top
+                .sensor_metadata
+                .clone()
+                .or_else(|| self.sensor_metadata.clone()),
         }
     }
 }

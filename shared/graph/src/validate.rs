@@ -671,10 +671,34 @@ fn resolve_node(cx: &mut Ctx<'_>, i: usize, raw: &RawNode) -> Option<Node> {
                     );
                 }
             }
+            let source = r.source.unwrap_or(Source::Sim);
+            let udp_bind = r.udp_bind.as_ref().and_then(|text| {
+                let parsed = text.parse::<std::net::SocketAddr>().ok();
+                if parsed.is_none() {
+                    let e = ErrorKind::UdpAddress { text: text.clone() };
+                    cx.node(i, Some(n), "ingest.udp_bind", e);
+                }
+                parsed
+            });
+            if source == Source::Udp && r.sensor_metadata.is_none() {
+                cx.node(
+                    i,
+                    Some(n),
+                    "ingest.sensor_metadata",
+                    ErrorKind::MissingSensorMetadata,
+                );
+            }
+            // like a model, the metadata is relative to the graph file
+            let sensor_metadata = r.sensor_metadata.map(|m| match cx.map.file.parent() {
+                Some(dir) if m.is_relative() => dir.join(m),
+                _ => m,
+            });
             ingest = Some(IngestConfig {
+                udp_bind,
+                sensor_metadata,
                 pose_service: r.pose_service,
                 pose_max_age_ms: r.pose_max_age_ms,
-                source: r.source.unwrap_or(Source::Sim),
+                source,
                 log: r.log,
                 pace,
                 scenario: r.scenario,
@@ -1014,11 +1038,12 @@ pub(crate) fn path_between(succ: &[BTreeSet<usize>], from: usize, to: usize) -> 
 fn check_mode(cx: &mut Ctx<'_>, nodes: &[(usize, Node)], chains: &[Chain], mode: Mode) {
     for (i, n) in nodes {
         if let Some(ing) = &n.ingest {
-            let (want, expected) = match mode {
-                Mode::Run => (Source::Sim, "a live source (source = \"sim\")"),
-                _ => (Source::Log, "a log (source = \"log\")"),
+            let (live, expected) = match mode {
+                Mode::Run => (true, "a live source (source = \"sim\" or \"udp\")"),
+                _ => (false, "a log (source = \"log\")"),
             };
-            if ing.source != want {
+            let is_live = matches!(ing.source, Source::Sim | Source::Udp);
+            if is_live != live {
                 let e = ErrorKind::ModeMismatch {
                     mode,
                     expected,

@@ -132,6 +132,15 @@ pub fn stage_flags(graph: &Graph, node: &Node) -> Vec<String> {
         if let Some(ms) = ingest.pose_max_age_ms {
             flags.push(("--pose-max-age-ms".into(), ms.to_string()));
         }
+        // a mode overlay may switch a UDP graph to a log: its UDP settings then rest
+        if ingest.source == occ_graph::Source::Udp {
+            if let Some(addr) = ingest.udp_bind {
+                flags.push(("--udp-bind".into(), addr.to_string()));
+            }
+            if let Some(path) = &ingest.sensor_metadata {
+                flags.push(("--sensor-metadata".into(), path.display().to_string()));
+            }
+        }
         if ingest.pace == Pace::Lockstep {
             let others: Vec<&str> = graph
                 .nodes()
