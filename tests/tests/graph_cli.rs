@@ -22,6 +22,7 @@ use occ_clock::Stopwatch;
 use occ_log::{LogReader, LogTopics};
 use occ_recorder::{
     TOPIC_COST, TOPIC_FREESPACE, TOPIC_LATENCY, TOPIC_METRICS, TOPIC_OCCUPANCY, TOPIC_PLAN,
+    TOPIC_POINTS,
 };
 use occ_tests::{STAGE_BINARIES, bin, require_stage_binaries, shm_files};
 
@@ -1347,7 +1348,35 @@ fn the_live_view_streams_forecast_grids_to_a_websocket_client() {
         .port();
     let addr = format!("127.0.0.1:{port}");
     let g = GraphFile::replay("live", "realtime", dir.path().join("live.mcap"));
-    let (mut occ, _) = start_replay(dir.path(), &g, &log, &["--live", &addr], false);
+    // the recorder (the graph's last node but the chains) also takes the sweeps, whose
+    // points go to the live view only
+    let graph = g.write(dir.path(), "live.toml");
+    let text = std::fs::read_to_string(&graph).unwrap();
+    let metrics_input = "    { service = \"metrics\", message = \"metrics\" },\n]";
+    let at = text.rfind(metrics_input).expect("the recorder's inputs");
+    assert!(text[..at].ends_with("{ service = \"plan\", message = \"plan\" },\n"));
+    let text = format!(
+        "{}    {{ service = \"metrics\", message = \"metrics\" }},\n    {{ service = \"sweep\", message = \"sweep\" }},\n]{}",
+        &text[..at],
+        &text[at + metrics_input.len()..]
+    );
+    std::fs::write(&graph, text).unwrap();
+    let json = dir.path().join("live.json");
+    let mut occ = Occ::start(
+        dir.path(),
+        "live",
+        &[
+            "replay",
+            graph.to_str().unwrap(),
+            "--log",
+            log.to_str().unwrap(),
+            "--json",
+            json.to_str().unwrap(),
+            "--live",
+            &addr,
+        ],
+        false,
+    );
     occ.wait_ready();
     let mut request = format!("ws://{addr}").into_client_request().unwrap();
     request
@@ -1392,17 +1421,31 @@ fn the_live_view_streams_forecast_grids_to_a_websocket_client() {
             .unwrap();
         assert_eq!(grid["schemaName"], "foxglove.Grid", "{grid}");
         assert_eq!(grid["encoding"], "protobuf", "{grid}");
-        break grid["id"].as_u64().unwrap();
+        let points = channels
+            .iter()
+            .find(|c| c["topic"] == TOPIC_POINTS)
+            .unwrap_or_else(|| panic!("{TOPIC_POINTS} not advertised: {topics:?}"));
+        assert_eq!(points["schemaName"], "foxglove.PointCloud", "{points}");
+        break (grid["id"].as_u64().unwrap(), points["id"].as_u64().unwrap());
     };
+    let (channel, points_channel) = channel;
     let subscribe = serde_json::json!({
         "op": "subscribe",
-        "subscriptions": [{ "id": 7, "channelId": channel }],
+        "subscriptions": [
+            { "id": 7, "channelId": channel },
+            { "id": 8, "channelId": points_channel },
+        ],
     });
     ws.send(tungstenite::Message::Text(subscribe.to_string().into()))
         .unwrap();
-    // a message: opcode 1, subscription id (u32 LE), log time (u64 LE), the encoded Grid
-    let grid = loop {
-        assert!(watch.elapsed() < Duration::from_secs(30), "no grid arrived");
+    // a message: opcode 1, subscription id (u32 LE), log time (u64 LE), the encoded message
+    let mut grid = None;
+    let mut cloud = None;
+    while grid.is_none() || cloud.is_none() {
+        assert!(
+            watch.elapsed() < Duration::from_secs(30),
+            "no grid or no points arrived"
+        );
         let tungstenite::Message::Binary(bytes) = ws.read().expect("a message from the server")
         else {
             continue;
@@ -1410,11 +1453,36 @@ fn the_live_view_streams_forecast_grids_to_a_websocket_client() {
         if bytes.first() != Some(&1) {
             continue;
         }
-        assert_eq!(u32::from_le_bytes(bytes[1..5].try_into().unwrap()), 7);
+        let subscription = u32::from_le_bytes(bytes[1..5].try_into().unwrap());
         let log_time_ns = u64::from_le_bytes(bytes[5..13].try_into().unwrap());
         assert!(log_time_ns > 0);
-        break foxglove::messages::Grid::decode(&bytes[13..]).expect("a foxglove.Grid");
-    };
+        match subscription {
+            7 => {
+                grid =
+                    Some(foxglove::messages::Grid::decode(&bytes[13..]).expect("a foxglove.Grid"));
+            }
+            8 => {
+                cloud = Some(
+                    foxglove::messages::PointCloud::decode(&bytes[13..])
+                        .expect("a foxglove.PointCloud"),
+                );
+            }
+            other => panic!("a message for subscription {other}"),
+        }
+    }
+    let (grid, cloud) = (grid.unwrap(), cloud.unwrap());
+    // x, y, z, intensity as float32, 16 bytes a point, finite, within the simulated range
+    let names: Vec<&str> = cloud.fields.iter().map(|f| f.name.as_str()).collect();
+    assert_eq!(names, ["x", "y", "z", "intensity"]);
+    assert_eq!(cloud.point_stride, 16);
+    assert!(cloud.data.len() >= 16 * 1000, "{} bytes", cloud.data.len());
+    assert_eq!(cloud.data.len() % 16, 0);
+    let values: Vec<f32> = cloud
+        .data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    assert!(values.iter().all(|v| v.is_finite() && v.abs() < 200.0));
     let cpu = occ_geom::Grid::profile(occ_geom::Profile::Cpu);
     assert_eq!(grid.column_count as usize, cpu.width);
     assert_eq!(grid.fields.len(), cpu.horizons(), "{:?}", grid.fields);

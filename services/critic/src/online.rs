@@ -60,6 +60,9 @@ use crate::loss::{FreespaceEvaluator, Gradient, LossVariant, freespace_bce};
 /// Sweeps kept beyond the longest horizon by default: 1 s at 10 Hz, room for the
 /// forecaster's latency (a forecast arrives after its present sweep) and for a lock-step
 /// lead of the sweeps over the forecasts.
+/// Discarded forecasts are said at WARN for the first and every this many.
+const DISCARD_WARN_EVERY: u64 = 100;
+
 pub const DEFAULT_MARGIN_SWEEPS: usize = 10;
 
 /// Rays a horizon is evaluated on at most, by default ([`CriticConfig::max_rays`]): what
@@ -1070,7 +1073,17 @@ impl OnlineCritic {
                 sweep_id = f.frame.sweep_id,
                 "forecast dropped: its future lies beyond the end of the log"
             ),
-            _ => tracing::warn!(
+            // A live sensor that loses a rotation now and then would say this for every
+            // forecast across the gap: at WARN the first and every 100th, the rest at
+            // DEBUG; the run summary counts them all.
+            _ if self.counters.discarded() % DISCARD_WARN_EVERY == 1 => tracing::warn!(
+                sweep_id = f.frame.sweep_id,
+                ?reason,
+                discarded = self.counters.discarded(),
+                "forecast discarded: its future sweeps cannot arrive (said for the first \
+                 and every {DISCARD_WARN_EVERY}th; counted in the summary)"
+            ),
+            _ => tracing::debug!(
                 sweep_id = f.frame.sweep_id,
                 ?reason,
                 discarded = self.counters.discarded(),

@@ -52,5 +52,5 @@ pub use writer::{
     DEFAULT_COST_EVERY, DEFAULT_FRAME, DEFAULT_ZSTD_LEVEL, GRAPH_METADATA, GraphRecord,
     METRICS_SUMMARY_METADATA, OCCUPANCY_ENCODING, PLAN_ENTITY_ID, RecorderError, RecordingCounts,
     RecordingOptions, RecordingWriter, TOPIC_COST, TOPIC_FREESPACE, TOPIC_LATENCY, TOPIC_METRICS,
-    TOPIC_OCCUPANCY, TOPIC_PLAN, TOPICS, horizon_label, occupancy_u8, profile_name,
+    TOPIC_OCCUPANCY, TOPIC_PLAN, TOPIC_POINTS, TOPICS, horizon_label, occupancy_u8, profile_name,
 };

@@ -24,8 +24,10 @@ use std::time::Duration;
 
 use occ_geom::{Grid, Profile};
 use occ_graph::MessageType;
-use occ_msg::{DType, FrameFlags, FrameHeader, TensorHeader};
-use occ_stage::edges::{DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, grid_edge_spec};
+use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
+use occ_stage::edges::{
+    DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, grid_edge_spec, sweep_spec_depth,
+};
 use occ_stage::{InputId, Stage, StageContext, StageError, Step};
 use occ_transport::{Received, ServiceSpec, Subscriber};
 
@@ -71,6 +73,13 @@ pub struct RecorderArgs {
     /// The metrics service; "" records none.
     #[arg(long, default_value = "metrics")]
     pub metrics: String,
+    /// The sweep service, whose points go to the live view (`/occ/points`, never to the
+    /// recording); "" (the default) takes none. A graph gives it by listing a sweep input.
+    #[arg(long, default_value = "")]
+    pub sweep: String,
+    /// Rows of the sweep payload (as the graph's `max_points`), with `--sweep`.
+    #[arg(long, default_value_t = occ_graph::DEFAULT_MAX_POINTS as usize)]
+    pub max_points: usize,
     /// Frame id of every recorded message (the sensor frame).
     #[arg(long, default_value = DEFAULT_FRAME)]
     pub frame: String,
@@ -109,6 +118,8 @@ impl RecorderArgs {
             freespace: MessageType::Freespace.name().to_string(),
             plan: MessageType::Plan.name().to_string(),
             metrics: MessageType::Metrics.name().to_string(),
+            sweep: String::new(),
+            max_points: occ_graph::DEFAULT_MAX_POINTS as usize,
             frame: DEFAULT_FRAME.to_string(),
             subscribers: DEFAULT_EDGE_SUBSCRIBERS,
             queue_depth: DEFAULT_QUEUE_DEPTH,
@@ -299,6 +310,8 @@ pub struct RecorderStage {
     freespace: Vec<i8>,
     forecast_ended_mono_ns: Option<i64>,
     end_grace_ns: i64,
+    /// `--sweep`: the points for the live view.
+    sweeps: Option<(Subscriber<SweepHeader>, InputId)>,
 }
 
 /// The recording's grid: `--profile`, else the graph file's grid, else cpu; both given must
@@ -448,6 +461,22 @@ impl RecorderStage {
                 any = true;
             }
         }
+        if let Some((subscriber, id)) = &self.sweeps {
+            for _ in 0..DRAIN_MAX {
+                let Some(sample) = subscriber.try_receive()? else {
+                    break;
+                };
+                let header = *sample.header();
+                ctx.record_input(*id, &header.frame);
+                // a payload that is not f32 rows is the producer's fault, and only the
+                // live view would miss it
+                if let (Ok(rows), Some(writer)) = (sample.payload_f32(), self.writer.as_mut()) {
+                    let n = (header.points as usize).saturating_mul(occ_msg::SWEEP_POINT_VALUES);
+                    writer.live_points(header.frame.sensor_time_ns, &rows[..n.min(rows.len())]);
+                }
+                any = true;
+            }
+        }
         Ok(any)
     }
 
@@ -559,6 +588,20 @@ impl Stage for RecorderStage {
                 skipped: 0,
             });
         }
+        let sweeps = if args.sweep.is_empty() {
+            None
+        } else {
+            let spec = sweep_spec_depth(
+                &args.sweep,
+                args.max_points,
+                &hash,
+                args.subscribers,
+                args.queue_depth,
+            )
+            .with_history(ctx.args().sweep_history());
+            let subscriber = ctx.transport().subscriber::<SweepHeader>(&spec)?;
+            Some((subscriber, ctx.input()))
+        };
         let options = args.recording_options();
         let writer = RecordingWriter::with_options(&args.out, &graph, &grid, &args.frame, options)
             .map_err(|e| match e {
@@ -593,6 +636,7 @@ impl Stage for RecorderStage {
             end_grace_ns: i64::try_from(args.end_grace_ms)
                 .unwrap_or(i64::MAX / 1_000_000)
                 .saturating_mul(1_000_000),
+            sweeps,
         })
     }
 

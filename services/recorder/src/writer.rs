@@ -35,6 +35,13 @@ pub const TOPIC_METRICS: &str = "/occ/metrics";
 /// Per-plan latency: `occ.PlanLatency` (the only wall-clock-derived values).
 pub const TOPIC_LATENCY: &str = "/occ/latency";
 /// Every topic, in channel order (channels are registered in this order at creation).
+/// The raw points of each sweep (`foxglove.PointCloud`, x / y / z / intensity float32 in the
+/// sensor frame): streamed to the live view only, never recorded (a recording of every
+/// sweep's points would be the log itself).
+pub const TOPIC_POINTS: &str = "/occ/points";
+/// The live view's channel index of [`TOPIC_POINTS`], after the recorded topics.
+const LIVE_CH_POINTS: usize = TOPICS.len();
+
 pub const TOPICS: [&str; 6] = [
     TOPIC_OCCUPANCY,
     TOPIC_COST,
@@ -461,9 +468,49 @@ impl RecordingWriter {
             crate::live::channel_of::<fg::SceneUpdate>(&ctx, addr, TOPIC_PLAN)?,
             crate::live::channel_of::<ForecastMetrics>(&ctx, addr, TOPIC_METRICS)?,
             crate::live::channel_of::<PlanLatency>(&ctx, addr, TOPIC_LATENCY)?,
+            crate::live::channel_of::<fg::PointCloud>(&ctx, addr, TOPIC_POINTS)?,
         ];
         self.live = Some(crate::live::LiveSink::start(addr, &ctx, channels)?);
         Ok(self)
+    }
+
+    /// Streams one sweep's points (`rows`: `[points, 4]` f32 x, y, z, intensity in the
+    /// sensor frame) to the live view on [`TOPIC_POINTS`]; nothing without a live view.
+    /// Never written to the recording.
+    pub fn live_points(&mut self, sensor_time_ns: i64, rows: &[f32]) {
+        let Some(live) = &self.live else {
+            return;
+        };
+        let Ok(log_time) = u64::try_from(sensor_time_ns) else {
+            return;
+        };
+        const VALUES: usize = occ_msg::SWEEP_POINT_VALUES;
+        let fields = ["x", "y", "z", "intensity"]
+            .iter()
+            .enumerate()
+            .map(|(i, name)| fg::PackedElementField {
+                name: (*name).to_string(),
+                offset: (i * 4) as u32,
+                r#type: NumericType::Float32 as i32,
+            })
+            .collect();
+        let usable = rows.len() - rows.len() % VALUES;
+        let mut data = Vec::with_capacity(usable * 4);
+        for v in &rows[..usable] {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+        let cloud = fg::PointCloud {
+            timestamp: timestamp(sensor_time_ns),
+            frame_id: self.frame_id.clone(),
+            pose: Some(yaw_pose(0.0, 0.0, 0.0, 0.0)),
+            point_stride: (VALUES * 4) as u32,
+            fields,
+            data: Bytes::from(data),
+        };
+        self.buf.clear();
+        if cloud.encode(&mut self.buf).is_ok() {
+            live.log(LIVE_CH_POINTS, &self.buf, log_time);
+        }
     }
 
     /// Where the live view listens, when it runs.
