@@ -496,6 +496,52 @@ fn poses_from_outside_are_named_and_bounded() {
 }
 
 #[test]
+fn a_udp_source_needs_its_metadata_a_real_address_and_a_live_mode() {
+    // a run graph with the live LiDAR: the metadata path is relative to the graph file
+    let udp = |extra: &str| {
+        BASE.replace("mode = \"replay\"", "mode = \"run\"")
+            .replace("source = \"log\"", &format!("source = \"udp\"\n{extra}"))
+    };
+    let text = udp("udp_bind = \"0.0.0.0:7502\"\nsensor_metadata = \"sensor.json\"");
+    let g = parse(Path::new("/etc/occ/onboard.toml"), &text).unwrap();
+    let ingest = g.nodes().iter().find_map(|n| n.ingest.as_ref()).unwrap();
+    assert_eq!(ingest.source, occ_graph::Source::Udp);
+    assert_eq!(ingest.udp_bind, Some("0.0.0.0:7502".parse().unwrap()));
+    assert_eq!(
+        ingest.sensor_metadata.as_deref(),
+        Some(Path::new("/etc/occ/sensor.json"))
+    );
+
+    let text = udp("udp_bind = \"0.0.0.0:7502\"");
+    let e = find(&errors(&text), |k| {
+        matches!(k, ErrorKind::MissingSensorMetadata)
+    });
+    // a missing field has no line of its own: the node is named
+    assert_eq!(e.node.as_deref(), Some("ingest"), "{e}");
+    assert_eq!(e.field.as_deref(), Some("ingest.sensor_metadata"), "{e}");
+    assert!(e.to_string().contains("sensor_metadata = "), "{e}");
+    let text = udp("udp_bind = \"sensor:7502\"\nsensor_metadata = \"s.json\"");
+    let e = find(&errors(&text), |k| {
+        matches!(k, ErrorKind::UdpAddress { .. })
+    });
+    assert_at(
+        &e,
+        "ingest",
+        "ingest.udp_bind",
+        line_of(&text, "udp_bind = "),
+    );
+    // a live sensor cannot feed a replay
+    let text = BASE.replace(
+        "source = \"log\"",
+        "source = \"udp\"\nsensor_metadata = \"s.json\"",
+    );
+    let e = find(&errors(&text), |k| {
+        matches!(k, ErrorKind::ModeMismatch { .. })
+    });
+    assert_at(&e, "ingest", "ingest.source", line_of(&text, "source = "));
+}
+
+#[test]
 fn a_graph_file_cannot_name_a_program_to_run() {
     for bad in ["/bin/sh", "../../../bin/sh", "occ-forecaster", "my-ingest"] {
         let text = BASE.replacen(

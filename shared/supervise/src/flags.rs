@@ -427,6 +427,25 @@ outputs = [{ service = "g_cost", message = "grad_cost" }]
     }
 
     #[test]
+    fn a_udp_source_reaches_ingest_with_its_address_and_metadata() {
+        let text = GRAPH
+            .replace("mode = \"replay\"", "mode = \"run\"")
+            .replace(
+                "pace = \"lockstep\"",
+                "pace = \"realtime\"\nudp_bind = \"127.0.0.1:7600\"\nsensor_metadata = \"/etc/occ/s.json\"",
+            );
+        let text = text.replacen("source = \"log\"", "source = \"udp\"", 1);
+        let g = graph(&text);
+        let f = stage_flags(&g, g.node("ingest").expect("ingest")).join(" ");
+        assert!(
+            f.contains("--source udp")
+                && f.contains("--udp-bind 127.0.0.1:7600")
+                && f.contains("--sensor-metadata /etc/occ/s.json"),
+            "{f}"
+        );
+    }
+
+    #[test]
     fn poses_from_outside_reach_ingest_and_only_when_set() {
         let plain = graph(GRAPH);
         let f = stage_flags(&plain, plain.node("ingest").expect("ingest")).join(" ");
