@@ -476,6 +476,15 @@ impl Pacer {
         }
     }
 
+    /// A live source's pacer: each sweep goes out when it is complete, its time being its
+    /// arrival.
+    fn live() -> Self {
+        Self {
+            factor: None,
+            origin: None,
+        }
+    }
+
     /// The host-monotonic time at which a sweep of log time `time_ns` is due (`now_mono_ns`
     /// for the first one and for an unpaced run).
     fn due_mono_ns(&mut self, time_ns: i64, now_mono_ns: i64) -> i64 {
@@ -680,12 +689,11 @@ impl Stage for IngestStage {
             items: Some(rx),
             thread: Some(thread),
             pending: None,
-            // a live sensor's sweeps go out as they come; their time is their arrival
-            pacer: Pacer::new(if args.source == SourceKind::Udp {
-                Pace::Lockstep
+            pacer: if args.source == SourceKind::Udp {
+                Pacer::live()
             } else {
-                args.pace
-            }),
+                Pacer::new(args.pace)
+            },
             udp_stop,
             credits,
             sequence: args.resume_sweep_id.unwrap_or(0),

@@ -57,6 +57,17 @@ struct Ctx<'a> {
 }
 
 impl Ctx<'_> {
+    /// `path` as the graph file names it: a relative one is relative to the file's folder,
+    /// wherever occ runs.
+    fn beside_graph_file(&self, path: std::path::PathBuf) -> std::path::PathBuf {
+        match self.map.file.parent() {
+            Some(dir) if path.is_relative() => dir.join(path),
+            _ => path,
+        }
+    }
+}
+
+impl Ctx<'_> {
     fn push(
         &mut self,
         span: Option<Range<usize>>,
@@ -689,10 +700,7 @@ fn resolve_node(cx: &mut Ctx<'_>, i: usize, raw: &RawNode) -> Option<Node> {
                 );
             }
             // like a model, the metadata is relative to the graph file
-            let sensor_metadata = r.sensor_metadata.map(|m| match cx.map.file.parent() {
-                Some(dir) if m.is_relative() => dir.join(m),
-                _ => m,
-            });
+            let sensor_metadata = r.sensor_metadata.map(|m| cx.beside_graph_file(m));
             ingest = Some(IngestConfig {
                 udp_bind,
                 sensor_metadata,
@@ -724,10 +732,7 @@ fn resolve_node(cx: &mut Ctx<'_>, i: usize, raw: &RawNode) -> Option<Node> {
                 cx.node(i, Some(n), "forecaster.threads", e);
             }
             // a relative model path is relative to the graph file, wherever occ runs
-            let model = r.model.map(|m| match cx.map.file.parent() {
-                Some(dir) if m.is_relative() => dir.join(m),
-                _ => m,
-            });
+            let model = r.model.map(|m| cx.beside_graph_file(m));
             forecaster = Some(ForecasterConfig {
                 backend,
                 model,
