@@ -16,6 +16,7 @@ mod bench;
 mod error;
 mod onnx;
 mod persistence;
+pub mod reduce;
 pub mod stage;
 pub mod trainable;
 

@@ -100,6 +100,12 @@ pub struct TrainArgs {
     /// training: a checkpoint resumes only into the config it was saved with.
     #[arg(long)]
     pub present_prior: bool,
+    /// Data-parallel training: the Unix socket of this worker's all-reduce bridge (`occ
+    /// train --workers N` and `--rank R --world N` pass it). A full batch's gradients and
+    /// sample count are summed with every other rank's before the one Adam step all ranks
+    /// take; at the end of the log this rank goes on taking part until every rank is done.
+    #[arg(long)]
+    pub grad_reduce: Option<PathBuf>,
     /// Frames forwarded and awaiting their gradients at most: 2 forwards the next frame
     /// while the critic and the scorer work on the last one (the same weights as 1, the
     /// sequential order).
@@ -320,6 +326,11 @@ impl TrainableBackend {
             }
         };
         trainer.set_epoch(args.epoch);
+        if let Some(path) = &args.grad_reduce {
+            let reduce = crate::reduce::SocketReduce::connect(path)
+                .map_err(|e| StageError::config("--grad-reduce", e))?;
+            trainer.set_reduce(Box::new(reduce));
+        }
         if args.backward_threads > 0 {
             trainer
                 .spawn_backward_worker(args.backward_threads)
@@ -533,7 +544,7 @@ impl TrainableBackend {
         let Some((backward, backward_s)) = self
             .pool
             .install(|| trainer.collect_backward(timeout))
-            .map_err(|e| StageError::runtime("backward", e))?
+            .map_err(|e| reduce_error("backward", e))?
         else {
             return Ok(None);
         };
@@ -823,10 +834,10 @@ impl TrainableBackend {
                 ));
             }
         }
-        if self.trainer.pending() > 0 {
-            let trainer = &mut self.trainer;
-            self.pool.install(|| trainer.step());
-        }
+        let trainer = &mut self.trainer;
+        self.pool
+            .install(|| trainer.finish_batch())
+            .map_err(|e| reduce_error("the last batch", e))?;
         if let Some(path) = &self.args.checkpoint_out {
             self.trainer.save(path).map_err(|e| {
                 StageError::runtime(format!("--checkpoint-out {}", path.display()), e)
@@ -852,5 +863,15 @@ impl TrainableBackend {
             "training run done"
         );
         Ok(())
+    }
+}
+
+/// A trainer error as the stage reports it. A failed data-parallel all-reduce is a
+/// configuration-class error: restarting this one rank cannot rejoin the job's step (its
+/// batch is lost and the other ranks went on or stopped), so the supervisor must not.
+fn reduce_error(what: &str, e: occ_model::ModelError) -> StageError {
+    match e {
+        occ_model::ModelError::Reduce(reason) => StageError::config("--grad-reduce", reason),
+        other => StageError::runtime(what, other),
     }
 }

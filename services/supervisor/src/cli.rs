@@ -118,6 +118,24 @@ pub struct TopicArgs {
 }
 
 impl TopicArgs {
+    /// These settings as command-line arguments again (for a child `occ` process).
+    pub fn to_args(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        for (flag, value) in [
+            ("--points-topic", &self.points_topic),
+            ("--tf-topic", &self.tf_topic),
+            ("--boxes-topic", &self.boxes_topic),
+            ("--world-frame", &self.world_frame),
+            ("--sensor-frame", &self.sensor_frame),
+        ] {
+            if let Some(v) = value {
+                out.push(flag.to_string());
+                out.push(v.clone());
+            }
+        }
+        out
+    }
+
     /// The names this command line sets.
     pub fn names(&self) -> occ_graph::LogNames {
         occ_graph::LogNames {
@@ -211,6 +229,33 @@ pub struct TrainArgs {
     pub bin_dir: Option<PathBuf>,
     #[command(flatten)]
     pub topics: TopicArgs,
+    /// Data-parallel training on this machine: N workers, each its own graph over its share
+    /// of the runs (run i of the (epoch, log) pairs goes to worker i mod N), the gradients
+    /// summed every batch, so the batch is N x the graph's `--accumulate`. Each worker
+    /// writes `OUT/rank-R`; the model is `OUT/model.onnx`.
+    #[arg(long, conflicts_with_all = ["rank", "world"], value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub workers: Option<u32>,
+    /// Data-parallel training across machines: this worker's rank, 0..world (with --world
+    /// and --coordinator). Rank 0 hosts the rendezvous.
+    #[arg(long, requires = "world")]
+    pub rank: Option<u32>,
+    /// Data-parallel training across machines: the number of workers.
+    #[arg(long, requires_all = ["rank", "coordinator"], value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub world: Option<u32>,
+    /// `HOST:PORT` of rank 0's rendezvous (rank 0 listens on PORT on every interface).
+    #[arg(long)]
+    pub coordinator: Option<String>,
+    /// The host the other workers reach this one at [default: this machine's host name].
+    #[arg(long)]
+    pub advertise: Option<String>,
+    /// This worker's data port, where the other workers connect [default: the
+    /// coordinator's port + 1 + rank].
+    #[arg(long)]
+    pub data_port: Option<u16>,
+    /// The most a rendezvous or one all-reduce may take, in seconds; a worker that does not
+    /// take part in time (dead, or cut off) stops the job with an error.
+    #[arg(long, default_value_t = 120, value_parser = clap::value_parser!(u64).range(1..=86_400))]
+    pub collective_timeout_s: u64,
 }
 
 /// `occ eval`.

@@ -8,6 +8,7 @@ mod calibrate;
 mod chart;
 mod cli;
 mod critic_table;
+mod dp;
 mod eval;
 mod export;
 mod graph_run;

@@ -65,6 +65,11 @@ fn last_record(path: &Path, offset: &mut u64, lines: &mut u64) -> Option<serde_j
 
 /// `occ train`.
 pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
+    if let Some(workers) = args.workers.filter(|w| *w > 1) {
+        // check the graph and the logs once here, before starting the workers
+        crate::graph_run::resolve_graph(&args.graph, Mode::Train)?;
+        return crate::dp::run_local_workers(args, workers);
+    }
     let mut base = crate::graph_run::resolve_graph(&args.graph, Mode::Train)?;
     let topics = args.topics.apply(&mut base);
     let forecaster = base
@@ -95,18 +100,26 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     let out = std::path::absolute(&args.out)
         .with_context(|| format!("resolving {}", args.out.display()))?;
     let files = TrainFiles::in_dir(&out);
+    let dp = crate::dp::RankArgs::from_train(args)?;
     if files.checkpoint.exists() && !args.resume {
         anyhow::bail!(
             "{} exists: pass --resume to continue that training, or another --out",
             files.checkpoint.display()
         );
     }
+    let rounds_files = crate::dp::RoundFiles::new(&out);
+    // A data-parallel job resumes where its last round ended (the checkpoint copy of that
+    // round, the training log cut to it); a job of one continues with new epochs.
+    let rounds_done = match (&dp, args.resume) {
+        (Some(_), true) => rounds_files.restore(&files.log)?,
+        _ => 0,
+    };
     if !args.resume {
         let _ = std::fs::remove_file(&files.log);
     }
     // A resumed training goes on with the epoch after the last one in its log, so that the
     // learning-rate schedule continues (an epoch stopped part-way counts as done).
-    let first_epoch = if args.resume {
+    let first_epoch = if args.resume && dp.is_none() {
         last_record(&files.log, &mut 0, &mut 0)
             .and_then(|r| r.get("epoch").and_then(serde_json::Value::as_u64))
             .map_or(0, |e| e + 1)
@@ -119,10 +132,40 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
             "resuming: epoch numbers continue from the training log"
         );
     }
-    let total: u64 = sweeps.iter().sum::<u64>() * u64::from(args.epochs);
+    // (epoch, log index) per round; `None`: a round of a data-parallel job without a run
+    // of this rank
+    let (rank, world) = dp.as_ref().map_or((0, 1), |d| (d.spec.rank, d.spec.world));
+    let plan: Vec<(u64, Option<usize>)> =
+        crate::dp::rank_rounds(args.logs.len(), u64::from(args.epochs), rank, world)
+            .into_iter()
+            .map(|(e, l)| (first_epoch + e, l))
+            .collect();
+    if dp.is_some() && rounds_done > 0 {
+        tracing::info!(
+            rounds_done,
+            rounds = plan.len(),
+            "resuming the data-parallel job"
+        );
+    }
+    let total: u64 = plan
+        .iter()
+        .skip(usize::try_from(rounds_done).unwrap_or(usize::MAX))
+        .filter_map(|(_, l)| l.map(|l| sweeps[l]))
+        .sum();
     let progress = output::progress_bar(total, "samples");
     let clock: Arc<dyn Clock> = Arc::new(SystemMonotonicClock::new());
     occ_stage::install_stop_handlers().context("installing the SIGINT/SIGTERM handlers")?;
+    // the job's all-reduce, for the whole job, and the socket its trainers reach it at
+    let bridge = match &dp {
+        Some(d) => {
+            let collective = crate::dp::join(&d.spec, rounds_done)?;
+            Some(crate::dp::Bridge::start(
+                collective,
+                &out.join("grad-reduce.sock"),
+            )?)
+        }
+        None => None,
+    };
     let watch = Stopwatch::start();
     let mut done_before = 0u64;
     // a resumed run counts only the samples it appends
@@ -130,19 +173,45 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     let run_offset = log_offset;
     let mut trained = 0u64;
     let mut last_loss = None;
-    let runs = args.logs.len() * args.epochs as usize;
-    let mut run = 0usize;
-    for epoch in (0..u64::from(args.epochs)).map(|e| first_epoch + e) {
-        for (log, &log_sweeps) in args.logs.iter().zip(&sweeps) {
-            run += 1;
+    let last_run = plan.iter().rposition(|(_, l)| l.is_some());
+    for (round, &(epoch, log_index)) in plan.iter().enumerate() {
+        if (round as u64) < rounds_done {
+            continue;
+        }
+        let Some(log_index) = log_index else {
+            // this rank's share of the job ended; the others' last runs still step
             progress.set_prefix(format!(
-                "epoch {} ({}/{}) log {}",
-                epoch + 1,
-                epoch - first_epoch + 1,
-                args.epochs,
-                log.display()
+                "round {}/{}: no run of this rank",
+                round + 1,
+                plan.len()
             ));
+            if let Some(bridge) = &bridge {
+                bridge
+                    .idle_round()
+                    .with_context(|| format!("rank {rank}, round {}", round + 1))?;
+            }
+            rounds_files.complete(round as u64, &files.log)?;
+            continue;
+        };
+        let (log, log_sweeps) = (&args.logs[log_index], sweeps[log_index]);
+        {
+            let prefix = if dp.is_some() {
+                format!("rank {rank} round {}/{}", round + 1, plan.len())
+            } else {
+                format!(
+                    "epoch {} ({}/{})",
+                    epoch + 1,
+                    epoch - first_epoch + 1,
+                    args.epochs
+                )
+            };
+            progress.set_prefix(format!("{prefix} log {}", log.display()));
             let mut graph = base.clone();
+            if dp.is_some() {
+                // the ranks of one machine must not share iceoryx2 services
+                let prefix = graph.transport_prefix();
+                graph.set_transport_prefix(format!("{prefix}r{rank}_"));
+            }
             graph.set_ingest_pace(occ_graph::Pace::Lockstep);
             graph.set_ingest_log(std::path::absolute(log).unwrap_or_else(|_| log.clone()));
             let mut extra = vec![
@@ -157,9 +226,14 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
                 extra.push("--model".to_string());
                 extra.push(files.checkpoint.display().to_string());
             }
-            if run == runs {
+            if Some(round) == last_run && rank == 0 {
                 extra.push("--export-onnx".to_string());
                 extra.push(files.onnx.display().to_string());
+            }
+            if let Some(bridge) = &bridge {
+                bridge.begin_run();
+                extra.push("--grad-reduce".to_string());
+                extra.push(bridge.path().display().to_string());
             }
             graph.push_node_args(&forecaster, extra);
             let tick = |sup: &Supervisor| {
@@ -185,8 +259,16 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
                 Arc::clone(&clock),
                 "train",
                 tick,
-            )
-            .with_context(|| format!("training on {}", log.display()))?;
+            );
+            if let Some(error) = bridge.as_ref().and_then(crate::dp::Bridge::error) {
+                progress.abandon_with_message("the data-parallel job failed");
+                anyhow::bail!(
+                    "rank {rank}: the data-parallel job failed in round {} ({}): {error}",
+                    round + 1,
+                    log.display()
+                );
+            }
+            let end = end.with_context(|| format!("training on {}", log.display()))?;
             done_before += log_sweeps;
             if !end.troubles.is_empty() {
                 tracing::warn!(log = %log.display(), troubles = %end.describe(), "stages restarted while training");
@@ -195,6 +277,9 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
                 progress.abandon_with_message("stopped; the checkpoint holds the last saved state");
                 return Ok(());
             }
+        }
+        if dp.is_some() {
+            rounds_files.complete(round as u64, &files.log)?;
         }
     }
     progress.finish();

@@ -34,6 +34,7 @@
 //! # }
 //! ```
 
+pub mod bridge;
 mod rendezvous;
 
 use std::collections::BTreeMap;
@@ -211,14 +212,6 @@ pub enum CollectiveError {
         /// What failed.
         reason: String,
     },
-    /// Buffers of different lengths on one rank (every all-reduce of a job has one length).
-    #[error("all-reduce of {got} values after {expected}: a job's buffers have one length")]
-    Length {
-        /// This call's length.
-        got: usize,
-        /// The first call's.
-        expected: usize,
-    },
     /// The collective is unusable after an earlier failure.
     #[error("rank {0}: the collective failed earlier and cannot be used")]
     Failed(u32),
@@ -306,7 +299,6 @@ struct EngineHandle {
     results: Receiver<ReduceResult>,
     guards: Option<timely_communication::WorkerGuards<()>>,
     reduces: u64,
-    len: Option<usize>,
     failed: bool,
 }
 
@@ -314,7 +306,6 @@ impl std::fmt::Debug for EngineHandle {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("EngineHandle")
             .field("reduces", &self.reduces)
-            .field("len", &self.len)
             .field("failed", &self.failed)
             .finish_non_exhaustive()
     }
@@ -382,13 +373,12 @@ impl Collective {
     }
 
     /// The element-wise sum of every rank's `buf` (in rank order), the same on every rank.
-    /// Every rank must call it the same number of times, with buffers of one length.
+    /// Every rank must make the same calls, with buffers of the same lengths.
     ///
     /// # Errors
     /// [`CollectiveError::Timeout`] when a peer does not take part in time, or
     /// [`CollectiveError::Engine`]; the collective is then unusable
-    /// ([`CollectiveError::Failed`]). [`CollectiveError::Length`] on a buffer of another
-    /// length than the first.
+    /// ([`CollectiveError::Failed`]).
     pub fn all_reduce_sum(&self, buf: Vec<f32>) -> Result<Vec<f32>, CollectiveError> {
         let Some(engine) = &self.engine else {
             return Ok(buf);
@@ -398,13 +388,6 @@ impl Collective {
             .map_err(|_| CollectiveError::Failed(self.rank))?;
         if engine.failed {
             return Err(CollectiveError::Failed(self.rank));
-        }
-        let expected = *engine.len.get_or_insert(buf.len());
-        if buf.len() != expected {
-            return Err(CollectiveError::Length {
-                got: buf.len(),
-                expected,
-            });
         }
         let index = engine.reduces;
         engine.reduces += 1;
@@ -514,7 +497,6 @@ fn start_engine(spec: &JoinSpec, addresses: Vec<String>) -> Result<EngineHandle,
         results,
         guards: Some(guards),
         reduces: 0,
-        len: None,
         failed: false,
     })
 }

@@ -33,7 +33,7 @@ pub use config::{FREESPACE_PRIOR, OCCUPANCY_PRIOR};
 pub use config::{ModelConfig, Variant};
 pub use export::{COST_OUTPUT, INPUT_NAME, METADATA_CONFIG, METADATA_VARIANT, OCCUPANCY_OUTPUT};
 pub use net::{Block, ConvBnRelu, Decoder, ForecastNet, UpBnRelu, occupancy_head_bias};
-pub use train::{Backward, TrainConfig, Trainer};
+pub use train::{Backward, GradReduce, TrainConfig, Trainer};
 
 /// The inference device: burn's Flex backend (pure-Rust CPU).
 #[must_use]
@@ -109,6 +109,10 @@ pub enum ModelError {
     /// The backward worker thread could not start, or ended.
     #[error("backward worker: {0}")]
     BackwardWorker(String),
+    /// The data-parallel all-reduce failed (a peer died, a time limit), or returned a buffer
+    /// of the wrong length.
+    #[error("data-parallel all-reduce: {0}")]
+    Reduce(String),
     /// Burn failed (reading a tensor back, an unsupported layer setting).
     #[error("burn: {0}")]
     Burn(String),

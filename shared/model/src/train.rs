@@ -129,6 +129,21 @@ pub struct Trainer {
     config: TrainConfig,
     epoch: usize,
     steps: u64,
+    /// The all-reduce of a data-parallel job ([`Trainer::set_reduce`]); `None` alone.
+    reduce: Option<Box<dyn GradReduce>>,
+}
+
+/// The all-reduce of a data-parallel job, as the trainer uses it: the element-wise sum of
+/// every rank's buffer, the same on every rank (occ-collective's, through the stage's
+/// `--grad-reduce` socket).
+pub trait GradReduce: Send {
+    /// Sums `buf` across the ranks. Every rank calls it as often, with one length.
+    ///
+    /// # Errors
+    /// Why the ranks could not sum (a peer died, a time limit).
+    fn all_reduce_sum(&mut self, buf: Vec<f32>) -> Result<Vec<f32>, String>;
+    /// The number of ranks.
+    fn world(&self) -> usize;
 }
 
 impl fmt::Debug for Trainer {
@@ -139,6 +154,7 @@ impl fmt::Debug for Trainer {
             .field("epoch", &self.epoch)
             .field("steps", &self.steps)
             .field("pending", &self.pending)
+            .field("world", &self.reduce.as_ref().map_or(1, |r| r.world()))
             .finish_non_exhaustive()
     }
 }
@@ -182,6 +198,7 @@ impl Trainer {
             config,
             epoch,
             steps,
+            reduce: None,
         }
     }
 
@@ -250,7 +267,7 @@ impl Trainer {
             )));
         }
         let grads = self.param_grads(grad_occ, grad_cost)?;
-        Ok(self.add_to_batch(grads))
+        self.add_to_batch(grads)
     }
 
     /// Starts the thread that [`Trainer::submit_backward`] hands backwards to, with a
@@ -343,17 +360,101 @@ impl Trainer {
         };
         self.running -= 1;
         let (grads, seconds) = done?;
-        Ok(Some((self.add_to_batch(grads), seconds)))
+        Ok(Some((self.add_to_batch(grads)?, seconds)))
     }
 
-    fn add_to_batch(&mut self, grads: GradientsParams) -> Backward {
+    fn add_to_batch(&mut self, grads: GradientsParams) -> Result<Backward, ModelError> {
         self.accum.accumulate(&self.net, grads);
         self.pending += 1;
         if self.pending >= self.config.accumulate {
-            self.step();
-            return Backward::Stepped;
+            if self.reduce.is_some() {
+                self.reduce_step(false)?;
+            } else {
+                self.step();
+            }
+            return Ok(Backward::Stepped);
         }
-        Backward::Accumulated(self.pending)
+        Ok(Backward::Accumulated(self.pending))
+    }
+
+    /// Makes this trainer one rank of a data-parallel job: from now on a full batch (or
+    /// [`Trainer::finish_batch`]) sums the batch gradients and sample counts of every rank
+    /// and applies one Adam step with their mean, the same step on every rank. Ranks that
+    /// start from the same weights and optimizer state therefore keep the same weights: `N`
+    /// ranks with batch `B` train as one trainer with batch `N x B` on the same samples.
+    pub fn set_reduce(&mut self, reduce: Box<dyn GradReduce>) {
+        self.reduce = Some(reduce);
+    }
+
+    /// One data-parallel step: this rank's summed gradients, its sample count and whether it
+    /// is `done` (no more samples this run) are all-reduced; a step is applied with the mean
+    /// over every rank's samples when there are any. Returns (stepped, every rank is done).
+    fn reduce_step(&mut self, done: bool) -> Result<(bool, bool), ModelError> {
+        let grads = self.accum.grads();
+        let mut buf = Vec::new();
+        let mut flatten = FlattenGrads {
+            grads: &grads,
+            out: &mut buf,
+            error: None,
+        };
+        self.net.visit(&mut flatten);
+        if let Some(e) = flatten.error {
+            return Err(e);
+        }
+        drop(grads);
+        let n = buf.len();
+        // counts are at most `accumulate` per rank: exact in f32
+        buf.push(self.pending as f32);
+        buf.push(if done { 1.0 } else { 0.0 });
+        let reduce = self
+            .reduce
+            .as_mut()
+            .ok_or_else(|| ModelError::Reduce("no all-reduce set".into()))?;
+        let world = reduce.world();
+        let sum = reduce.all_reduce_sum(buf).map_err(ModelError::Reduce)?;
+        if sum.len() != n + 2 {
+            return Err(ModelError::Reduce(format!(
+                "{} values came back for {}",
+                sum.len(),
+                n + 2
+            )));
+        }
+        self.pending = 0;
+        let (total, dones) = (sum[n], sum[n + 1]);
+        let stepped = total > 0.0;
+        if stepped {
+            let mut grads = GradientsParams::new();
+            let mut unflatten = UnflattenGrads {
+                values: &sum[..n],
+                at: 0,
+                grads: &mut grads,
+            };
+            self.net.visit(&mut unflatten);
+            self.apply_step(grads, 1.0 / total);
+        }
+        // `world` is at most a few thousand ranks: exact in f32
+        Ok((stepped, dones >= world as f32))
+    }
+
+    /// Ends this run's batches. Alone: the pending partial batch is applied (as
+    /// [`Trainer::step`]). In a data-parallel job: this rank says it is done and keeps
+    /// taking part in the steps of the ranks that are not, until every rank is done; so
+    /// every rank applies the same steps. Returns the number of steps applied.
+    ///
+    /// # Errors
+    /// [`ModelError::Reduce`] when the all-reduce fails.
+    pub fn finish_batch(&mut self) -> Result<u64, ModelError> {
+        if self.reduce.is_none() {
+            return Ok(u64::from(self.step()));
+        }
+        let mut steps = 0;
+        loop {
+            let (stepped, all_done) = self.reduce_step(true)?;
+            steps += u64::from(stepped);
+            if all_done {
+                return Ok(steps);
+            }
+        }
     }
 
     /// The oldest queued forward with its injected output gradients, as a backward to run
@@ -387,18 +488,23 @@ impl Trainer {
         if self.pending == 0 {
             return false;
         }
-        let mut grads = self.accum.grads();
+        let grads = self.accum.grads();
         // `pending` is at most `accumulate`, far below f32's exact integer range.
         let factor = 1.0 / self.pending as f32;
+        self.apply_step(grads, factor);
+        self.pending = 0;
+        true
+    }
+
+    /// One Adam step with `grads` scaled by `factor` (sum -> mean).
+    fn apply_step(&mut self, mut grads: GradientsParams, factor: f32) {
         self.net.visit(&mut ScaleGrads {
             grads: &mut grads,
             factor,
         });
         let lr = self.lr();
         self.net = self.optim.step(lr, self.net.clone(), grads);
-        self.pending = 0;
         self.steps += 1;
-        true
     }
 
     /// Sets the epoch (0-based), which selects the learning rate of the next steps.
@@ -629,6 +735,58 @@ fn grad_tensor(
         TensorData::new(grad.to_vec(), dims),
         &out.device(),
     ))
+}
+
+/// Appends every parameter's gradient to `out`, in the network's parameter order (zeros
+/// for a parameter without one): the buffer a data-parallel step all-reduces.
+struct FlattenGrads<'a> {
+    grads: &'a GradientsParams,
+    out: &'a mut Vec<f32>,
+    error: Option<ModelError>,
+}
+
+impl ModuleVisitor for FlattenGrads<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let numel = param.val().shape().num_elements();
+        match self.grads.get::<D>(param.id) {
+            Some(grad) => match tensor_to_vec(grad) {
+                Ok(values) if values.len() == numel => self.out.extend_from_slice(&values),
+                Ok(values) => {
+                    self.error = Some(ModelError::Reduce(format!(
+                        "a gradient of {} values for a parameter of {numel}",
+                        values.len()
+                    )));
+                    self.out.extend(std::iter::repeat_n(0.0, numel));
+                }
+                Err(e) => {
+                    self.error = Some(e);
+                    self.out.extend(std::iter::repeat_n(0.0, numel));
+                }
+            },
+            None => self.out.extend(std::iter::repeat_n(0.0, numel)),
+        }
+    }
+}
+
+/// Registers every parameter's gradient from a buffer made by [`FlattenGrads`].
+struct UnflattenGrads<'a> {
+    values: &'a [f32],
+    at: usize,
+    grads: &'a mut GradientsParams,
+}
+
+impl ModuleVisitor for UnflattenGrads<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let value = param.val();
+        let shape = value.shape();
+        let numel = shape.num_elements();
+        let end = (self.at + numel).min(self.values.len());
+        let mut data = self.values[self.at..end].to_vec();
+        data.resize(numel, 0.0);
+        self.at = end;
+        let grad = Tensor::<D>::from_data(TensorData::new(data, shape), &value.device());
+        self.grads.register::<D>(param.id, grad);
+    }
 }
 
 /// Multiplies every parameter gradient by `factor` (sum -> mean over the batch).
