@@ -875,3 +875,244 @@ fn an_eval_over_several_workers_merges_to_the_single_workers_report() {
     );
     assert!(!f.ok && f.stderr.contains("--workers 0"), "{}", f.stderr);
 }
+
+/// `occ train --workers 2` over two copies of a log: every rank's batch holds the same
+/// samples, so the mean over both ranks is the mean of one, and the job ends with exactly
+/// the model of one worker on the log. Each rank writes its own folder and round count.
+#[test]
+fn two_local_workers_end_with_the_model_of_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // 45 sweeps: 15 frames with a 3 s future, a batch of 8 steps once, the rest at the end
+    let log = simulate(d, "4.5", "5");
+    let copy = d.join("copy.mcap");
+    std::fs::copy(&log, &copy).unwrap();
+    let g = graph(d, "train.toml", "dp");
+    let one = occ_train(d, &g, &log, &d.join("one"), &[]);
+    assert_ok(&one, "occ train, one worker");
+    let two = occ(
+        d,
+        &[
+            "train",
+            g.to_str().unwrap(),
+            "--log",
+            log.to_str().unwrap(),
+            copy.to_str().unwrap(),
+            "--out",
+            d.join("two").to_str().unwrap(),
+            "--workers",
+            "2",
+        ],
+    );
+    assert_ok(&two, "occ train --workers 2");
+    assert!(
+        two.stdout.contains("2 workers on this machine"),
+        "{}",
+        two.stdout
+    );
+    let model_one = std::fs::read(d.join("one/model.onnx")).unwrap();
+    let model_two = std::fs::read(d.join("two/model.onnx")).unwrap();
+    assert!(model_one == model_two, "the data-parallel model differs");
+    for rank in 0..2 {
+        let r = d.join(format!("two/rank-{rank}"));
+        let lines = std::fs::read_to_string(r.join("train.jsonl")).unwrap();
+        assert_eq!(lines.lines().count(), 15, "rank {rank}");
+        let rounds = read_json(&r.join("rounds.json"));
+        assert_eq!(rounds["rounds_done"], 1, "rank {rank}");
+        assert!(r.join("round.safetensors").exists());
+    }
+    assert!(
+        !d.join("two/rank-1/model.onnx").exists(),
+        "only rank 0 exports"
+    );
+}
+
+/// The pids of `occ train` processes whose command line holds `needle`.
+fn pids_with(needle: &str) -> Vec<i32> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = entry.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(entry.path().join("cmdline")) else {
+            continue;
+        };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if cmd.contains(" train ") && cmd.contains(needle) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+/// A worker killed in the second round stops the job with an error that names its rank;
+/// `--resume` continues from the first round's end and ends with the model of the job that
+/// was never stopped.
+#[test]
+fn a_killed_worker_stops_the_job_by_rank_and_resume_ends_as_the_clean_job() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let log = simulate(d, "4.5", "5");
+    let other = simulate(d, "4.5", "6");
+    // 4 runs on 2 workers: 2 rounds
+    let logs = [&log, &other, &other, &log].map(|p| p.to_str().unwrap().to_string());
+    let g = graph(d, "train.toml", "dpkill");
+    let job = |out: &Path, extra: &[&str]| {
+        let mut args = vec!["train", g.to_str().unwrap(), "--log"];
+        args.extend(logs.iter().map(String::as_str));
+        args.extend(["--out", out.to_str().unwrap(), "--workers", "2"]);
+        args.extend_from_slice(extra);
+        args.iter().map(|s| s.to_string()).collect::<Vec<_>>()
+    };
+    let clean = occ(
+        d,
+        &job(&d.join("clean"), &[])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    assert_ok(&clean, "the clean job");
+
+    let out = d.join("killed");
+    let args = job(&out, &["--collective-timeout-s", "5"]);
+    occ_tests::require_stage_binaries();
+    let mut parent = Command::new(occ_tests::bin("occ"))
+        .args(&args)
+        .current_dir(d)
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(d.join("killed.out")).unwrap())
+        .stderr(std::fs::File::create(d.join("killed.err")).unwrap())
+        .spawn()
+        .unwrap();
+    // wait until rank 1 is in its second round, then kill it
+    let rank1 = out.join("rank-1");
+    let watch = Stopwatch::start();
+    loop {
+        let lines =
+            std::fs::read_to_string(rank1.join("train.jsonl")).map_or(0, |t| t.lines().count());
+        if rank1.join("rounds.json").exists() && lines > 15 {
+            break;
+        }
+        assert!(
+            watch.elapsed() < COMMAND_TIMEOUT,
+            "rank 1 never reached its second round"
+        );
+        assert!(parent.try_wait().unwrap().is_none(), "the job ended early");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let needle = format!("{} ", rank1.display());
+    let pids = pids_with(&needle);
+    assert_eq!(pids.len(), 1, "rank 1's process: {pids:?}");
+    // SAFETY: kill(2) on the pid of a process this test's job started.
+    unsafe {
+        libc::kill(pids[0], libc::SIGKILL);
+    }
+    let status = loop {
+        if let Some(s) = parent.try_wait().unwrap() {
+            break s;
+        }
+        assert!(watch.elapsed() < COMMAND_TIMEOUT, "the job did not stop");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(!status.success());
+    let err = occ_tests::strip_ansi(&std::fs::read_to_string(d.join("killed.err")).unwrap());
+    assert!(
+        err.contains("rank 1 exited with a signal"),
+        "the error names the rank: {err}"
+    );
+    assert!(
+        pids_with(&format!("{} ", out.display())).is_empty(),
+        "a worker outlived the job"
+    );
+
+    let resumed = occ(
+        d,
+        &job(&out, &["--resume"])
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    assert_ok(&resumed, "the resumed job");
+    for rank in 0..2 {
+        let lines = std::fs::read_to_string(out.join(format!("rank-{rank}/train.jsonl"))).unwrap();
+        assert_eq!(
+            lines.lines().count(),
+            30,
+            "rank {rank}: each trained frame once"
+        );
+    }
+    let model_clean = std::fs::read(d.join("clean/model.onnx")).unwrap();
+    let model_resumed = std::fs::read(out.join("model.onnx")).unwrap();
+    assert!(
+        model_clean == model_resumed,
+        "the resumed job's model differs"
+    );
+}
+
+/// A worker whose coordinator never answers stops in its time limit and says where it
+/// looked; bad data-parallel flags are refused before anything runs.
+#[test]
+fn an_unreachable_coordinator_times_out_and_bad_ranks_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let log = simulate(d, "1", "5");
+    let g = graph(d, "train.toml", "dpcoord");
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().port()
+    };
+    let coordinator = format!("127.0.0.1:{port}");
+    let watch = Stopwatch::start();
+    let f = occ_train(
+        d,
+        &g,
+        &log,
+        &d.join("out"),
+        &[
+            "--rank",
+            "1",
+            "--world",
+            "2",
+            "--coordinator",
+            &coordinator,
+            "--collective-timeout-s",
+            "2",
+        ],
+    );
+    assert!(!f.ok);
+    assert!(
+        watch.elapsed() < Duration::from_secs(60),
+        "{:?}",
+        watch.elapsed()
+    );
+    let err = occ_tests::strip_ansi(&f.stderr);
+    assert!(
+        err.contains(&format!(
+            "rank 1: the rendezvous at the coordinator {coordinator} did not complete in 2 s"
+        )),
+        "{err}"
+    );
+    let f = occ_train(
+        d,
+        &g,
+        &log,
+        &d.join("out"),
+        &["--rank", "2", "--world", "2", "--coordinator", &coordinator],
+    );
+    assert!(!f.ok);
+    assert!(
+        f.stderr.contains("--rank 2 is outside 0..2"),
+        "{}",
+        f.stderr
+    );
+    let f = occ_train(d, &g, &log, &d.join("out"), &["--rank", "0"]);
+    assert!(!f.ok);
+    assert!(f.stderr.contains("--world"), "{}", f.stderr);
+    let f = occ_train(d, &g, &log, &d.join("out"), &["--workers", "3"]);
+    assert!(!f.ok);
+    assert!(
+        f.stderr.contains("every worker needs at least one"),
+        "{}",
+        f.stderr
+    );
+}

@@ -737,8 +737,8 @@ fn grad_tensor(
     ))
 }
 
-/// Appends every parameter's gradient to `out`, in the network's parameter order (zeros
-/// for a parameter without one): the buffer a data-parallel step all-reduces.
+/// Appends every trainable parameter's gradient to `out`, in the network's parameter order
+/// (zeros for one without a gradient): the buffer a data-parallel step all-reduces.
 struct FlattenGrads<'a> {
     grads: &'a GradientsParams,
     out: &'a mut Vec<f32>,
@@ -747,6 +747,9 @@ struct FlattenGrads<'a> {
 
 impl ModuleVisitor for FlattenGrads<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if !param.is_require_grad() {
+            return;
+        }
         let numel = param.val().shape().num_elements();
         match self.grads.get::<D>(param.id) {
             Some(grad) => match tensor_to_vec(grad) {
@@ -777,6 +780,9 @@ struct UnflattenGrads<'a> {
 
 impl ModuleVisitor for UnflattenGrads<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if !param.is_require_grad() {
+            return;
+        }
         let value = param.val();
         let shape = value.shape();
         let numel = shape.num_elements();
