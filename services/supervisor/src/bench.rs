@@ -5,8 +5,8 @@ use occ_geom::{Grid, Profile};
 use serde_json::json;
 
 use crate::cli::{
-    BenchArgs, BenchWhich, ForecastBenchArgs, PlanBenchArgs, RaycastBenchArgs, TrainBenchArgs,
-    TransportBenchArgs, VoxelizeBenchArgs,
+    AllreduceBenchArgs, BenchArgs, BenchWhich, ForecastBenchArgs, PlanBenchArgs, RaycastBenchArgs,
+    TrainBenchArgs, TransportBenchArgs, VoxelizeBenchArgs,
 };
 use crate::output;
 
@@ -20,7 +20,104 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         BenchWhich::Transport(a) => transport(a),
         BenchWhich::Forecast(a) => forecast(a),
         BenchWhich::Train(a) => train(a),
+        BenchWhich::Allreduce(a) => allreduce(a),
     }
+}
+
+/// Every rank is a child process of `occ bench allreduce` (the engine prints its
+/// connection progress to stdout, which the parent leaves out); rank 0 times each
+/// all-reduce (every rank waits for all, so one rank's time is the job's).
+fn allreduce(args: &AllreduceBenchArgs) -> anyhow::Result<()> {
+    let values = usize::try_from(args.values).context("--values")?;
+    if let (Some(rank), Some(port)) = (args.child_rank, args.port) {
+        let mut ms = allreduce_rank(rank, port, args, values)?;
+        if rank == 0 {
+            ms.sort_by(f64::total_cmp);
+            let q = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+            let bytes = 4 * values;
+            // each rank sends its buffer to every other rank and receives theirs
+            let sent = bytes * (args.world as usize - 1);
+            output::json_line(&json!({
+                "bench": "allreduce",
+                "engine": "timely_communication 0.32 (loopback TCP), sum in rank order",
+                "world": args.world,
+                "values": values,
+                "bytes": bytes,
+                "iters": ms.len(),
+                "ms_p50": q(0.5),
+                "ms_p99": q(0.99),
+                "sent_per_rank_bytes": sent,
+                "gbit_per_s_p50": 8.0 * sent as f64 / (q(0.5) * 1e-3) / 1e9,
+            }));
+        }
+        return Ok(());
+    }
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").context("a free port")?;
+        l.local_addr().context("a free port")?.port()
+    };
+    let exe = std::env::current_exe().context("finding occ")?;
+    let mut children = Vec::new();
+    for rank in 0..args.world {
+        children.push(
+            std::process::Command::new(&exe)
+                .args(["bench", "allreduce"])
+                .args(["--values", &args.values.to_string()])
+                .args(["--iters", &args.iters.to_string()])
+                .args(["--world", &args.world.to_string()])
+                .args([
+                    "--child-rank",
+                    &rank.to_string(),
+                    "--port",
+                    &port.to_string(),
+                ])
+                .stdout(if rank == 0 {
+                    std::process::Stdio::piped()
+                } else {
+                    std::process::Stdio::null()
+                })
+                .spawn()
+                .context("starting a rank")?,
+        );
+    }
+    let mut report = None;
+    for (rank, child) in children.into_iter().enumerate() {
+        let out = child.wait_with_output().context("waiting for a rank")?;
+        anyhow::ensure!(
+            out.status.success(),
+            "rank {rank} of the benchmark failed: {}",
+            out.status
+        );
+        if rank == 0 {
+            report = String::from_utf8_lossy(&out.stdout)
+                .lines()
+                .find(|l| l.starts_with('{'))
+                .map(str::to_string);
+        }
+    }
+    output::line(&report.context("rank 0 reported nothing")?);
+    Ok(())
+}
+
+fn allreduce_rank(
+    rank: u32,
+    port: u16,
+    args: &AllreduceBenchArgs,
+    values: usize,
+) -> anyhow::Result<Vec<f64>> {
+    let spec = occ_collective::JoinSpec::local(rank, args.world, port);
+    let collective = occ_collective::Collective::join(&spec)?;
+    let buf: Vec<f32> = (0..values).map(|i| (i % 1000) as f32 * 1e-3).collect();
+    let mut ms = Vec::new();
+    for i in 0..args.iters + 3 {
+        let watch = occ_clock::Stopwatch::start();
+        let sum = collective.all_reduce_sum(buf.clone())?;
+        anyhow::ensure!(sum.len() == values, "{} values came back", sum.len());
+        if i >= 3 {
+            ms.push(watch.elapsed_s() * 1e3);
+        }
+    }
+    Ok(ms)
 }
 
 fn voxelize(args: &VoxelizeBenchArgs) -> anyhow::Result<()> {

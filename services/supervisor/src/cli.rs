@@ -500,6 +500,29 @@ pub enum BenchWhich {
     Forecast(ForecastBenchArgs),
     /// The trainable network: milliseconds per training forward and backward.
     Train(TrainBenchArgs),
+    /// Data-parallel training's all-reduce: milliseconds per sum of one batch's gradients
+    /// between `--world` processes on this machine (occ-collective over loopback TCP).
+    Allreduce(AllreduceBenchArgs),
+}
+
+/// `occ bench allreduce`.
+#[derive(Debug, Args)]
+pub struct AllreduceBenchArgs {
+    /// Values (f32) per all-reduce [default: the `cpu` network's 126,806 parameters].
+    #[arg(long, default_value_t = 126_806, value_parser = clap::value_parser!(u64).range(1..=(1u64 << 28)))]
+    pub values: u64,
+    /// All-reduces timed (after 3 untimed).
+    #[arg(long, default_value_t = 50, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    pub iters: u64,
+    /// Processes taking part.
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(2..=16))]
+    pub world: u32,
+    /// Internal: this process is rank R of a benchmark started by rank 0.
+    #[arg(long, hide = true)]
+    pub child_rank: Option<u32>,
+    /// Internal: the benchmark's coordinator port.
+    #[arg(long, hide = true)]
+    pub port: Option<u16>,
 }
 
 /// `occ chart`.

@@ -128,6 +128,19 @@ impl RoundFiles {
         )
     }
 
+    /// At the start of a job: no round done yet (marks the folder as a data-parallel
+    /// rank's).
+    ///
+    /// # Errors
+    /// The file could not be written.
+    pub fn start(&self) -> anyhow::Result<()> {
+        if self.state().exists() {
+            return Ok(());
+        }
+        std::fs::write(self.state(), "{\"rounds_done\":0,\"log_bytes\":0}\n")
+            .with_context(|| format!("writing {}", self.state().display()))
+    }
+
     /// After round `k` (0-based): the checkpoint files are copied to `round*` and the count
     /// written.
     ///
@@ -155,6 +168,14 @@ impl RoundFiles {
     /// # Errors
     /// A file that could not be restored.
     pub fn restore(&self, log: &Path) -> anyhow::Result<u64> {
+        let has_checkpoint = !self.checkpoint_pairs()?.is_empty();
+        if !self.state().exists() && has_checkpoint {
+            anyhow::bail!(
+                "{} holds a checkpoint but no rounds.json: it is not a data-parallel job's folder \
+                 (give each rank its own --out, or start without --resume)",
+                self.dir.display()
+            );
+        }
         let (rounds, log_bytes) = self.done();
         if rounds == 0 {
             for (checkpoint, _) in self.checkpoint_pairs()? {
@@ -636,6 +657,17 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let files = RoundFiles::new(dir.path());
         let log = dir.path().join("train.jsonl");
+        // a folder with a checkpoint of another training is refused
+        std::fs::write(dir.path().join("checkpoint.safetensors"), b"other").unwrap();
+        assert!(
+            files
+                .restore(&log)
+                .unwrap_err()
+                .to_string()
+                .contains("no rounds.json")
+        );
+        files.start().unwrap();
+        assert_eq!(files.done(), (0, 0));
         std::fs::write(dir.path().join("checkpoint.safetensors"), b"round1").unwrap();
         std::fs::write(&log, "a\nb\n").unwrap();
         files.complete(0, &log).unwrap();

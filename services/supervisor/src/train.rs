@@ -115,6 +115,13 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
         _ => 0,
     };
     if !args.resume {
+        // a new job: the round count of an old one in this folder is gone with its log
+        let _ = std::fs::remove_file(out.join("rounds.json"));
+    }
+    if dp.is_some() {
+        rounds_files.start()?;
+    }
+    if !args.resume {
         let _ = std::fs::remove_file(&files.log);
     }
     // A resumed training goes on with the epoch after the last one in its log, so that the
@@ -285,10 +292,21 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     progress.finish();
     let wall_s = watch.elapsed_s();
     let _ = last_record(&files.log, &mut log_offset, &mut trained);
+    let what = if dp.is_some() {
+        format!(
+            "rank {rank} of {world}: trained {} of the job's {} run(s)",
+            plan.iter().filter(|(_, l)| l.is_some()).count(),
+            args.logs.len() * args.epochs as usize
+        )
+    } else {
+        format!(
+            "trained {} epoch(s) over {} log(s)",
+            args.epochs,
+            args.logs.len()
+        )
+    };
     output::line(&format!(
-        "trained {} epoch(s) over {} log(s): {total} sweeps, {trained} trained samples (the rest had no 3 s future) in {:.1} s ({:.2} samples/s), last loss {}",
-        args.epochs,
-        args.logs.len(),
+        "{what}: {total} sweeps, {trained} trained samples (the rest had no 3 s future) in {:.1} s ({:.2} samples/s), last loss {}",
         wall_s,
         trained as f64 / wall_s.max(1e-9),
         last_loss.map_or_else(|| "-".to_string(), |l| format!("{l:.4}"))
