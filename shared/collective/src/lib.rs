@@ -531,7 +531,21 @@ fn engine_loop(
         drop(part);
         let watch = occ_clock::Stopwatch::start();
         let complete = loop {
-            allocator.receive();
+            // the engine's receiving thread panics when a peer's connection breaks, and the
+            // worker's next `receive` then panics too: that is a dead rank, not a crash here
+            let received = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                allocator.receive();
+            }));
+            if received.is_err() {
+                let _ = results.send(Err(CollectiveError::Engine {
+                    rank,
+                    reason: format!(
+                        "all-reduce {index}: the connection to the other ranks broke (no part yet from rank(s) {:?}: a rank died)",
+                        missing_ranks(&early, index, world)
+                    ),
+                }));
+                return;
+            }
             while let Some(p) = receiver.recv() {
                 if p.index >= index && (p.rank as usize) < world_n {
                     let slot = early.entry(p.index).or_insert_with(|| vec![None; world_n]);
@@ -551,19 +565,11 @@ fn engine_loop(
             allocator.await_events(Some(POLL));
         };
         if !complete {
-            let missing = early.get(&index).map_or_else(
-                || (0..world).collect(),
-                |parts| {
-                    (0..world)
-                        .filter(|r| parts[*r as usize].is_none())
-                        .collect()
-                },
-            );
             let _ = results.send(Err(CollectiveError::Timeout {
                 rank,
                 index,
                 secs: timeout.as_secs(),
-                missing,
+                missing: missing_ranks(&early, index, world),
             }));
             return;
         }
@@ -574,6 +580,18 @@ fn engine_loop(
         }
         index += 1;
     }
+}
+
+/// The ranks whose part of all-reduce `index` has not come.
+fn missing_ranks(early: &BTreeMap<u64, Vec<Option<Vec<f32>>>>, index: u64, world: u32) -> Vec<u32> {
+    early.get(&index).map_or_else(
+        || (0..world).collect(),
+        |parts| {
+            (0..world)
+                .filter(|r| parts.get(*r as usize).is_none_or(Option::is_none))
+                .collect()
+        },
+    )
 }
 
 fn sum_in_rank_order(rank: u32, parts: Vec<Option<Vec<f32>>>) -> ReduceResult {

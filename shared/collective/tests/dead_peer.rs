@@ -45,7 +45,9 @@ fn a_dead_peer_is_a_timeout_not_a_hang() {
             missing,
             ..
         } => assert_eq!(missing, &[1]),
-        CollectiveError::Engine { rank: 0, .. } => {}
+        CollectiveError::Engine { rank: 0, reason } => {
+            assert!(reason.contains("rank(s) [1]"), "{reason}");
+        }
         other => panic!("{other:?}"),
     }
     let again = collective
