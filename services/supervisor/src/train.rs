@@ -166,10 +166,13 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     let bridge = match &dp {
         Some(d) => {
             let collective = crate::dp::join(&d.spec, rounds_done)?;
-            Some(crate::dp::Bridge::start(
-                collective,
-                &out.join("grad-reduce.sock"),
-            )?)
+            // in the temporary folder, not in --out: a socket's path is limited to 107 bytes
+            let socket = std::env::temp_dir().join(format!(
+                "occ-grad-reduce-{}-r{}.sock",
+                std::process::id(),
+                d.spec.rank
+            ));
+            Some(crate::dp::Bridge::start(collective, &socket)?)
         }
         None => None,
     };
