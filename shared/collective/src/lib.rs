@@ -311,15 +311,36 @@ impl std::fmt::Debug for EngineHandle {
     }
 }
 
+/// How long dropping a collective waits for the engine to close its connections.
+const SHUTDOWN_WAIT: Duration = Duration::from_secs(5);
+
 impl Drop for EngineHandle {
+    /// Closing the queue ends the engine's loop, and the engine then closes its
+    /// connections, which ends the other ranks' receiving side cleanly. That waits for the
+    /// other ranks to close theirs; a rank that is gone or keeps its collective would make
+    /// it wait for ever, so it is bounded: after [`SHUTDOWN_WAIT`] (or at once, after a
+    /// failure) the engine's threads are left to end with the process.
     fn drop(&mut self) {
-        // closing the queue ends the engine's loop; a failed engine may be stuck in its
-        // connections, so its threads are left to end with the process
         self.jobs = None;
-        if let Some(guards) = self.guards.take()
-            && self.failed
-        {
+        let Some(guards) = self.guards.take() else {
+            return;
+        };
+        if self.failed {
             std::mem::forget(guards);
+            return;
+        }
+        let (done_tx, done_rx) = mpsc::channel();
+        let closer = std::thread::Builder::new()
+            .name("collective-close".into())
+            .spawn(move || {
+                drop(guards);
+                let _ = done_tx.send(());
+            });
+        if closer.is_ok() && done_rx.recv_timeout(SHUTDOWN_WAIT).is_err() {
+            tracing::warn!(
+                secs = SHUTDOWN_WAIT.as_secs(),
+                "the collective's connections did not close in time (another rank still holds them); leaving them to the process's end"
+            );
         }
     }
 }

@@ -1060,46 +1060,36 @@ fn config(accumulate: usize) -> TrainConfig {
     train_config(1e-2, accumulate)
 }
 
-#[test]
-fn two_ranks_with_batch_b_train_as_one_trainer_with_batch_2b() {
-    let c = tiny();
-    const B: usize = 3;
-    // rank 0 has 7 samples, rank 1 has 5: the ranks' last batches are partial and of
-    // different sizes, so the step after rank 1 is done mixes a full and a partial batch
-    let shard0: Vec<Sample> = (0..7).map(|k| sample_k(&c, k)).collect();
-    let shard1: Vec<Sample> = (100..105).map(|k| sample_k(&c, k)).collect();
+const DP_BATCH: usize = 3;
 
-    let slots = Arc::new(Mutex::new(vec![None, None]));
-    let barrier = Arc::new(Barrier::new(2));
-    let calls = Arc::new(Mutex::new(0));
-    let run_rank = |rank: usize, shard: Vec<Sample>| {
-        let reduce = InProcess {
-            rank,
-            slots: Arc::clone(&slots),
-            barrier: Arc::clone(&barrier),
-            calls: Arc::clone(&calls),
-        };
-        let c = c.clone();
-        std::thread::spawn(move || {
-            let mut trainer = Trainer::new(&c, config(B)).unwrap();
-            trainer.set_reduce(Box::new(reduce));
-            for s in &shard {
-                train_on_sample(&mut trainer, s);
-            }
-            let steps_at_finish = trainer.finish_batch().unwrap();
-            (trainer, steps_at_finish)
-        })
-    };
-    let h0 = run_rank(0, shard0);
-    let h1 = run_rank(1, shard1);
-    let (r0, finish0) = h0.join().unwrap();
-    let (r1, finish1) = h1.join().unwrap();
+/// Rank `rank`'s shard: rank 0 has 7 samples, rank 1 has 5. The ranks' last batches are
+/// partial and of different sizes, so the step after rank 1 is done mixes a full and a
+/// partial batch.
+fn shard(c: &ModelConfig, rank: usize) -> Vec<Sample> {
+    if rank == 0 {
+        (0..7).map(|k| sample_k(c, k)).collect()
+    } else {
+        (100..105).map(|k| sample_k(c, k)).collect()
+    }
+}
 
-    // The same batches through one trainer with batch 2B: [x0..x2 y0..y2], [x3..x5 y3 y4]
-    // (rank 1's partial batch, sent as it finished), then [x6] (rank 0's last).
-    let shard0: Vec<Sample> = (0..7).map(|k| sample_k(&c, k)).collect();
-    let shard1: Vec<Sample> = (100..105).map(|k| sample_k(&c, k)).collect();
-    let mut one = Trainer::new(&c, config(2 * B)).unwrap();
+/// One rank of the job: its shard with batch B through `reduce`; the trainer and the steps
+/// `finish_batch` took.
+fn train_rank(c: &ModelConfig, rank: usize, reduce: Box<dyn GradReduce>) -> (Trainer, u64) {
+    let mut trainer = Trainer::new(c, config(DP_BATCH)).unwrap();
+    trainer.set_reduce(reduce);
+    for s in &shard(c, rank) {
+        train_on_sample(&mut trainer, s);
+    }
+    let steps_at_finish = trainer.finish_batch().unwrap();
+    (trainer, steps_at_finish)
+}
+
+/// The same batches through one trainer with batch 2B: [x0..x2 y0..y2], [x3..x5 y3 y4]
+/// (rank 1's partial batch, sent as it finished), then [x6] (rank 0's last).
+fn one_trainer_with_batch_2b(c: &ModelConfig) -> Trainer {
+    let (shard0, shard1) = (shard(c, 0), shard(c, 1));
+    let mut one = Trainer::new(c, config(2 * DP_BATCH)).unwrap();
     for s in shard0[0..3].iter().chain(&shard1[0..3]) {
         train_on_sample(&mut one, s);
     }
@@ -1110,38 +1100,136 @@ fn two_ranks_with_batch_b_train_as_one_trainer_with_batch_2b() {
     assert!(one.step());
     train_on_sample(&mut one, &shard0[6]);
     assert!(one.step());
+    one
+}
+
+/// `|a - b| / |b|`, after checking that training moved `b` from the initial weights.
+fn relative_difference(c: &ModelConfig, a: &[f32], b: &[f32]) -> f64 {
+    let dist = |x: &[f32], y: &[f32]| {
+        x.iter()
+            .zip(y)
+            .map(|(p, q)| f64::from(p - q).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let norm = b.iter().map(|v| f64::from(*v).powi(2)).sum::<f64>().sqrt();
+    let start = weights(&Trainer::new(c, config(DP_BATCH)).unwrap());
+    let moved = dist(&start, b);
+    assert!(moved > 1e-3 * norm, "training moved the weights by {moved}");
+    dist(a, b) / norm
+}
+
+#[test]
+fn two_ranks_with_batch_b_train_as_one_trainer_with_batch_2b() {
+    let c = tiny();
+    let slots = Arc::new(Mutex::new(vec![None, None]));
+    let barrier = Arc::new(Barrier::new(2));
+    let calls = Arc::new(Mutex::new(0));
+    let run_rank = |rank: usize| {
+        let reduce = InProcess {
+            rank,
+            slots: Arc::clone(&slots),
+            barrier: Arc::clone(&barrier),
+            calls: Arc::clone(&calls),
+        };
+        let c = c.clone();
+        std::thread::spawn(move || train_rank(&c, rank, Box::new(reduce)))
+    };
+    let h0 = run_rank(0);
+    let h1 = run_rank(1);
+    let (r0, finish0) = h0.join().unwrap();
+    let (r1, finish1) = h1.join().unwrap();
+    let one = one_trainer_with_batch_2b(&c);
 
     assert_eq!((r0.steps(), r1.steps(), one.steps()), (3, 3, 3));
     assert_eq!(*calls.lock().unwrap(), 3, "one all-reduce per step");
     // at its end rank 0 had its last sample left: one step; rank 1 ended first and took
     // part in two steps (its partial batch with rank 0's third batch, then rank 0's last)
     assert_eq!((finish0, finish1), (1, 2));
-    let (w0, w1, w) = (weights(&r0), weights(&r1), weights(&one));
+    let (w0, w1) = (weights(&r0), weights(&r1));
     assert!(
         w0.iter().zip(&w1).all(|(a, b)| a.to_bits() == b.to_bits()),
         "the ranks' weights differ"
     );
-    let diff: f64 = w0
+    let rel = relative_difference(&c, &w0, &weights(&one));
+    eprintln!("relative difference to one trainer: {rel:.3e}");
+    assert!(rel <= 1e-5, "relative difference {rel}");
+}
+
+/// occ-collective's engine as the trainer's all-reduce.
+struct Engine(occ_collective::Collective);
+
+impl GradReduce for Engine {
+    fn all_reduce_sum(&mut self, buf: Vec<f32>) -> Result<Vec<f32>, String> {
+        self.0.all_reduce_sum(buf).map_err(|e| e.to_string())
+    }
+    fn world(&self) -> usize {
+        self.0.world() as usize
+    }
+}
+
+const LOOPBACK_CHILD: &str = "OCC_MODEL_TEST_LOOPBACK_RANK1";
+
+/// Rank 1 of the loopback test (run by it as a child process): its shard through the real
+/// engine, its weights written where the parent reads them.
+#[test]
+#[ignore = "rank 1 of two_workers_on_loopback_train_as_one_trainer_with_batch_2b"]
+fn loopback_rank_one() {
+    let value = std::env::var(LOOPBACK_CHILD).unwrap();
+    let (port, out) = value.split_once(':').unwrap();
+    let spec = occ_collective::JoinSpec::local(1, 2, port.parse().unwrap());
+    let collective = occ_collective::Collective::join(&spec).unwrap();
+    let (trainer, _) = train_rank(&tiny(), 1, Box::new(Engine(collective)));
+    let bytes: Vec<u8> = weights(&trainer)
         .iter()
-        .zip(&w)
-        .map(|(a, b)| f64::from(a - b).powi(2))
-        .sum::<f64>()
-        .sqrt();
-    let norm: f64 = w.iter().map(|b| f64::from(*b).powi(2)).sum::<f64>().sqrt();
-    let start = weights(&Trainer::new(&c, config(B)).unwrap());
-    let moved: f64 = start
-        .iter()
-        .zip(&w)
-        .map(|(a, b)| f64::from(a - b).powi(2))
-        .sum::<f64>()
-        .sqrt();
-    eprintln!("relative difference to one trainer: {:.3e}", diff / norm);
-    assert!(moved > 1e-3 * norm, "training moved the weights by {moved}");
+        .flat_map(|w| w.to_le_bytes())
+        .collect();
+    std::fs::write(out, bytes).unwrap();
+}
+
+/// Two worker processes on loopback, each with batch B, their gradients summed by
+/// occ-collective's engine: the weights of one trainer with batch 2B on the same samples.
+#[test]
+fn two_workers_on_loopback_train_as_one_trainer_with_batch_2b() {
+    let c = tiny();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("rank1.f32");
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        l.local_addr().unwrap().port()
+    };
+    let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+        .args(["--ignored", "--exact", "loopback_rank_one", "--nocapture"])
+        .env(LOOPBACK_CHILD, format!("{port}:{}", out.display()))
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let collective = occ_collective::Collective::join(&occ_collective::JoinSpec::local(0, 2, port));
+    let collective = match collective {
+        Ok(c) => c,
+        Err(e) => {
+            let _ = child.kill();
+            panic!("{e}");
+        }
+    };
+    let (r0, _) = train_rank(&c, 0, Box::new(Engine(collective)));
+    let (w0, steps) = (weights(&r0), r0.steps());
+    // the collective goes with the trainer: both ranks close their connections
+    drop(r0);
+    assert!(child.wait().unwrap().success(), "rank 1 failed");
+    let w1: Vec<f32> = std::fs::read(&out)
+        .unwrap()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    assert_eq!(steps, 3);
     assert!(
-        diff <= 1e-5 * norm,
-        "relative difference {} (|w| {norm}, moved {moved})",
-        diff / norm
+        w0.len() == w1.len() && w0.iter().zip(&w1).all(|(a, b)| a.to_bits() == b.to_bits()),
+        "the two processes' weights differ"
     );
+    let rel = relative_difference(&c, &w0, &weights(&one_trainer_with_batch_2b(&c)));
+    eprintln!("two processes against one trainer: relative difference {rel:.3e}");
+    assert!(rel <= 1e-5, "relative difference {rel}");
 }
 
 #[test]
