@@ -54,12 +54,6 @@ impl SocketReduce {
             rank,
         })
     }
-
-    /// This worker's rank.
-    #[must_use]
-    pub fn rank(&self) -> u32 {
-        self.rank
-    }
 }
 
 impl GradReduce for SocketReduce {

@@ -33,7 +33,7 @@ fn allreduce(args: &AllreduceBenchArgs) -> anyhow::Result<()> {
         let mut ms = allreduce_rank(rank, port, args, values)?;
         if rank == 0 {
             ms.sort_by(f64::total_cmp);
-            let q = |p: f64| ms[((ms.len() - 1) as f64 * p).round() as usize];
+            let q = |p: f64| occ_telemetry::quantile_nearest_rank(&ms, p).unwrap_or(f64::NAN);
             let bytes = 4 * values;
             // each rank sends its buffer to every other rank and receives theirs
             let sent = bytes * (args.world as usize - 1);
@@ -52,10 +52,7 @@ fn allreduce(args: &AllreduceBenchArgs) -> anyhow::Result<()> {
         }
         return Ok(());
     }
-    let port = {
-        let l = std::net::TcpListener::bind("127.0.0.1:0").context("a free port")?;
-        l.local_addr().context("a free port")?.port()
-    };
+    let port = crate::dp::free_port()?;
     let exe = std::env::current_exe().context("finding occ")?;
     let mut children = Vec::new();
     for rank in 0..args.world {

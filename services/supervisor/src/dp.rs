@@ -137,25 +137,26 @@ impl RoundFiles {
         if self.state().exists() {
             return Ok(());
         }
-        std::fs::write(self.state(), "{\"rounds_done\":0,\"log_bytes\":0}\n")
-            .with_context(|| format!("writing {}", self.state().display()))
+        self.write_state(0, 0)
     }
 
-    /// After round `k` (0-based): the checkpoint files are copied to `round*` and the count
+    /// After round `k` (0-based): the checkpoint files are copied to `round.*` and the count
     /// written.
     ///
     /// # Errors
     /// A file that could not be copied or written.
     pub fn complete(&self, k: u64, log: &Path) -> anyhow::Result<()> {
-        for (from, to) in self.checkpoint_pairs()? {
-            std::fs::copy(&from, &to)
-                .with_context(|| format!("keeping {} as {}", from.display(), to.display()))?;
-        }
+        self.copy_set(CHECKPOINT, ROUND)?;
         let log_bytes = std::fs::metadata(log).map_or(0, |m| m.len());
+        self.write_state(k + 1, log_bytes)
+    }
+
+    /// `rounds.json`, written whole or not at all.
+    fn write_state(&self, rounds_done: u64, log_bytes: u64) -> anyhow::Result<()> {
         let tmp = self.dir.join("rounds.json.tmp");
         std::fs::write(
             &tmp,
-            format!("{{\"rounds_done\":{},\"log_bytes\":{log_bytes}}}\n", k + 1),
+            format!("{{\"rounds_done\":{rounds_done},\"log_bytes\":{log_bytes}}}\n"),
         )
         .with_context(|| format!("writing {}", tmp.display()))?;
         std::fs::rename(&tmp, self.state())
@@ -168,36 +169,24 @@ impl RoundFiles {
     /// # Errors
     /// A file that could not be restored.
     pub fn restore(&self, log: &Path) -> anyhow::Result<u64> {
-        let has_checkpoint = !self.checkpoint_pairs()?.is_empty();
-        if !self.state().exists() && has_checkpoint {
+        let checkpoints = self.suffixes(CHECKPOINT)?;
+        if !self.state().exists() && !checkpoints.is_empty() {
             anyhow::bail!(
                 "{} holds a checkpoint but no rounds.json: it is not a data-parallel job's folder \
                  (give each rank its own --out, or start without --resume)",
                 self.dir.display()
             );
         }
+        // the checkpoint of a round cut short goes; round 0 starts from nothing
+        for rest in &checkpoints {
+            let _ = std::fs::remove_file(self.dir.join(format!("{CHECKPOINT}{rest}")));
+        }
         let (rounds, log_bytes) = self.done();
         if rounds == 0 {
-            for (checkpoint, _) in self.checkpoint_pairs()? {
-                let _ = std::fs::remove_file(checkpoint);
-            }
             let _ = std::fs::remove_file(log);
             return Ok(0);
         }
-        for (to, _) in self.checkpoint_pairs()? {
-            let _ = std::fs::remove_file(&to);
-        }
-        for entry in self.round_files()? {
-            let name = entry
-                .file_name()
-                .and_then(|n| n.to_str())
-                .and_then(|n| n.strip_prefix("round."))
-                .map(|n| format!("checkpoint.{n}"));
-            if let Some(name) = name {
-                std::fs::copy(&entry, self.dir.join(&name))
-                    .with_context(|| format!("restoring {}", entry.display()))?;
-            }
-        }
+        self.copy_set(ROUND, CHECKPOINT)?;
         if let Ok(file) = std::fs::OpenOptions::new().write(true).open(log) {
             file.set_len(log_bytes)
                 .with_context(|| format!("cutting {} to its last round", log.display()))?;
@@ -205,41 +194,38 @@ impl RoundFiles {
         Ok(rounds)
     }
 
-    /// (checkpoint file, its round copy) for every checkpoint file there is.
-    fn checkpoint_pairs(&self) -> anyhow::Result<Vec<(PathBuf, PathBuf)>> {
-        let mut pairs = Vec::new();
-        for entry in std::fs::read_dir(&self.dir)
-            .with_context(|| format!("listing {}", self.dir.display()))?
-        {
-            let path = entry?.path();
-            if let Some(rest) = path
-                .file_name()
-                .and_then(|n| n.to_str())
-                .and_then(|n| n.strip_prefix("checkpoint."))
-            {
-                pairs.push((path.clone(), self.dir.join(format!("round.{rest}"))));
-            }
+    /// Copies every `FROM<rest>` file of the folder to `TO<rest>`.
+    fn copy_set(&self, from: &str, to: &str) -> anyhow::Result<()> {
+        for rest in self.suffixes(from)? {
+            let (src, dst) = (
+                self.dir.join(format!("{from}{rest}")),
+                self.dir.join(format!("{to}{rest}")),
+            );
+            std::fs::copy(&src, &dst)
+                .with_context(|| format!("copying {} to {}", src.display(), dst.display()))?;
         }
-        Ok(pairs)
+        Ok(())
     }
 
-    fn round_files(&self) -> anyhow::Result<Vec<PathBuf>> {
+    /// What follows `prefix` in the names of the folder's files that start with it.
+    fn suffixes(&self, prefix: &str) -> anyhow::Result<Vec<String>> {
         let mut out = Vec::new();
         for entry in std::fs::read_dir(&self.dir)
             .with_context(|| format!("listing {}", self.dir.display()))?
         {
-            let path = entry?.path();
-            if path
-                .file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("round.") && n != "rounds.json")
-            {
-                out.push(path);
+            let name = entry?.file_name();
+            if let Some(rest) = name.to_str().and_then(|n| n.strip_prefix(prefix)) {
+                out.push(rest.to_string());
             }
         }
         Ok(out)
     }
 }
+
+/// The checkpoint files' prefix (`checkpoint.safetensors`, `checkpoint.safetensors.adam`),
+/// and that of their copies after the last round done.
+const CHECKPOINT: &str = "checkpoint.";
+const ROUND: &str = "round.";
 
 /// The worker's side of its trainer's all-reduce: a Unix socket that the forecaster stage
 /// of each graph run connects to (`--grad-reduce`), in front of the worker's [`Collective`],
@@ -345,13 +331,7 @@ impl Bridge {
             if let Some(done) = buf.last_mut() {
                 *done = 1.0;
             }
-            let sum = self.collective.all_reduce_sum(buf).map_err(|e| {
-                let text = e.to_string();
-                if let Ok(mut s) = self.state.lock() {
-                    s.error.get_or_insert(text.clone());
-                }
-                anyhow::anyhow!(text)
-            })?;
+            let sum = reduce(&self.collective, &self.state, buf).map_err(|e| anyhow::anyhow!(e))?;
             if sum.last().copied().unwrap_or(world) >= world {
                 return Ok(());
             }
@@ -370,6 +350,29 @@ impl Drop for Bridge {
         }
         let _ = std::fs::remove_file(&self.path);
     }
+}
+
+/// One all-reduce through the job's collective, after which the bridge knows the buffer's
+/// length; the collective's first failure is kept (and answers every later call).
+fn reduce(
+    collective: &Collective,
+    state: &Mutex<BridgeState>,
+    values: Vec<f32>,
+) -> Result<Vec<f32>, String> {
+    if let Some(error) = state.lock().ok().and_then(|s| s.error.clone()) {
+        return Err(error);
+    }
+    let len = values.len();
+    let result = collective.all_reduce_sum(values).map_err(|e| e.to_string());
+    if let Ok(mut s) = state.lock() {
+        match &result {
+            Ok(_) => s.len = Some(len),
+            Err(text) => {
+                s.error.get_or_insert_with(|| text.clone());
+            }
+        }
+    }
+    result
 }
 
 /// One trainer's connection: every frame all-reduced and answered, until it closes. After
@@ -395,27 +398,7 @@ fn serve(mut stream: UnixStream, collective: &Collective, state: &Mutex<BridgeSt
             Ok(Frame::Values(v)) => v,
             Ok(Frame::Error(_)) | Err(_) => return,
         };
-        let failed = state.lock().ok().and_then(|s| s.error.clone());
-        let answer = match failed {
-            Some(error) => Err(error),
-            None => {
-                let len = values.len();
-                collective
-                    .all_reduce_sum(values)
-                    .inspect(|_| {
-                        if let Ok(mut s) = state.lock() {
-                            s.len = Some(len);
-                        }
-                    })
-                    .map_err(|e| {
-                        let text = e.to_string();
-                        if let Ok(mut s) = state.lock() {
-                            s.error.get_or_insert(text.clone());
-                        }
-                        text
-                    })
-            }
-        };
+        let answer = reduce(collective, state, values);
         let written = match &answer {
             Ok(sum) => bridge::write_values(&mut stream, sum),
             Err(error) => bridge::write_error(&mut stream, error),
@@ -615,7 +598,8 @@ fn last_line(path: &Path) -> String {
         .unwrap_or_else(|| "-".into())
 }
 
-fn free_port() -> anyhow::Result<u16> {
+/// A port nothing listens on now (below 60000), for a coordinator on this machine.
+pub fn free_port() -> anyhow::Result<u16> {
     for _ in 0..20 {
         let listener = std::net::TcpListener::bind("127.0.0.1:0").context("finding a free port")?;
         let port = listener.local_addr().context("finding a free port")?.port();

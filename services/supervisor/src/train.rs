@@ -115,14 +115,12 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
         _ => 0,
     };
     if !args.resume {
-        // a new job: the round count of an old one in this folder is gone with its log
+        // a new training: the log and round count of an old one in this folder go
+        let _ = std::fs::remove_file(&files.log);
         let _ = std::fs::remove_file(out.join("rounds.json"));
     }
     if dp.is_some() {
         rounds_files.start()?;
-    }
-    if !args.resume {
-        let _ = std::fs::remove_file(&files.log);
     }
     // A resumed training goes on with the epoch after the last one in its log, so that the
     // learning-rate schedule continues (an epoch stopped part-way counts as done).
