@@ -20,10 +20,7 @@ use std::time::Duration;
 
 use occ_clock::Stopwatch;
 use occ_log::{LogReader, LogTopics};
-use occ_recorder::{
-    TOPIC_COST, TOPIC_FREESPACE, TOPIC_LATENCY, TOPIC_METRICS, TOPIC_OCCUPANCY, TOPIC_PLAN,
-    TOPIC_POINTS,
-};
+use occ_recorder::{TOPIC_LATENCY, TOPIC_METRICS, TOPIC_OCCUPANCY, TOPIC_PLAN, TOPIC_POINTS};
 use occ_tests::{STAGE_BINARIES, bin, require_stage_binaries, shm_files};
 
 /// Longest any single `occ` command may take before the test kills it and fails.
@@ -654,6 +651,11 @@ struct KilledRun {
 }
 
 fn lockstep_with_a_kill(node: &str) -> KilledRun {
+    lockstep_with_a_kill_after(node, &|_| std::thread::sleep(Duration::from_millis(700)))
+}
+
+/// [`lockstep_with_a_kill`], killing once `wait` (given the graph's prefix) returns.
+fn lockstep_with_a_kill_after(node: &str, wait: &dyn Fn(&str)) -> KilledRun {
     require_stage_binaries();
     let dir = tempfile::tempdir().unwrap();
     let log = simulate_for(dir.path(), "resume.mcap", 12);
@@ -668,7 +670,7 @@ fn lockstep_with_a_kill(node: &str) -> KilledRun {
     );
     let (mut occ, json) = start_replay(dir.path(), &g, &log, &["--pace", "lockstep"], false);
     let stages = occ.wait_ready();
-    std::thread::sleep(Duration::from_millis(700));
+    wait(&g.prefix);
     let binary = format!("occ-{node}");
     let pid = stages[binary.as_str()];
     assert!(
@@ -695,8 +697,12 @@ fn lockstep_with_a_kill(node: &str) -> KilledRun {
 
 /// Kills `node` in the middle of a lock-step replay: its restart resumes (`resumed` is in
 /// the log), no credit waits out its timeout, and the recording is the clean run's.
-fn assert_exact_restart(node: &str, resumed: &str) {
-    let run = lockstep_with_a_kill(node);
+fn assert_exact_restart(node: &str, resumed: &str) -> String {
+    assert_exact_restart_of(lockstep_with_a_kill(node), node, resumed)
+}
+
+/// [`assert_exact_restart`] of a run already made; returns occ's stderr.
+fn assert_exact_restart_of(run: KilledRun, node: &str, resumed: &str) -> String {
     let stderr = &run.done.stderr;
     assert!(
         !stderr.contains("no credit in time"),
@@ -716,6 +722,7 @@ fn assert_exact_restart(node: &str, resumed: &str) {
         "one plan per sweep"
     );
     assert_same_recordings(&run.clean, &run.killed);
+    run.done.stderr
 }
 
 #[test]
@@ -738,31 +745,51 @@ fn a_killed_scorer_gets_its_input_again_and_the_recording_is_unchanged() {
     assert_exact_restart("scorer", "resumes after the last input finished");
 }
 
+/// The critic holds up to 3 s of forecasts waiting for their futures, more than the
+/// edges' history: it keeps its window and sums in its state directory, and its restart
+/// continues the run, so that every evaluation and the final summary are the clean run's.
 #[test]
-fn a_killed_critic_loses_its_window_loudly_and_nothing_else() {
-    let run = lockstep_with_a_kill("critic");
-    let stderr = &run.done.stderr;
+fn a_killed_critic_restores_its_window_and_the_recording_is_unchanged() {
+    // killed once it has evaluated a few forecasts, as its own state file says
+    // (occ_supervise's RunStateDir: beside the prefix's lock)
+    let evaluated = |prefix: &str| -> Option<u64> {
+        let dir = occ_supervise::run_state_path(prefix);
+        let state: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("critic/state.json")).ok()?).ok()?;
+        state["run"]["counters"]["evaluated"].as_u64()
+    };
+    let wait = |prefix: &str| {
+        let clock = Stopwatch::start();
+        while evaluated(prefix).unwrap_or(0) < 3 {
+            assert!(
+                clock.elapsed_s() < 60.0,
+                "the critic evaluated nothing in 60 s"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    };
+    let run = lockstep_with_a_kill_after("critic", &wait);
+    let stderr = assert_exact_restart_of(run, "critic", "its run continues exactly");
+    // it was killed with forecasts waiting: the window restored is not empty
+    let line = stderr
+        .lines()
+        .find(|l| l.contains("its run continues exactly"))
+        .unwrap();
+    let waiting: usize = line
+        .split_once("forecasts=")
+        .and_then(|(_, rest)| rest.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no forecast count in {line:?}"));
+    eprintln!("{line}");
+    assert!(waiting > 0, "no forecast was waiting at the kill: {line}");
     assert!(
-        stderr.contains("resumes after the last input finished")
-            && stderr.contains("the evaluations the previous process still held are lost"),
-        "the critic's restart did not say what it lost:\n{stderr}"
+        !line.contains("evaluated=0"),
+        "nothing evaluated before the kill: {line}"
     );
     assert!(
-        !stderr.contains("no credit in time"),
-        "the restarted critic left a credit to its timeout:\n{stderr}"
+        !stderr.contains("the evaluations the previous process still held are lost"),
+        "{stderr}"
     );
-    // the planning chain is untouched: forecasts and plans are the clean run's
-    for topic in [TOPIC_OCCUPANCY, TOPIC_COST, TOPIC_PLAN] {
-        assert_eq!(run.killed[topic], run.clean[topic], "{topic} differs");
-    }
-    // the window held at the kill is not evaluated: fewer metrics and freespace grids
-    for topic in [TOPIC_METRICS, TOPIC_FREESPACE] {
-        let (clean, killed) = (count(&run.clean, topic), count(&run.killed, topic));
-        assert!(
-            killed < clean,
-            "{topic}: {killed} messages after the kill, {clean} in the clean run"
-        );
-    }
 }
 
 #[test]

@@ -105,6 +105,12 @@ fn simulate(dir: &Path, seconds: &str, seed: &str) -> PathBuf {
 /// A folder of the stage binaries (`--bin-dir`) whose critic is the real one, except that
 /// its first run is killed with SIGKILL `after_s` seconds in (the restarts run it whole).
 fn bins_with_a_critic_killed_once(dir: &Path, after_s: u32) -> PathBuf {
+    bins_with_a_critic_killed_once_then(dir, after_s, "")
+}
+
+/// [`bins_with_a_critic_killed_once`], running the shell command `then` after the kill
+/// (`$state` is the critic's `--state-dir`, empty without one).
+fn bins_with_a_critic_killed_once_then(dir: &Path, after_s: u32, then: &str) -> PathBuf {
     occ_tests::require_stage_binaries();
     let bins = dir.join("bin");
     std::fs::create_dir(&bins).unwrap();
@@ -121,7 +127,7 @@ fn bins_with_a_critic_killed_once(dir: &Path, after_s: u32) -> PathBuf {
     std::fs::write(
         &critic,
         format!(
-            "#!/bin/sh\nmarker=\"$(dirname \"$0\")/crashed\"\nif [ ! -e \"$marker\" ]; then\n  touch \"$marker\"\n  \"{real}\" \"$@\" &\n  pid=$!\n  sleep {after_s}\n  kill -9 $pid\n  exit 1\nfi\nexec \"{real}\" \"$@\"\n",
+            "#!/bin/sh\nmarker=\"$(dirname \"$0\")/crashed\"\nstate=\nprev=\nfor a in \"$@\"; do\n  if [ \"$prev\" = --state-dir ]; then state=\"$a\"; fi\n  prev=\"$a\"\ndone\nif [ ! -e \"$marker\" ]; then\n  touch \"$marker\"\n  \"{real}\" \"$@\" &\n  pid=$!\n  sleep {after_s}\n  kill -9 $pid\n  {then}\n  exit 1\nfi\nexec \"{real}\" \"$@\"\n",
             real = occ_tests::bin("occ-critic").display()
         ),
     )
@@ -342,14 +348,57 @@ fn eval_reports_the_papers_metrics_with_figures_and_a_recording() {
     );
 }
 
+/// A critic killed in the middle of `occ eval` continues from its state directory: the
+/// run loses nothing, and its report is the clean run's, said with the restart.
+#[test]
+fn an_eval_whose_critic_is_killed_reports_what_a_clean_eval_does() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let log = simulate(d, "6", "2");
+    let g = graph(d, "replay.toml", "evalkill");
+    let (f, clean) = persistence_eval(d, &g, &log, &[]);
+    assert_ok(&f, "the clean eval");
+    let clean = clean.expect("a report");
+    let bins = bins_with_a_critic_killed_once(d, 2);
+    let (f, killed) = persistence_eval(d, &g, &log, &["--bin-dir", bins.to_str().unwrap()]);
+    assert_ok(&f, "the eval with a killed critic");
+    assert!(
+        f.stderr.contains("its run continues exactly"),
+        "{}",
+        f.stderr
+    );
+    let killed = killed.expect("a report");
+    let (c, k) = (&clean["runs"][0], &killed["runs"][0]);
+    assert_eq!(k["restarts"], 1, "{killed}");
+    assert_eq!(k["forecasts_lost"], 0, "{killed}");
+    assert_eq!(k["forecasts_evaluated"], 30, "{killed}");
+    for key in [
+        "mean",
+        "f1",
+        "ap",
+        "bce",
+        "abs_rel",
+        "f1_curve",
+        "l2_m",
+        "box_collision_pct",
+    ] {
+        assert!(!clean[key].is_null(), "{key}: {clean}");
+        assert_eq!(killed[key], clean[key], "{key}: {killed}\n{clean}");
+    }
+    assert_eq!(k["forecasts_evaluated"], c["forecasts_evaluated"]);
+}
+
+/// A critic whose state is lost with it (the state directory gone, as on a full disk)
+/// loses its window: the eval says so and fails.
 #[test]
 fn an_eval_that_loses_forecasts_to_a_crash_says_so_and_fails() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let log = simulate(d, "6", "2");
     let g = graph(d, "replay.toml", "evalcrash");
-    // the stage binaries, but a critic killed 2 s into its first run (then the real one)
-    let bins = bins_with_a_critic_killed_once(d, 2);
+    // the stage binaries, but a critic killed 2 s into its first run with its state
+    // (then the real one)
+    let bins = bins_with_a_critic_killed_once_then(d, 2, "rm -rf \"$state\"");
     let (f, report) = persistence_eval(d, &g, &log, &["--bin-dir", bins.to_str().unwrap()]);
     assert!(!f.ok, "a run that lost forecasts must fail:\n{}", f.stdout);
     assert!(
@@ -374,6 +423,12 @@ fn an_eval_that_loses_forecasts_to_a_crash_says_so_and_fails() {
         f.stdout.contains("critic restarted 1 time(s)"),
         "{}",
         f.stdout
+    );
+    assert!(
+        f.stderr
+            .contains("restarted without the previous process's state"),
+        "{}",
+        f.stderr
     );
 }
 

@@ -11,15 +11,18 @@
 //!   variant's evaluation ([`FreespaceEvaluator`]).
 //! - [`stage`]: the stage process ([`CriticStage`], flags in [`CriticArgs`]); in train mode
 //!   (`--grad-occ`) it sends one `grad_occ` message back per forecast.
+//! - [`spool`]: in lock-step, the critic's window and sums on disk (`--state-dir`), so that
+//!   a restarted critic continues its predecessor's run exactly.
 
 pub mod loss;
 pub mod online;
+pub mod spool;
 pub mod stage;
 
 pub use loss::{FreespaceEvaluator, Gradient, LossVariant, freespace_bce};
 pub use online::{
     CriticConfig, CriticCounters, CriticError, CriticSummary, DEFAULT_MARGIN_SWEEPS,
-    DEFAULT_MAX_RAYS, DiscardReason, Evaluation, METRICS_VALUES, OnlineCritic, Outcome, SweepStats,
-    THIN_BEHIND_SWEEPS, Unevaluable, Unevaluated, metrics_row, pose_of, report_row,
+    DEFAULT_MAX_RAYS, DiscardReason, Evaluation, METRICS_VALUES, OnlineCritic, Outcome, RunState,
+    SweepStats, THIN_BEHIND_SWEEPS, Unevaluable, Unevaluated, metrics_row, pose_of, report_row,
 };
 pub use stage::{CriticArgs, CriticStage, MAX_QUEUE_DEPTH};

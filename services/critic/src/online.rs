@@ -302,7 +302,7 @@ impl Outcome {
 }
 
 /// What the core did, since it was made. Every skipped input and dropped forecast is here.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct CriticCounters {
     /// Sweeps stored.
     pub sweeps: u64,
@@ -364,6 +364,20 @@ impl CriticCounters {
             DiscardReason::SourceRestart => self.discarded_restart += 1,
         }
     }
+}
+
+/// The run's sums and counters, as [`OnlineCritic::run_state`] gives them (floats as
+/// their bits, so that a restored run is the same to the bit).
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RunState {
+    /// The counters.
+    pub counters: CriticCounters,
+    /// The metrics accumulator ([`MetricsAccumulator::to_words`]).
+    pub sums: Vec<u64>,
+    /// The first and the last evaluated forecast's sweep id.
+    pub covers: Option<(u64, u64)>,
+    /// The sum of the train-mode losses, as `f64` bits.
+    pub loss_sum_bits: u64,
 }
 
 /// What [`OnlineCritic::push_sweep`] did with one sweep.
@@ -695,6 +709,40 @@ impl OnlineCritic {
     /// Whether evaluations give gradients (train mode).
     pub fn gradients(&self) -> bool {
         self.gradients
+    }
+
+    /// The sweep ids held, oldest first.
+    pub fn held_sweep_ids(&self) -> Vec<u64> {
+        self.sweeps.iter().map(|s| s.sweep_id).collect()
+    }
+
+    /// The sweep ids of the forecasts waiting for their futures, oldest first.
+    pub fn pending_forecast_ids(&self) -> Vec<u64> {
+        self.pending.iter().map(|f| f.frame.sweep_id).collect()
+    }
+
+    /// What the run has added up so far, beyond the sweeps and forecasts held: enough, with
+    /// those given again, for another process to continue the run exactly
+    /// ([`Self::restore_run`]).
+    pub fn run_state(&self) -> RunState {
+        RunState {
+            counters: self.counters,
+            sums: self.run.to_words(),
+            covers: self.covers,
+            loss_sum_bits: self.loss_sum.to_bits(),
+        }
+    }
+
+    /// Continues the run of [`Self::run_state`]: its counters, sums and coverage replace
+    /// this critic's (call it after giving the held sweeps and forecasts again, whose
+    /// counts it overwrites). Pending outcomes are not part of it (outside train mode
+    /// none is held between steps).
+    pub fn restore_run(&mut self, state: &RunState) -> Result<(), CriticError> {
+        self.run = MetricsAccumulator::from_words(self.horizons_ms.len(), &state.sums)?;
+        self.counters = state.counters;
+        self.covers = state.covers;
+        self.loss_sum = f64::from_bits(state.loss_sum_bits);
+        Ok(())
     }
 
     /// Whether the newest sweep was flagged `END_OF_LOG` (no sweep comes after it).

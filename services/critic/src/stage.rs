@@ -50,6 +50,14 @@
 //! horizon had no sample); then the stage is done. The summary is logged at INFO when the
 //! stage stops.
 //!
+//! **Restarts** (`--state-dir DIR`, which the supervisor passes in lock-step; ignored in
+//! train mode, which has its own account of lost gradients): every sweep and forecast
+//! taken is kept in `DIR`, and after each step that changed something, before its stamp,
+//! the state ([`crate::spool`]). A restart (`--resume-after-sweep`) gives the critic its
+//! predecessor's window and sums again and skips what the producers' history hands it up
+//! to the newest ids its predecessor took, so the run continues exactly. Without a state
+//! to continue it says at WARN that the evaluations its predecessor held are lost.
+//!
 //! The kernels run on a rayon pool of `--threads` threads (default 1: in lock-step on the
 //! 2-core `cpu` profile the critic shares the machine with the forecaster; a real-time
 //! critic in `SCHED_IDLE` gets one a core from the supervisor, since it takes only idle
@@ -58,7 +66,7 @@
 use std::time::Duration;
 
 use occ_graph::{DEFAULT_MAX_POINTS, MAX_POINTS_LIMIT, MessageType};
-use occ_msg::{DType, FrameFlags, FrameHeader, SweepHeader, TensorHeader};
+use occ_msg::{DType, FrameFlags, FrameHeader, SWEEP_POINT_VALUES, SweepHeader, TensorHeader};
 use occ_stage::edges::{
     DEFAULT_EDGE_SUBSCRIBERS, DEFAULT_QUEUE_DEPTH, grid_edge_spec, sweep_spec_depth,
 };
@@ -70,6 +78,7 @@ use crate::online::{
     CriticConfig, DEFAULT_MARGIN_SWEEPS, DEFAULT_MAX_RAYS, DiscardReason, Evaluation,
     METRICS_VALUES, OnlineCritic, Outcome, Unevaluable,
 };
+use crate::spool::{SavedState, Spool};
 
 /// Most sweeps taken from the queue in one drain, so that a step stays bounded (a deeper
 /// train-mode queue is drained over several steps).
@@ -191,21 +200,94 @@ pub struct CriticStage {
     /// before its evaluations. In lock-step the supervisor passes 0.
     real_time: bool,
     grad_sequence: u64,
+    /// Lock-step outside train mode (`--state-dir`): what is held, kept on disk.
+    spool: Option<Spool>,
+    /// Something the state on disk says changed in this step.
+    dirty: bool,
+    /// The newest sweep and forecast ids taken in.
+    newest_sweep_in: Option<u64>,
+    newest_forecast_in: Option<u64>,
+    /// A restart that continued its predecessor's state: inputs up to these ids were
+    /// taken by it and come again from the producers' history (skipped).
+    taken_sweeps_through: Option<u64>,
+    taken_forecasts_through: Option<u64>,
+}
+
+/// Whether `id` is at or below `through`.
+fn covered(through: Option<u64>, id: u64) -> bool {
+    through.is_some_and(|t| id <= t)
+}
+
+/// The critic's state directory: a fresh one on a first start; on a restart the
+/// predecessor's, with its held sweeps and forecasts given to `critic` again and its sums
+/// restored (the state it says, or `None` when it could not be continued: said at WARN,
+/// and the directory starts again).
+fn open_spool(
+    dir: &std::path::Path,
+    restart: bool,
+    critic: &mut OnlineCritic,
+    config: &CriticConfig,
+) -> Result<(Spool, Option<SavedState>), StageError> {
+    let spool_err = |e: crate::spool::SpoolError| StageError::runtime("--state-dir", e);
+    if !restart {
+        return Ok((Spool::create(dir).map_err(spool_err)?, None));
+    }
+    let restored = Spool::reopen(dir)
+        .map_err(|e| e.to_string())
+        .and_then(|(spool, state)| {
+            let state = state.ok_or_else(|| "the previous process saved no state".to_string())?;
+            for &id in &state.held_sweeps {
+                let (header, rows) = spool.read_sweep(id).map_err(|e| e.to_string())?;
+                critic
+                    .push_sweep(&header, &rows)
+                    .map_err(|e| format!("sweep {id}: {e}"))?;
+            }
+            for &id in &state.pending_forecasts {
+                let (header, payload) = spool
+                    .read_forecast(id, critic.maps_len())
+                    .map_err(|e| e.to_string())?;
+                critic
+                    .push_forecast(&header, &payload)
+                    .map_err(|e| format!("forecast {id}: {e}"))?;
+            }
+            if critic.held_sweep_ids() != state.held_sweeps
+                || critic.pending_forecast_ids() != state.pending_forecasts
+            {
+                return Err("the window given again is not the saved one".to_string());
+            }
+            critic.restore_run(&state.run).map_err(|e| e.to_string())?;
+            Ok((spool, state))
+        });
+    match restored {
+        Ok((spool, state)) => {
+            // at WARN beside the supervisor's word of the restart
+            tracing::warn!(
+                dir = %dir.display(),
+                sweeps = state.held_sweeps.len(),
+                forecasts = state.pending_forecasts.len(),
+                evaluated = state.run.counters.evaluated,
+                "restarted: the previous process's window and sums restored; its run continues exactly"
+            );
+            Ok((spool, Some(state)))
+        }
+        Err(reason) => {
+            // start again: the evaluations the predecessor held are lost, and said so
+            *critic = OnlineCritic::new(config.clone())
+                .map_err(|e| StageError::config("--profile", e))?;
+            tracing::warn!(
+                dir = %dir.display(),
+                %reason,
+                "restarted without the previous process's state: the evaluations it still held are lost; the summary covers later forecasts only"
+            );
+            Ok((Spool::create(dir).map_err(spool_err)?, None))
+        }
+    }
 }
 
 impl Stage for CriticStage {
     type Args = CriticArgs;
 
     fn init(ctx: &mut StageContext, args: CriticArgs) -> Result<Self, StageError> {
-        if let Some(after) = ctx.args().resume_after_sweep {
-            // The window is not carried over: the forecasts the previous process held for
-            // their futures (up to the longest horizon's worth) are not evaluated, and this
-            // process's summary covers only what it evaluates (`occ eval` counts the loss).
-            tracing::warn!(
-                after_sweep_id = after,
-                "restarted: the evaluations the previous process still held are lost; the summary covers later forecasts only"
-            );
-        }
         if args.max_points == 0 || args.max_points as u64 > MAX_POINTS_LIMIT {
             return Err(StageError::config(
                 "--max-points",
@@ -242,7 +324,32 @@ impl Stage for CriticStage {
         config.gradients = args.grad_occ.is_some();
         config.metrics_every = args.metrics_every;
         config.max_rays = args.max_rays;
-        let critic = OnlineCritic::new(config).map_err(|e| StageError::config("--profile", e))?;
+        let mut critic =
+            OnlineCritic::new(config.clone()).map_err(|e| StageError::config("--profile", e))?;
+        let restart = ctx.args().resume_after_sweep;
+        // Lock-step outside train mode: the window and sums on disk, so that a restart
+        // continues exactly (train mode has its own account of lost gradients).
+        let state_dir = ctx
+            .args()
+            .state_dir
+            .clone()
+            .filter(|_| args.grad_occ.is_none());
+        let (spool, saved) = match &state_dir {
+            Some(dir) => {
+                let (spool, saved) = open_spool(dir, restart.is_some(), &mut critic, &config)?;
+                (Some(spool), saved)
+            }
+            None => (None, None),
+        };
+        if let (Some(after), None) = (restart, &saved) {
+            // The window is not carried over: the forecasts the previous process held for
+            // their futures (up to the longest horizon's worth) are not evaluated, and this
+            // process's summary covers only what it evaluates (`occ eval` counts the loss).
+            tracing::warn!(
+                after_sweep_id = after,
+                "restarted: the evaluations the previous process still held are lost; the summary covers later forecasts only"
+            );
+        }
 
         let hash = ctx.args().graph_hash.clone();
         let (subs, depth) = (args.subscribers, args.queue_depth);
@@ -304,6 +411,19 @@ impl Stage for CriticStage {
             metrics_sequence: 0,
             real_time: args.max_rays > 0,
             grad_sequence: 0,
+            spool,
+            dirty: false,
+            newest_sweep_in: saved.as_ref().and_then(|s| s.newest_sweep_in),
+            newest_forecast_in: saved.as_ref().and_then(|s| s.newest_forecast_in),
+            taken_sweeps_through: saved.as_ref().and_then(|s| s.newest_sweep_in),
+            taken_forecasts_through: saved.as_ref().and_then(|s| s.newest_forecast_in),
+        })
+        .map(|mut stage| {
+            if let Some(s) = &saved {
+                stage.freespace_sequence = s.freespace_sequence;
+                stage.metrics_sequence = s.metrics_sequence;
+            }
+            stage
         })
     }
     fn connect_outputs(&self) -> Result<(), StageError> {
@@ -316,6 +436,21 @@ impl Stage for CriticStage {
     }
 
     fn process(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
+        let step = self.step(ctx)?;
+        // before the step's stamp goes out: what the stamp says is done is on disk
+        self.save_state()?;
+        Ok(step)
+    }
+
+    fn stop(&mut self, _ctx: &mut StageContext) -> Result<(), StageError> {
+        self.critic.summary().log();
+        Ok(())
+    }
+}
+
+impl CriticStage {
+    /// One step (see the module's documentation).
+    fn step(&mut self, ctx: &mut StageContext) -> Result<Step, StageError> {
         if let Some(grad) = &self.grad_occ {
             // a restart: the trainer would otherwise wait for what the previous process held
             ctx.send_lost_gradients_marker(grad, &self.freespace_shape, &mut self.grad_sequence)?;
@@ -372,13 +507,26 @@ impl Stage for CriticStage {
         self.finish(ctx, &header)
     }
 
-    fn stop(&mut self, _ctx: &mut StageContext) -> Result<(), StageError> {
-        self.critic.summary().log();
-        Ok(())
+    /// Writes the state to the state directory if this step changed it.
+    fn save_state(&mut self) -> Result<(), StageError> {
+        if !std::mem::take(&mut self.dirty) {
+            return Ok(());
+        }
+        let Some(spool) = &mut self.spool else {
+            return Ok(());
+        };
+        let mut state = SavedState::new(self.critic.run_state());
+        state.newest_sweep_in = self.newest_sweep_in;
+        state.newest_forecast_in = self.newest_forecast_in;
+        state.held_sweeps = self.critic.held_sweep_ids();
+        state.pending_forecasts = self.critic.pending_forecast_ids();
+        state.freespace_sequence = self.freespace_sequence;
+        state.metrics_sequence = self.metrics_sequence;
+        spool
+            .save(&state)
+            .map_err(|e| StageError::runtime("--state-dir", e))
     }
-}
 
-impl CriticStage {
     /// End of log (`header` is the forecast flagged `END_OF_LOG`): evaluates whatever can
     /// be, drops the rest, publishes the summary.
     fn finish(
@@ -389,6 +537,7 @@ impl CriticStage {
         // One at a time, each published as soon as it is done, so that the sinks take
         // them as they come rather than in one burst (their queues overwrite the oldest).
         while self.publish_ready(ctx, 1)? > 0 {}
+        self.dirty = true;
         let summary = self.critic.finish();
         // train mode: the forecasts dropped at the end get their NO_GRADIENT messages
         let left = self.critic.take_outcomes();
@@ -419,11 +568,30 @@ impl CriticStage {
             return Ok(None);
         };
         let header = *sample.header();
+        let id = header.frame.sweep_id;
+        if covered(self.taken_forecasts_through, id) {
+            // the previous process took it (its state says so): a replay of the history
+            tracing::debug!(
+                sweep_id = id,
+                "a forecast the previous process took; skipped"
+            );
+            ctx.record_discarded(1);
+            return Ok(None);
+        }
+        self.newest_forecast_in = Some(id);
+        self.dirty = true;
+        let maps = self.critic.maps_len();
         let pushed = match sample.payload_f32() {
-            Ok(payload) => self
-                .critic
-                .push_forecast(&header, payload)
-                .map_err(|e| e.to_string()),
+            Ok(payload) => {
+                if let Some(spool) = self.spool.as_mut().filter(|_| payload.len() == 2 * maps) {
+                    spool
+                        .put_forecast(&header, &payload[..maps])
+                        .map_err(|e| StageError::runtime("--state-dir", e))?;
+                }
+                self.critic
+                    .push_forecast(&header, payload)
+                    .map_err(|e| e.to_string())
+            }
             Err(e) => {
                 // refused as an empty payload, so that train mode still answers it
                 let _refused = self.critic.push_forecast(&header, &[]);
@@ -456,8 +624,22 @@ impl CriticStage {
             return Ok(false);
         };
         let header = *sample.header();
+        let id = header.frame.sweep_id;
+        if covered(self.taken_sweeps_through, id) {
+            tracing::debug!(sweep_id = id, "a sweep the previous process took; skipped");
+            ctx.record_discarded(1);
+            return Ok(true);
+        }
+        self.newest_sweep_in = Some(id);
+        self.dirty = true;
         let pushed = match sample.payload_f32() {
             Ok(rows) => {
+                if let Some(spool) = &mut self.spool {
+                    let valid = (header.points as usize).saturating_mul(SWEEP_POINT_VALUES);
+                    spool
+                        .put_sweep(&header, &rows[..valid.min(rows.len())])
+                        .map_err(|e| StageError::runtime("--state-dir", e))?;
+                }
                 // the segmentation of a dense sweep, and a drain of several of them, must
                 // not silence the heartbeats either
                 let critic = &mut self.critic;
@@ -487,8 +669,11 @@ impl CriticStage {
     /// forecasts resolved ([`Self::publish_outcomes`]); returns how many.
     fn publish_ready(&mut self, ctx: &mut StageContext, max: usize) -> Result<usize, StageError> {
         let (critic, pool) = (&mut self.critic, &self.pool);
+        let before = *critic.counters();
         // one evaluation of a large sweep can outlast the hang timeout: heartbeat meanwhile
         let outcomes = ctx.busy(|| pool.install(|| critic.resolve_ready_at_most(max)))?;
+        // a forecast dropped without an outcome changes the state too
+        self.dirty |= *self.critic.counters() != before;
         self.publish_outcomes(ctx, outcomes)
     }
 
@@ -501,6 +686,7 @@ impl CriticStage {
         outcomes: Vec<Outcome>,
     ) -> Result<usize, StageError> {
         let published = outcomes.len();
+        self.dirty |= published > 0;
         for outcome in outcomes {
             match outcome {
                 Outcome::Evaluated(evaluation) => {

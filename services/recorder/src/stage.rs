@@ -296,6 +296,11 @@ struct Input {
     id: InputId,
     ended: bool,
     skipped: u64,
+    /// The newest sweep id recorded on this input: every producer sends its messages in
+    /// increasing sweep id order, so one at or below it is a repeat from a restarted
+    /// producer (the critic's last evaluation, sent again when it was killed before it
+    /// saved its state), skipped and counted as discarded.
+    newest: Option<u64>,
 }
 
 /// The recorder stage.
@@ -397,11 +402,23 @@ impl RecorderStage {
 
     fn record_secondary(
         &mut self,
+        ctx: &mut StageContext,
         k: usize,
         sample: &Received<TensorHeader>,
     ) -> Result<(), StageError> {
         let header = *sample.header();
         let kind = self.inputs[k].kind;
+        let id = header.frame.sweep_id;
+        if self.inputs[k].newest.is_some_and(|newest| id <= newest) {
+            tracing::info!(
+                input = kind.name(),
+                sweep_id = id,
+                "a message of a sweep already recorded came again (a restarted producer); skipped"
+            );
+            ctx.record_discarded(1);
+            return Ok(());
+        }
+        self.inputs[k].newest = Some(id);
         if header.frame.flags & FrameFlags::END_OF_LOG != 0 && !self.inputs[k].ended {
             self.inputs[k].ended = true;
             tracing::info!(
@@ -457,7 +474,7 @@ impl RecorderStage {
                     break;
                 };
                 ctx.record_input(self.inputs[k].id, &sample.header().frame);
-                self.record_secondary(k, &sample)?;
+                self.record_secondary(ctx, k, &sample)?;
                 any = true;
             }
         }
@@ -528,7 +545,7 @@ impl RecorderStage {
         {
             let (subscriber, id) = (&self.inputs[k].subscriber, self.inputs[k].id);
             if let Some(sample) = ctx.receive(subscriber, id, timeout)? {
-                self.record_secondary(k, &sample)?;
+                self.record_secondary(ctx, k, &sample)?;
                 any = true;
             }
             any |= self.drain(ctx)?;
@@ -586,6 +603,7 @@ impl Stage for RecorderStage {
                 id: ctx.input(),
                 ended: false,
                 skipped: 0,
+                newest: None,
             });
         }
         let sweeps = if args.sweep.is_empty() {

@@ -10,6 +10,9 @@ use crate::{
 /// The averaged values of one [`ClassificationMetrics`]: bce, f1, ap, then the F1 curve.
 const SLOTS: usize = 3 + F1_CURVE_LEN;
 
+/// Words of one forecast time in [`MetricsAccumulator::to_words`].
+const WORDS_PER_HORIZON: usize = 4 + 2 * SLOTS;
+
 /// One sample at one forecast time. The cell slices have one entry per BEV cell.
 #[derive(Debug, Clone, Copy)]
 pub struct SampleInput<'a> {
@@ -134,6 +137,52 @@ impl MetricsAccumulator {
         self.sums.len()
     }
 
+    /// The sums so far as words (counts, and every `f64` as its bits), so that a process
+    /// that continues another's run ([`Self::from_words`]) gives the same report to the
+    /// bit.
+    pub fn to_words(&self) -> Vec<u64> {
+        let mut out = Vec::with_capacity(self.sums.len() * WORDS_PER_HORIZON);
+        for s in &self.sums {
+            out.extend([
+                s.samples as u64,
+                s.abs_rel_samples as u64,
+                s.rays_skipped,
+                s.abs_rel.to_bits(),
+            ]);
+            out.extend(s.traversed.iter().chain(&s.all_cells).map(|v| v.to_bits()));
+        }
+        out
+    }
+
+    /// An accumulator for `horizons` forecast times holding the sums of
+    /// [`Self::to_words`]; an error when the words are not of that many times.
+    pub fn from_words(horizons: usize, words: &[u64]) -> Result<MetricsAccumulator, MetricsError> {
+        let mut acc = MetricsAccumulator::new(horizons)?;
+        if words.len() != horizons * WORDS_PER_HORIZON {
+            return Err(MetricsError::StateSize {
+                expected: horizons * WORDS_PER_HORIZON,
+                got: words.len(),
+            });
+        }
+        for (s, w) in acc
+            .sums
+            .iter_mut()
+            .zip(words.chunks_exact(WORDS_PER_HORIZON))
+        {
+            s.samples = usize::try_from(w[0]).unwrap_or(usize::MAX);
+            s.abs_rel_samples = usize::try_from(w[1]).unwrap_or(usize::MAX);
+            s.rays_skipped = w[2];
+            s.abs_rel = f64::from_bits(w[3]);
+            for (dst, &src) in s.traversed.iter_mut().zip(&w[4..4 + SLOTS]) {
+                *dst = f64::from_bits(src);
+            }
+            for (dst, &src) in s.all_cells.iter_mut().zip(&w[4 + SLOTS..]) {
+                *dst = f64::from_bits(src);
+            }
+        }
+        Ok(acc)
+    }
+
     /// Computes one sample's metrics at forecast time `horizon` and adds them. On error
     /// nothing is added.
     pub fn add(
@@ -240,6 +289,35 @@ impl MetricsAccumulator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sums_saved_as_words_continue_to_the_same_report() {
+        const LABELS: [bool; 4] = [true, false, true, false];
+        const TRAVERSED: [bool; 4] = [true, true, false, true];
+        const A: [f32; 4] = [0.9, 0.2, 0.7, 0.4];
+        const B: [f32; 4] = [0.3, 0.8, 0.6, 0.1];
+        let sample = |scores: &'static [f32; 4], measured: &'static [f32; 1]| SampleInput {
+            labels_free: &LABELS,
+            scores_free: scores,
+            traversed: &TRAVERSED,
+            predicted_distance_m: &[1.3],
+            measured_distance_m: measured,
+        };
+        let mut whole = MetricsAccumulator::new(2).unwrap();
+        whole.add(0, &sample(&A, &[2.0])).unwrap();
+        whole.add(1, &sample(&B, &[0.0])).unwrap();
+        let words = whole.to_words();
+        let mut continued = MetricsAccumulator::from_words(2, &words).unwrap();
+        for acc in [&mut whole, &mut continued] {
+            acc.add(0, &sample(&B, &[3.1])).unwrap();
+        }
+        assert_eq!(continued.report(), whole.report());
+        assert_eq!(continued.to_words(), whole.to_words());
+        assert!(matches!(
+            MetricsAccumulator::from_words(3, &words),
+            Err(MetricsError::StateSize { .. })
+        ));
+    }
 
     #[test]
     fn averages_per_horizon_then_over_horizons() {

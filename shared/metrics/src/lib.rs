@@ -102,4 +102,12 @@ pub enum MetricsError {
         /// Number of horizons.
         horizons: usize,
     },
+    /// Saved sums ([`MetricsAccumulator::from_words`]) are not of the horizons asked for.
+    #[error("saved sums of {got} words, expected {expected}")]
+    StateSize {
+        /// Words for the horizons asked for.
+        expected: usize,
+        /// Words given.
+        got: usize,
+    },
 }

@@ -293,6 +293,47 @@ impl SweepHeader {
     }
 }
 
+/// A sample header as plain bytes and back, for a stage that keeps what it received
+/// in a file (the critic's state in lock-step). Every implementor is `#[repr(C)]` of
+/// integers and floats with no implicit padding (the layouts are asserted below), so its
+/// bytes are fully initialised and every byte pattern of its size is a value.
+pub trait PlainHeader: Copy + sealed::Sealed {
+    /// The header's bytes, in this machine's byte order.
+    fn to_bytes(&self) -> Vec<u8> {
+        let n = size_of::<Self>();
+        let mut out = vec![0u8; n];
+        // SAFETY: `Self` has no padding (asserted below), so all `n` bytes of `*self` are
+        // initialised; `out` holds `n` bytes and does not overlap `self`.
+        unsafe {
+            std::ptr::copy_nonoverlapping((self as *const Self).cast::<u8>(), out.as_mut_ptr(), n)
+        };
+        out
+    }
+
+    /// The header written by [`Self::to_bytes`] on this machine; `None` unless `bytes`
+    /// has exactly the header's size.
+    fn from_bytes(bytes: &[u8]) -> Option<Self> {
+        if bytes.len() != size_of::<Self>() {
+            return None;
+        }
+        // SAFETY: `bytes` holds `size_of::<Self>()` bytes (checked above), the read is
+        // unaligned, and every field of `Self` is an integer or float array, for which
+        // every bit pattern is a value.
+        Some(unsafe { std::ptr::read_unaligned(bytes.as_ptr().cast::<Self>()) })
+    }
+}
+
+mod sealed {
+    pub trait Sealed {}
+    impl Sealed for super::FrameHeader {}
+    impl Sealed for super::TensorHeader {}
+    impl Sealed for super::SweepHeader {}
+}
+
+impl PlainHeader for FrameHeader {}
+impl PlainHeader for TensorHeader {}
+impl PlainHeader for SweepHeader {}
+
 // Layouts are part of the wire contract between processes: assert them here.
 /// One ego pose from outside the graph (a localization process), published on ingest's
 /// pose service (`[node.ingest] pose_service`) with no payload: the header is the message.
@@ -428,6 +469,31 @@ mod tests {
         };
         assert_eq!(h.payload_bytes(), 160);
         assert_eq!(h.world_from_sensor_rotation_xyzw, [0.0, 0.0, 0.0, 1.0]);
+    }
+
+    #[test]
+    fn headers_round_trip_through_their_bytes() {
+        let mut sweep = SweepHeader {
+            points: 7,
+            sensor_height_m: 1.73,
+            ..SweepHeader::default()
+        };
+        sweep.frame.sweep_id = 42;
+        sweep.frame.sensor_time_ns = -5;
+        sweep.world_from_sensor_translation_m = [1.0, f64::NAN, 3.0];
+        let bytes = sweep.to_bytes();
+        assert_eq!(bytes.len(), 128);
+        let back = SweepHeader::from_bytes(&bytes).unwrap();
+        assert_eq!(back.to_bytes(), bytes);
+        assert_eq!(back.frame.sweep_id, 42);
+        let tensor = TensorHeader::new(sweep.frame, DType::F32, &[2, 7, 3], [0.5; 12]).unwrap();
+        assert_eq!(TensorHeader::from_bytes(&tensor.to_bytes()), Some(tensor));
+        assert_eq!(
+            TensorHeader::from_bytes(&bytes),
+            None,
+            "a sweep header's size"
+        );
+        assert_eq!(SweepHeader::from_bytes(&bytes[..127]), None);
     }
 
     #[test]

@@ -132,6 +132,12 @@ pub struct StageArgs {
     /// died with ([`crate::edges::restart_history_sweeps`]).
     #[arg(long, default_value_t = 0)]
     pub restart_history: usize,
+    /// A directory for this node alone that outlives its process for the graph's run (the
+    /// supervisor passes one in lock-step, private to the user, and removes it at the end):
+    /// a stage whose state is more than its inputs' history keeps it there, so that its
+    /// restart continues exactly (the critic's window and sums).
+    #[arg(long)]
+    pub state_dir: Option<PathBuf>,
 }
 
 impl StageArgs {
@@ -146,6 +152,7 @@ impl StageArgs {
             iceoryx_root: None,
             resume_after_sweep: None,
             restart_history: 0,
+            state_dir: None,
         }
     }
 

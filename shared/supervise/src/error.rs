@@ -17,6 +17,14 @@ pub enum SuperviseError {
         /// What is wrong with it.
         reason: String,
     },
+    /// The run's state directory (lock-step) cannot be made.
+    #[error("state directory {}: {reason}", path.display())]
+    StateDir {
+        /// The directory.
+        path: std::path::PathBuf,
+        /// What went wrong.
+        reason: String,
+    },
     /// Another graph holds the transport prefix (or its lock cannot be taken).
     #[error("prefix '{prefix}' ({}): {reason}", path.display())]
     PrefixInUse {

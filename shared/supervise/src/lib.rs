@@ -55,6 +55,7 @@ mod supervisor;
 
 pub use error::{FailureReason, SuperviseError};
 pub use flags::{service_flag, stage_flags, train_lead_sweeps};
+pub use prefix_lock::run_state_path;
 pub use resolve::BinaryResolver;
 pub use supervisor::{
     ExitInfo, StageReport, StageRunState, StopEscalation, Supervisor, TapId, WatchEnd,

@@ -93,6 +93,78 @@ impl PrefixLock {
     }
 }
 
+/// Where the run of `prefix` keeps its stages' state in lock-step ([`RunStateDir`]):
+/// beside its lock.
+pub fn run_state_path(prefix: &str) -> PathBuf {
+    lock_path(prefix).with_extension("state")
+}
+
+/// The stages' state directories of one run in lock-step (`--state-dir`, one folder a
+/// node): beside the prefix's lock, named after the user and the prefix, made fresh (0700)
+/// when the graph starts and removed when it stops. The prefix's lock is held meanwhile,
+/// so no other graph of this user uses it.
+#[derive(Debug)]
+pub struct RunStateDir {
+    path: PathBuf,
+}
+
+impl RunStateDir {
+    /// Makes the directory of `prefix`, removing what an earlier run left there. A
+    /// symlink or another user's directory in its place is refused.
+    pub fn create(prefix: &str) -> Result<RunStateDir, SuperviseError> {
+        use std::os::unix::fs::{DirBuilderExt as _, MetadataExt as _};
+        let path = run_state_path(prefix);
+        let fail = |reason: String| SuperviseError::StateDir {
+            path: path.clone(),
+            reason,
+        };
+        match std::fs::symlink_metadata(&path) {
+            Ok(meta) => {
+                // SAFETY: getuid has no preconditions and cannot fail.
+                let uid = unsafe { libc::getuid() };
+                if !meta.file_type().is_dir() {
+                    return Err(fail(
+                        "it exists and is not a directory (a symlink is not accepted)".into(),
+                    ));
+                }
+                if meta.uid() != uid {
+                    return Err(fail(format!(
+                        "it is owned by uid {}, not by this user (uid {uid})",
+                        meta.uid()
+                    )));
+                }
+                std::fs::remove_dir_all(&path)
+                    .map_err(|e| fail(format!("cannot remove an earlier run's: {e}")))?;
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(fail(format!("cannot inspect it: {e}"))),
+        }
+        std::fs::DirBuilder::new()
+            .mode(0o700)
+            .create(&path)
+            .map_err(|e| fail(format!("cannot make it: {e}")))?;
+        Ok(RunStateDir { path })
+    }
+
+    /// The folder of `node`.
+    pub fn node_dir(&self, node: &str) -> PathBuf {
+        self.path.join(node)
+    }
+
+    /// The directory.
+    pub fn path(&self) -> &std::path::Path {
+        &self.path
+    }
+}
+
+impl Drop for RunStateDir {
+    fn drop(&mut self) {
+        if let Err(e) = std::fs::remove_dir_all(&self.path) {
+            tracing::warn!(path = %self.path.display(), error = %e, "the run's state directory was not removed");
+        }
+    }
+}
+
 /// A graph's own transport root (`[transport] root`) must be private to its user: when it
 /// exists it must be a directory owned by this user that neither the group nor others can
 /// write (else another user could plant or replace iceoryx2's files there). iceoryx2 creates
@@ -133,6 +205,37 @@ pub fn check_private_root(root: &std::path::Path) -> Result<(), SuperviseError> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_runs_state_directory_is_private_fresh_and_removed() {
+        use std::os::unix::fs::PermissionsExt as _;
+        let prefix = format!("occ_statedir_test_{}_", std::process::id());
+        let first = RunStateDir::create(&prefix).unwrap();
+        let node = first.node_dir("critic");
+        std::fs::create_dir(&node).unwrap();
+        std::fs::write(node.join("state.json"), "{}").unwrap();
+        let mode = std::fs::metadata(first.path())
+            .unwrap()
+            .permissions()
+            .mode()
+            & 0o777;
+        assert_eq!(mode, 0o700);
+        let path = first.path().to_path_buf();
+        // a run that died without its drop: the next one starts empty
+        std::mem::forget(first);
+        let second = RunStateDir::create(&prefix).unwrap();
+        assert!(!node.exists(), "an earlier run's state is gone");
+        drop(second);
+        assert!(!path.exists(), "removed at the end");
+        // a symlink in its place is refused
+        std::os::unix::fs::symlink(std::env::temp_dir(), &path).unwrap();
+        let refused = RunStateDir::create(&prefix);
+        std::fs::remove_file(&path).unwrap();
+        assert!(
+            matches!(refused, Err(SuperviseError::StateDir { .. })),
+            "{refused:?}"
+        );
+    }
 
     #[test]
     fn a_transport_root_others_can_write_is_refused() {

@@ -181,6 +181,11 @@ pub struct Supervisor {
     stamps: Vec<Option<Subscriber<LineageStamp>>>,
     /// The prefix's lock, held while started.
     prefix_lock: Option<crate::prefix_lock::PrefixLock>,
+    /// Lock-step: every stage's replay is exact after a restart, and the stages that keep
+    /// state beyond their inputs keep it in a folder of this run's directory.
+    lockstep: bool,
+    /// The run's state directory (lock-step, while started).
+    state_dir: Option<crate::prefix_lock::RunStateDir>,
     /// Extra tensor subscribers on the supervisor's own node ([`Self::tap`]), closed before
     /// the graph's shared memory is removed.
     taps: Vec<Option<Subscriber<occ_msg::TensorHeader>>>,
@@ -308,6 +313,8 @@ impl Supervisor {
             stage_log: None,
             stamps,
             prefix_lock: None,
+            lockstep,
+            state_dir: None,
             taps: Vec::new(),
         })
     }
@@ -526,6 +533,11 @@ impl Supervisor {
             .map_err(self.transport_err("open the supervisor's node"))?;
         occ_transport::secure_global_mgmt(&self.config)
             .map_err(self.transport_err("make the prefix's management file private"))?;
+        if self.lockstep {
+            let dir = crate::prefix_lock::RunStateDir::create(&self.config.prefix)?;
+            tracing::debug!(path = %dir.path().display(), "the stages' state directory");
+            self.state_dir = Some(dir);
+        }
         // held from here until stop (an early return above drops it)
         self.prefix_lock = Some(lock);
         self.transport = Some(transport);
@@ -670,6 +682,9 @@ impl Supervisor {
             });
         if let Some(root) = &self.config.root_path {
             c.arg("--iceoryx-root").arg(root);
+        }
+        if let Some(dir) = self.state_dir.as_ref().filter(|_| slot.own_binary) {
+            c.arg("--state-dir").arg(dir.node_dir(&node.name));
         }
         c.args(&slot.flags).args(&node.args).stdin(Stdio::null());
         // A restarted ingest resumes after the last sweep it published (occ-ingest's
@@ -1085,6 +1100,7 @@ impl Supervisor {
                 source: Box::new(source),
             });
         }
+        self.state_dir = None;
         self.prefix_lock = None;
         tracing::info!(graph = %self.graph_name, "stopped; every stage reaped");
         match first_error {
