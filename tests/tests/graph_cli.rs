@@ -198,8 +198,7 @@ inputs = [
     {{ service = "plan", message = "plan" }},
     {{ service = "metrics", message = "metrics" }},
 ]
-restart = "never"
-{recorder_extra}
+{recorder_restart}{recorder_extra}
 [[chain]]
 name = "sweep_to_plan"
 from = "ingest"
@@ -224,6 +223,11 @@ budget_ms = 60
             critic_extra = extra("critic"),
             scorer_extra = extra("scorer"),
             recorder_extra = extra("recorder"),
+            recorder_restart = if extra("recorder").contains("restart =") {
+                ""
+            } else {
+                "restart = \"never\"\n"
+            },
         )
     }
 
@@ -645,17 +649,28 @@ fn assert_same_recordings(a: &Recording, b: &Recording) {
 struct KilledRun {
     clean: Recording,
     killed: Recording,
+    /// A cut recording was left beside the killed run's (`<recording>.cut`).
+    cut_left: bool,
     done: Finished,
     report: serde_json::Value,
     sweeps: usize,
 }
 
-fn lockstep_with_a_kill(node: &str) -> KilledRun {
-    lockstep_with_a_kill_after(node, &|_| std::thread::sleep(Duration::from_millis(700)))
+fn lockstep_with_a_kill(node: &'static str) -> KilledRun {
+    lockstep_with_a_kill_after(node, &wait_700_ms, None)
 }
 
-/// [`lockstep_with_a_kill`], killing once `wait` (given the graph's prefix) returns.
-fn lockstep_with_a_kill_after(node: &str, wait: &dyn Fn(&str)) -> KilledRun {
+fn wait_700_ms(_prefix: &str) {
+    std::thread::sleep(Duration::from_millis(700));
+}
+
+/// [`lockstep_with_a_kill`], killing once `wait` (given the graph's prefix) returns, the
+/// killed run's graph with the node line `line` (of the node killed).
+fn lockstep_with_a_kill_after(
+    node: &'static str,
+    wait: &dyn Fn(&str),
+    line: Option<&str>,
+) -> KilledRun {
     require_stage_binaries();
     let dir = tempfile::tempdir().unwrap();
     let log = simulate_for(dir.path(), "resume.mcap", 12);
@@ -663,11 +678,14 @@ fn lockstep_with_a_kill_after(node: &str, wait: &dyn Fn(&str)) -> KilledRun {
     let (_, clean, _) = lockstep_replay(dir.path(), &log, &format!("{node}_clean"), None);
     assert_eq!(count(&clean, TOPIC_PLAN), sweeps, "one plan per sweep");
 
-    let g = GraphFile::replay(
+    let mut g = GraphFile::replay(
         &format!("{node}_killed"),
         "realtime",
         dir.path().join(format!("{node}_killed.mcap")),
     );
+    if let Some(line) = line {
+        g.extra.push((node, line.to_string()));
+    }
     let (mut occ, json) = start_replay(dir.path(), &g, &log, &["--pace", "lockstep"], false);
     let stages = occ.wait_ready();
     wait(&g.prefix);
@@ -689,6 +707,7 @@ fn lockstep_with_a_kill_after(node: &str, wait: &dyn Fn(&str)) -> KilledRun {
     KilledRun {
         clean,
         killed: read_recording(&g.recording),
+        cut_left: Path::new(&format!("{}.cut", g.recording.display())).exists(),
         done,
         report,
         sweeps,
@@ -697,7 +716,7 @@ fn lockstep_with_a_kill_after(node: &str, wait: &dyn Fn(&str)) -> KilledRun {
 
 /// Kills `node` in the middle of a lock-step replay: its restart resumes (`resumed` is in
 /// the log), no credit waits out its timeout, and the recording is the clean run's.
-fn assert_exact_restart(node: &str, resumed: &str) -> String {
+fn assert_exact_restart(node: &'static str, resumed: &str) -> String {
     assert_exact_restart_of(lockstep_with_a_kill(node), node, resumed)
 }
 
@@ -768,7 +787,7 @@ fn a_killed_critic_restores_its_window_and_the_recording_is_unchanged() {
             std::thread::sleep(Duration::from_millis(5));
         }
     };
-    let run = lockstep_with_a_kill_after("critic", &wait);
+    let run = lockstep_with_a_kill_after("critic", &wait, None);
     let stderr = assert_exact_restart_of(run, "critic", "its run continues exactly");
     // it was killed with forecasts waiting: the window restored is not empty
     let line = stderr
@@ -790,6 +809,69 @@ fn a_killed_critic_restores_its_window_and_the_recording_is_unchanged() {
         !stderr.contains("the evaluations the previous process still held are lost"),
         "{stderr}"
     );
+}
+
+/// A recorder killed with SIGKILL leaves its file cut (no summary, no end). Its restart
+/// moves the cut file aside and copies the readable part into the new recording first, so
+/// the run's recording is complete and valid, holds what the killed process wrote out, and
+/// misses at most one gap: the messages of its last chunk, not yet written when it died.
+#[test]
+fn a_killed_recorder_keeps_what_it_wrote_before_the_kill() {
+    // the replay graphs say "never" (deploy/replay.toml); a graph may restart it
+    let run =
+        lockstep_with_a_kill_after("recorder", &wait_700_ms, Some("restart = \"on-failure\""));
+    let stderr = &run.done.stderr;
+    let line = stderr
+        .lines()
+        .find(|l| l.contains("copied from the cut file"))
+        .unwrap_or_else(|| panic!("the restarted recorder did not continue:\n{stderr}"));
+    eprintln!("{line}");
+    let copied: u64 = line
+        .split_once("messages=")
+        .and_then(|(_, rest)| rest.split(' ').next())
+        .and_then(|n| n.parse().ok())
+        .unwrap_or_else(|| panic!("no message count in {line:?}"));
+    assert!(copied > 0, "nothing was written before the kill: {line}");
+    let mut missing_total = 0;
+    for (topic, clean) in &run.clean {
+        if topic == TOPIC_LATENCY {
+            continue; // its values are the run's own timings
+        }
+        let killed = run.killed.get(topic).map_or(&[][..], Vec::as_slice);
+        // the killed run's messages are the clean run's, in order, less one gap
+        let (mut at, mut missing) = (0, Vec::new());
+        for (i, message) in clean.iter().enumerate() {
+            if killed.get(at) == Some(message) {
+                at += 1;
+            } else {
+                missing.push(i);
+            }
+        }
+        assert_eq!(
+            at,
+            killed.len(),
+            "{topic}: a message the clean run does not have"
+        );
+        if let (Some(first), Some(last)) = (missing.first(), missing.last()) {
+            assert_eq!(
+                last - first + 1,
+                missing.len(),
+                "{topic}: the missing messages are not one gap: {missing:?}"
+            );
+        }
+        missing_total += missing.len();
+        assert_eq!(
+            killed.last(),
+            clean.last(),
+            "{topic}: the run's end differs"
+        );
+    }
+    eprintln!("messages missing from the killed run's recording: {missing_total}");
+    assert!(
+        !run.killed.is_empty() && count(&run.killed, TOPIC_PLAN) >= run.sweeps / 2,
+        "{missing_total} missing"
+    );
+    assert!(!run.cut_left, "the cut file was left beside the recording");
 }
 
 #[test]

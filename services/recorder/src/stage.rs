@@ -17,9 +17,18 @@
 //! ends in `stop`, so the file is always finalized. `--end-grace-ms` bounds the wait for the
 //! plan's and metrics' end markers (host-monotonic time; it decides when to stop, never what is
 //! recorded).
+//!
+//! Killed (SIGKILL), the recorder leaves its file cut: no summary and no end, its chunks up
+//! to the cut whole (`occ recover` copies them into a complete file). A restart
+//! (`--resume-after-sweep`) moves that file aside (`<out>.cut`) and copies its readable part
+//! into the new recording first ([`RecordingWriter::continue_from`]), then removes it, and says
+//! at WARN what was copied: the run's recording then misses only what the killed process had
+//! not yet written out. A message on a secondary input that is not newer (by sweep id) than
+//! the last one recorded on it is a repeat from a restarted producer: skipped and counted as
+//! discarded.
 
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use occ_geom::{Grid, Profile};
@@ -560,6 +569,32 @@ impl RecorderStage {
     }
 }
 
+/// Copies the readable part of the cut recording `aside` into `writer` (a restart), then
+/// removes it; says at WARN what was kept, and keeps the file when the copy failed.
+fn continue_recording(writer: &mut RecordingWriter, aside: &Path, after_sweep: Option<u64>) {
+    let copied = std::fs::read(aside)
+        .map_err(|e| e.to_string())
+        .and_then(|bytes| writer.continue_from(&bytes).map_err(|e| e.to_string()));
+    match copied {
+        Ok(done) => {
+            tracing::warn!(
+                messages = done.messages,
+                newest_log_time_ns = done.newest_log_time_ns,
+                resumed_after_sweep_id = after_sweep,
+                "restarted: the recording before the restart was copied from the cut file; what the previous process had not yet written out (its last chunk) is missing"
+            );
+            if let Err(e) = std::fs::remove_file(aside) {
+                tracing::warn!(path = %aside.display(), error = %e, "the cut recording was not removed");
+            }
+        }
+        Err(reason) => tracing::warn!(
+            path = %aside.display(),
+            %reason,
+            "restarted: the recording before the restart could not be copied; it is kept there (occ recover reads its readable part)"
+        ),
+    }
+}
+
 impl Stage for RecorderStage {
     type Args = RecorderArgs;
 
@@ -621,11 +656,32 @@ impl Stage for RecorderStage {
             Some((subscriber, ctx.input()))
         };
         let options = args.recording_options();
-        let writer = RecordingWriter::with_options(&args.out, &graph, &grid, &args.frame, options)
-            .map_err(|e| match e {
-                RecorderError::Create { .. } => StageError::config("--out", e),
-                other => StageError::runtime("recording", other),
-            })?;
+        // A restart: the previous process's recording, cut where it was killed, is moved
+        // aside and its readable part copied into the new one first, so that the run's
+        // recording keeps what was written before the restart.
+        let cut = match ctx.args().resume_after_sweep {
+            Some(_) if args.out.exists() => {
+                let aside = PathBuf::from(format!("{}.cut", args.out.display()));
+                std::fs::rename(&args.out, &aside).map_err(|e| {
+                    StageError::runtime(
+                        "recording",
+                        format!("moving the cut recording {} aside: {e}", args.out.display()),
+                    )
+                })?;
+                Some(aside)
+            }
+            _ => None,
+        };
+        let mut writer =
+            RecordingWriter::with_options(&args.out, &graph, &grid, &args.frame, options).map_err(
+                |e| match e {
+                    RecorderError::Create { .. } => StageError::config("--out", e),
+                    other => StageError::runtime("recording", other),
+                },
+            )?;
+        if let Some(aside) = cut {
+            continue_recording(&mut writer, &aside, ctx.args().resume_after_sweep);
+        }
         let writer = match args.live {
             Some(addr) => writer
                 .with_live(addr)

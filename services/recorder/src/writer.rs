@@ -131,6 +131,18 @@ fn every(n: u64, sweep_id: u64) -> bool {
 /// Why recording failed or an input was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum RecorderError {
+    /// The readable part of a cut recording could not be copied into the new one.
+    #[error(
+        "copying the recording cut by a restart into {path}: {reason} (after {copied} messages)"
+    )]
+    Continue {
+        /// The new recording.
+        path: PathBuf,
+        /// Messages copied before the failure.
+        copied: u64,
+        /// What failed.
+        reason: String,
+    },
     /// The recording file (or its folder) cannot be created.
     #[error("cannot create the recording {path}: {source}")]
     Create {
@@ -219,6 +231,20 @@ pub struct RecordingCounts {
     /// Grids whose header carried no usable `grid_from_sensor` (not a 2D similarity), placed
     /// with the recorder's own grid instead.
     pub grid_pose_fallbacks: u64,
+    /// Messages not written because the part copied from a cut recording already held
+    /// them ([`RecordingWriter::continue_from`]).
+    pub repeats: u64,
+}
+
+/// What [`RecordingWriter::continue_from`] copied.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Continued {
+    /// Messages copied.
+    pub messages: u64,
+    /// The newest log time copied, nanoseconds.
+    pub newest_log_time_ns: Option<u64>,
+    /// The file ended in a cut or damaged record (or was no MCAP file at all).
+    pub cut: bool,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -253,6 +279,9 @@ pub struct RecordingWriter {
     counts: RecordingCounts,
     /// The live view (`--live`), fed every message as it is written.
     live: Option<crate::live::LiveSink>,
+    /// Per channel, the newest log time copied from a cut recording
+    /// ([`Self::continue_from`]).
+    copied_until_ns: [Option<u64>; 6],
 }
 
 impl std::fmt::Debug for RecordingWriter {
@@ -454,7 +483,72 @@ impl RecordingWriter {
             buf: Vec::new(),
             counts: RecordingCounts::default(),
             live: None,
+            copied_until_ns: [None; 6],
         })
+    }
+
+    /// Copies into this recording, in order and with their times, every message on its
+    /// topics that the readable part of `cut` holds: a recording of the same graph that a
+    /// killed recorder left without its end (the readable part is what
+    /// [`occ_log::scan::first_bad_record`] finds before the cut, as `occ recover` reads
+    /// it). A message given later that is not newer than the last copied one on its topic
+    /// is a repeat and is not written ([`RecordingCounts::repeats`]).
+    pub fn continue_from(&mut self, cut: &[u8]) -> Result<Continued, RecorderError> {
+        let mut done = Continued::default();
+        if !cut.starts_with(mcap::MAGIC) {
+            done.cut = true;
+            return Ok(done);
+        }
+        let bad = occ_log::scan::first_bad_record(cut);
+        done.cut = bad.is_some();
+        let readable = bad.map_or(cut, |(at, _)| &cut[..at]);
+        let options = mcap::read::Options::IgnoreEndMagic.into();
+        let mut copy = || -> Result<(), String> {
+            let stream = mcap::MessageStream::new_with_options(readable, options)
+                .map_err(|e| e.to_string())?;
+            for message in stream {
+                let Ok(m) = message else {
+                    done.cut = true;
+                    break;
+                };
+                let Some(channel) = TOPICS.iter().position(|t| *t == m.channel.topic) else {
+                    continue;
+                };
+                let ch = &mut self.channels[channel];
+                let header = mcap::records::MessageHeader {
+                    channel_id: ch.id,
+                    sequence: ch.sequence,
+                    log_time: m.log_time,
+                    publish_time: m.publish_time,
+                };
+                ch.sequence = ch.sequence.wrapping_add(1);
+                self.mcap
+                    .write_to_known_channel(&header, &m.data)
+                    .map_err(|e| e.to_string())?;
+                let until = &mut self.copied_until_ns[channel];
+                *until = Some(until.map_or(m.log_time, |u| u.max(m.log_time)));
+                done.messages += 1;
+                done.newest_log_time_ns = done.newest_log_time_ns.max(Some(m.log_time));
+                let counts = &mut self.counts;
+                match channel {
+                    CH_OCCUPANCY => counts.occupancy += 1,
+                    CH_COST => counts.cost += 1,
+                    CH_FREESPACE => counts.freespace += 1,
+                    CH_PLAN => counts.plans += 1,
+                    CH_METRICS => counts.metrics += 1,
+                    _ => counts.latency += 1,
+                }
+            }
+            Ok(())
+        };
+        match occ_log::scan::no_panic(&mut copy) {
+            Ok(Ok(())) => Ok(done),
+            Ok(Err(reason)) | Err(reason) => Err(RecorderError::Continue {
+                path: self.path.clone(),
+                copied: done.messages,
+                reason,
+            }),
+        }
     }
 
     /// Streams every message written from now on to a Foxglove WebSocket server at `addr`
@@ -558,6 +652,11 @@ impl RecordingWriter {
             sweep_id: 0,
             reason: format!("negative sensor time {time_ns} ns"),
         })?;
+        if self.copied_until_ns[channel].is_some_and(|until| log_time <= until) {
+            // already in the part copied from the cut recording
+            self.counts.repeats += 1;
+            return Ok(());
+        }
         self.buf.clear();
         if let Some(n) = message.encoded_len() {
             self.buf.reserve(n);
