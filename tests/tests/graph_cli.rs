@@ -874,6 +874,60 @@ fn a_killed_recorder_keeps_what_it_wrote_before_the_kill() {
     assert!(!run.cut_left, "the cut file was left beside the recording");
 }
 
+/// The replay graphs never restart the recorder: killed with SIGKILL, it stops the run and
+/// leaves its recording cut, which ordinary readers refuse; `occ recover` copies what it
+/// holds into a complete file.
+#[test]
+fn a_recording_cut_by_a_killed_recorder_is_recovered() {
+    require_stage_binaries();
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let log = simulate_for(d, "cut.mcap", 12);
+    let g = GraphFile::replay("recorder_cut", "realtime", d.join("cut_recording.mcap"));
+    let (mut occ, _) = start_replay(d, &g, &log, &["--pace", "lockstep"], false);
+    let stages = occ.wait_ready();
+    wait_700_ms(&g.prefix);
+    signal(stages["occ-recorder"], libc::SIGKILL);
+    let done = occ.finish();
+    assert!(
+        !done.status.success(),
+        "the run goes on without its recorder"
+    );
+    assert!(
+        done.stderr.contains("restart policy is 'never'"),
+        "{}",
+        done.stderr
+    );
+    let cut = std::fs::read(&g.recording).unwrap();
+    assert!(
+        mcap::MessageStream::new(&cut).unwrap().any(|m| m.is_err()),
+        "the cut file reads as whole"
+    );
+    let recovered = d.join("recovered.mcap");
+    let f = run_occ(
+        d,
+        "recover",
+        &[
+            "recover",
+            g.recording.to_str().unwrap(),
+            "--out",
+            recovered.to_str().unwrap(),
+        ],
+    );
+    assert!(f.status.success(), "occ recover: {}", f.stderr);
+    let rec = read_recording(&recovered);
+    assert!(
+        count(&rec, TOPIC_PLAN) > 0,
+        "nothing recovered: {}",
+        f.stdout
+    );
+    assert!(
+        count(&rec, TOPIC_OCCUPANCY) > 0,
+        "nothing recovered: {}",
+        f.stdout
+    );
+}
+
 #[test]
 fn lockstep_replay_loses_no_sweep() {
     require_stage_binaries();

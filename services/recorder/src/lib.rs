@@ -47,7 +47,7 @@ pub mod stage;
 mod writer;
 
 pub use proto::{ForecastMetrics, HorizonMetrics, PlanLatency};
-pub use stage::{LatencyJoin, RecorderArgs, RecorderStage, edge_spec};
+pub use stage::{Existing, LatencyJoin, RecorderArgs, RecorderStage, edge_spec};
 pub use writer::{
     DEFAULT_COST_EVERY, DEFAULT_FRAME, DEFAULT_ZSTD_LEVEL, GRAPH_METADATA, GraphRecord,
     METRICS_SUMMARY_METADATA, OCCUPANCY_ENCODING, PLAN_ENTITY_ID, RecorderError, RecordingCounts,

@@ -59,6 +59,11 @@ pub struct RecorderArgs {
     /// The recording to write (its folder is created).
     #[arg(long)]
     pub out: PathBuf,
+    /// What becomes of a recording already at `--out` when the recorder starts: `keep`
+    /// it under the first free name `<stem>.<n>.<ext>` (said at WARN), or `replace` it (a
+    /// command that writes the same recording run after run, as `occ train`'s latest run).
+    #[arg(long, value_enum, default_value_t = Existing::Keep)]
+    pub existing: Existing,
     /// The graph file, stored whole in the recording's `occ.graph` metadata; its grid is the
     /// recording's grid unless --profile is given (and then they must agree).
     #[arg(long)]
@@ -120,6 +125,7 @@ impl RecorderArgs {
     pub fn new(out: impl Into<PathBuf>) -> Self {
         Self {
             out: out.into(),
+            existing: Existing::Keep,
             graph_file: None,
             profile: None,
             ego_box: None,
@@ -569,6 +575,56 @@ impl RecorderStage {
     }
 }
 
+/// `--existing`: what becomes of an earlier recording at `--out`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Existing {
+    /// Kept under the first free name beside it.
+    Keep,
+    /// Overwritten.
+    Replace,
+}
+
+/// A first start whose `--out` already exists (an earlier run's recording): that file is
+/// kept under the first free name `<stem>.<n>.<ext>`, said at WARN, never overwritten.
+fn keep_earlier_recording(out: &Path) -> Result<(), StageError> {
+    if !out.exists() {
+        return Ok(());
+    }
+    let Some(kept) = free_name(out) else {
+        return Err(StageError::config(
+            "--out",
+            format!(
+                "{} exists, and so does every kept name beside it",
+                out.display()
+            ),
+        ));
+    };
+    std::fs::rename(out, &kept).map_err(|e| {
+        StageError::runtime(
+            "recording",
+            format!("keeping the earlier recording {}: {e}", out.display()),
+        )
+    })?;
+    tracing::warn!(
+        out = %out.display(),
+        kept = %kept.display(),
+        "the recording exists (an earlier run); kept under another name"
+    );
+    Ok(())
+}
+
+/// `<stem>.<n>.<ext>` beside `path` for the smallest `n` in 1..=9999 not taken.
+fn free_name(path: &Path) -> Option<PathBuf> {
+    let stem = path.file_stem()?.to_string_lossy().into_owned();
+    let ext = path
+        .extension()
+        .map(|e| format!(".{}", e.to_string_lossy()))
+        .unwrap_or_default();
+    (1..=9999)
+        .map(|n| path.with_file_name(format!("{stem}.{n}{ext}")))
+        .find(|p| !p.exists())
+}
+
 /// Copies the readable part of the cut recording `aside` into `writer` (a restart), then
 /// removes it; says at WARN what was kept, and keeps the file when the copy failed.
 fn continue_recording(writer: &mut RecordingWriter, aside: &Path, after_sweep: Option<u64>) {
@@ -670,7 +726,12 @@ impl Stage for RecorderStage {
                 })?;
                 Some(aside)
             }
-            _ => None,
+            None if args.existing == Existing::Keep => {
+                keep_earlier_recording(&args.out)?;
+                None
+            }
+            None => None,
+            Some(_) => None,
         };
         let mut writer =
             RecordingWriter::with_options(&args.out, &graph, &grid, &args.frame, options).map_err(

@@ -29,6 +29,8 @@ pub struct TrainFiles {
     pub onnx: PathBuf,
     /// One JSON object per trained sample.
     pub log: PathBuf,
+    /// The graph's recording of the latest run (each run replaces it).
+    pub recording: PathBuf,
 }
 
 impl TrainFiles {
@@ -37,6 +39,7 @@ impl TrainFiles {
             checkpoint: dir.join("checkpoint.safetensors"),
             onnx: dir.join("model.onnx"),
             log: dir.join("train.jsonl"),
+            recording: dir.join("recording.mcap"),
         }
     }
 }
@@ -222,6 +225,19 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
             }
             graph.set_ingest_pace(occ_graph::Pace::Lockstep);
             graph.set_ingest_log(std::path::absolute(log).unwrap_or_else(|_| log.clone()));
+            // the recording of the latest run, in this worker's --out (not where occ runs,
+            // where the ranks of one machine would write one file)
+            let recorders: Vec<String> = graph
+                .nodes()
+                .iter()
+                .filter(|n| n.kind == occ_graph::NodeKind::Recorder)
+                .map(|n| n.name.clone())
+                .collect();
+            for name in &recorders {
+                let out = std::path::absolute(&files.recording).unwrap_or(files.recording.clone());
+                graph.set_node_flag(name, "--out", &out.display().to_string());
+                graph.set_node_flag(name, "--existing", "replace");
+            }
             let mut extra = vec![
                 "--checkpoint-out".to_string(),
                 files.checkpoint.display().to_string(),
