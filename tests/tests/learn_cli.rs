@@ -839,49 +839,55 @@ fn a_128_beam_log_runs_through_eval_train_and_the_demo() {
     assert!((1..=10).contains(&evaluated), "{}", f.stdout);
 }
 
-/// A critic killed while `occ train` runs: the restarted one lost the frames it held, but
-/// the sweep edge's history in train mode gives it again the futures that ingest sent
-/// ahead. The trainer skips a frame whose gradient was lost (the restarted critic's
-/// `LOST_THROUGH` says so, or a later frame's came first) and trains on, even when the
-/// lost frame ends an Adam batch and nothing else is in flight (this hung before). Every
-/// other frame trains on both gradients. The run ends with a checkpoint and names the
-/// restart.
+/// A critic killed while `occ train` runs stops the run: no stage is restarted inside a
+/// training run, where the frames it held and the gradient summed since the last Adam
+/// step would be lost. `occ train` runs that run again from its start (the checkpoint and
+/// `train.jsonl` as they were), and training is deterministic, so it ends with the model,
+/// the checkpoint and the losses of a training that never failed.
 #[test]
-fn training_skips_and_counts_the_frames_a_restarted_critic_lost() {
+fn a_run_cut_short_by_a_killed_critic_trains_again_and_ends_as_the_clean_training() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let log = simulate(d, "7", "8");
     let g = graph(d, "train.toml", "traincrash");
+    let clean = d.join("clean");
+    assert_ok(&occ_train(d, &g, &log, &clean, &[]), "the clean training");
     let bins = bins_with_a_critic_killed_once(d, 6);
     let out = d.join("run");
     let f = occ_train(d, &g, &log, &out, &["--bin-dir", bins.to_str().unwrap()]);
     assert_ok(&f, "occ train with a critic killed once");
     assert!(
-        f.stderr.contains("stages restarted while training"),
+        f.stderr.contains("it starts again from its start")
+            && f.stderr
+                .contains("was run again after a stage failed, and completed"),
         "{}",
         f.stderr
     );
-    let records: Vec<serde_json::Value> = std::fs::read_to_string(out.join("train.jsonl"))
+    let losses = |dir: &Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(dir.join("train.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["raw_losses"].clone())
+            .collect()
+    };
+    let (a, b) = (losses(&clean), losses(&out));
+    // 70 sweeps: 40 frames with a 3 s future, each once, with the critic's loss
+    assert_eq!(a.len(), 40, "{} trained frames", a.len());
+    assert!(a.iter().all(|l| l[0].is_number()), "{a:?}");
+    assert_eq!(b, a, "the losses differ from the clean training's");
+    // the exported model (the checkpoints' safetensors headers list their tensors in no
+    // fixed order, so two clean trainings' files differ too)
+    let model = |dir: &Path| std::fs::read(dir.join("model.onnx")).unwrap();
+    assert!(model(&out) == model(&clean), "model.onnx differs from the clean training's");
+    let left: Vec<_> = std::fs::read_dir(&out)
         .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.starts_with("run-start."))
         .collect();
-    // 70 sweeps: 40 frames with a 3 s future, less those the dead critic held (at most
-    // the two in flight); the sweep edge's history gives the new critic every future again
     assert!(
-        (38..=40).contains(&records.len()),
-        "{} trained frames",
-        records.len()
+        left.is_empty(),
+        "the run's start copies were left: {left:?}"
     );
-    for r in &records {
-        assert!(r["raw_losses"][0].is_number(), "no critic loss: {r}");
-    }
-    assert!(
-        f.stderr.contains("critic restarted 1 time(s)"),
-        "{}",
-        f.stderr
-    );
-    assert!(out.join("checkpoint.safetensors").exists());
 }
 
 #[test]

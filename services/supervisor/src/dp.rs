@@ -194,6 +194,49 @@ impl RoundFiles {
         Ok(rounds)
     }
 
+    /// Before a run of one worker: the checkpoint files as they are, copied to
+    /// `run-start.*` (the copies of an earlier run removed), so that a run a stage failure
+    /// cuts short can start again from exactly there ([`Self::restore_run_start`]).
+    ///
+    /// # Errors
+    /// A file that could not be copied or removed.
+    pub fn save_run_start(&self) -> anyhow::Result<()> {
+        self.remove_set(RUN_START)?;
+        self.copy_set(CHECKPOINT, RUN_START)
+    }
+
+    /// After a run cut short: the checkpoint files as [`Self::save_run_start`] found them
+    /// (none when there were none) and the training log cut to `log_bytes`.
+    ///
+    /// # Errors
+    /// A file that could not be restored.
+    pub fn restore_run_start(&self, log: &Path, log_bytes: u64) -> anyhow::Result<()> {
+        self.remove_set(CHECKPOINT)?;
+        self.copy_set(RUN_START, CHECKPOINT)?;
+        if let Ok(file) = std::fs::OpenOptions::new().write(true).open(log) {
+            file.set_len(log_bytes)
+                .with_context(|| format!("cutting {} to the run's start", log.display()))?;
+        }
+        Ok(())
+    }
+
+    /// The `run-start.*` copies, once the training is done.
+    ///
+    /// # Errors
+    /// A file that could not be removed.
+    pub fn discard_run_start(&self) -> anyhow::Result<()> {
+        self.remove_set(RUN_START)
+    }
+
+    /// Removes every `PREFIX*` file of the folder.
+    fn remove_set(&self, prefix: &str) -> anyhow::Result<()> {
+        for rest in self.suffixes(prefix)? {
+            let path = self.dir.join(format!("{prefix}{rest}"));
+            std::fs::remove_file(&path).with_context(|| format!("removing {}", path.display()))?;
+        }
+        Ok(())
+    }
+
     /// Copies every `FROM<rest>` file of the folder to `TO<rest>`.
     fn copy_set(&self, from: &str, to: &str) -> anyhow::Result<()> {
         for rest in self.suffixes(from)? {
@@ -226,6 +269,8 @@ impl RoundFiles {
 /// and that of their copies after the last round done.
 const CHECKPOINT: &str = "checkpoint.";
 const ROUND: &str = "round.";
+/// The checkpoint files as they were at the start of the run of one worker now running.
+const RUN_START: &str = "run-start.";
 
 /// The worker's side of its trainer's all-reduce: a Unix socket that the forecaster stage
 /// of each graph run connects to (`--grad-reduce`), in front of the worker's [`Collective`],

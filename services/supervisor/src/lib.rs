@@ -65,6 +65,20 @@ fn is_config_error(e: &anyhow::Error) -> bool {
     })
 }
 
+/// Whether `e` is, or was caused by, a stage that failed (crashed, was killed, or hung)
+/// and was not restarted: a run that may be tried again, unlike a configuration error.
+fn is_stage_failure(e: &anyhow::Error) -> bool {
+    e.chain().any(|cause| {
+        matches!(
+            cause.downcast_ref::<occ_supervise::SuperviseError>(),
+            Some(
+                occ_supervise::SuperviseError::Failed { .. }
+                    | occ_supervise::SuperviseError::RestartBudget { .. }
+            )
+        )
+    })
+}
+
 /// The verbosity of `-v` flags, for the stages too.
 static VERBOSITY: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(0);
 

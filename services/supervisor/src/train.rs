@@ -260,39 +260,73 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
                 extra.push(bridge.path().display().to_string());
             }
             graph.push_node_args(&forecaster, extra);
-            let tick = |sup: &Supervisor| {
-                let processed = sup
-                    .stage(&forecaster)
-                    .and_then(|s| s.last_status)
-                    .map_or(0, |s| s.processed);
-                progress.set_position((done_before + processed.min(log_sweeps)).min(total));
-                if let Some(rec) = last_record(&files.log, &mut log_offset, &mut trained) {
-                    last_loss = rec.get("loss").and_then(serde_json::Value::as_f64);
-                    progress.set_message(format!(
-                        "loss {:.4} lr {:.1e}",
-                        last_loss.unwrap_or(f64::NAN),
-                        rec.get("lr")
-                            .and_then(serde_json::Value::as_f64)
-                            .unwrap_or(f64::NAN)
-                    ));
+            // A failed stage stops the run (no restart inside it, which would lose what
+            // the stage held), and one worker runs it again from its start: training is
+            // deterministic, so that ends as a run that never failed. A rank of a
+            // data-parallel job stops the job instead (`--resume` continues it exactly).
+            graph.set_restart_never();
+            let (start_bytes, start_trained) = (log_offset, trained);
+            if dp.is_none() {
+                rounds_files.save_run_start()?;
+            }
+            let mut attempts = 0;
+            let end = loop {
+                let tick = |sup: &Supervisor| {
+                    let processed = sup
+                        .stage(&forecaster)
+                        .and_then(|s| s.last_status)
+                        .map_or(0, |s| s.processed);
+                    progress.set_position((done_before + processed.min(log_sweeps)).min(total));
+                    if let Some(rec) = last_record(&files.log, &mut log_offset, &mut trained) {
+                        last_loss = rec.get("loss").and_then(serde_json::Value::as_f64);
+                        progress.set_message(format!(
+                            "loss {:.4} lr {:.1e}",
+                            last_loss.unwrap_or(f64::NAN),
+                            rec.get("lr")
+                                .and_then(serde_json::Value::as_f64)
+                                .unwrap_or(f64::NAN)
+                        ));
+                    }
+                };
+                let end = crate::graph_run::run_to_end(
+                    &graph,
+                    crate::graph_run::binaries(args.bin_dir.as_ref()),
+                    Arc::clone(&clock),
+                    "train",
+                    tick,
+                );
+                if let Some(error) = bridge.as_ref().and_then(crate::dp::Bridge::error) {
+                    progress.abandon_with_message("the data-parallel job failed");
+                    anyhow::bail!(
+                        "rank {rank}: the data-parallel job failed in round {} ({}): {error}",
+                        round + 1,
+                        log.display()
+                    );
+                }
+                match end {
+                    Err(e)
+                        if dp.is_none()
+                            && attempts < RUN_RETRIES
+                            && crate::is_stage_failure(&e) =>
+                    {
+                        attempts += 1;
+                        tracing::warn!(
+                            log = %log.display(),
+                            error = %e,
+                            attempt = attempts,
+                            "a stage failed during the run: it starts again from its start (the checkpoint and train.jsonl as they were), so the training is the one without the failure"
+                        );
+                        rounds_files.restore_run_start(&files.log, start_bytes)?;
+                        (log_offset, trained) = (start_bytes, start_trained);
+                        progress.set_position(done_before);
+                    }
+                    other => break other,
                 }
             };
-            let end = crate::graph_run::run_to_end(
-                &graph,
-                crate::graph_run::binaries(args.bin_dir.as_ref()),
-                Arc::clone(&clock),
-                "train",
-                tick,
-            );
-            if let Some(error) = bridge.as_ref().and_then(crate::dp::Bridge::error) {
-                progress.abandon_with_message("the data-parallel job failed");
-                anyhow::bail!(
-                    "rank {rank}: the data-parallel job failed in round {} ({}): {error}",
-                    round + 1,
-                    log.display()
-                );
-            }
             let end = end.with_context(|| format!("training on {}", log.display()))?;
+            if attempts > 0 {
+                tracing::warn!(log = %log.display(), attempts, "the run was run again after a stage failed, and completed");
+            }
             done_before += log_sweeps;
             if !end.troubles.is_empty() {
                 tracing::warn!(log = %log.display(), troubles = %end.describe(), "stages restarted while training");
@@ -307,6 +341,9 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
         }
     }
     progress.finish();
+    if dp.is_none() {
+        rounds_files.discard_run_start()?;
+    }
     let wall_s = watch.elapsed_s();
     let _ = last_record(&files.log, &mut log_offset, &mut trained);
     let what = if dp.is_some() {
@@ -387,6 +424,9 @@ fn timing_breakdown(log: &Path, offset: u64) -> Option<[f64; 4]> {
 
 /// Samples in the running mean of the training curve.
 const CURVE_WINDOW: usize = 50;
+
+/// Times one worker runs a run again after a stage failed in it, before `occ train` fails.
+const RUN_RETRIES: u32 = 2;
 
 /// The training curve of a `train.jsonl`: each loss term (the critic's, then the
 /// planner's, as the forecaster logged them, weighted) against the trained sample, as a

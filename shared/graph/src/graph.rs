@@ -429,6 +429,15 @@ impl Graph {
             }
         }
     }
+
+    /// Every node's restart policy set to `never`: a failed stage stops the graph (`occ
+    /// train`, which runs the whole run again from its start instead, so that a restart
+    /// is exact). The hash does not change.
+    pub fn set_restart_never(&mut self) {
+        for n in &mut self.nodes {
+            n.restart.restart = crate::Restart::Never;
+        }
+    }
 }
 
 #[cfg(test)]
