@@ -644,6 +644,13 @@ fn assert_same_recordings(a: &Recording, b: &Recording) {
     }
 }
 
+/// The number a tracing line gives `key` (`key=N`).
+fn log_field(line: &str, key: &str) -> Option<u64> {
+    line.split_once(&format!(" {key}="))
+        .and_then(|(_, rest)| rest.split(' ').next())
+        .and_then(|n| n.parse().ok())
+}
+
 /// A lock-step replay of a 12 s log in which `node` (binary `occ-<node>`) is SIGKILLed
 /// 0.7 s after the graph is ready, and a clean run of the same log.
 struct KilledRun {
@@ -794,11 +801,8 @@ fn a_killed_critic_restores_its_window_and_the_recording_is_unchanged() {
         .lines()
         .find(|l| l.contains("its run continues exactly"))
         .unwrap();
-    let waiting: usize = line
-        .split_once("forecasts=")
-        .and_then(|(_, rest)| rest.split(' ').next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no forecast count in {line:?}"));
+    let waiting =
+        log_field(line, "forecasts").unwrap_or_else(|| panic!("no forecast count in {line:?}"));
     eprintln!("{line}");
     assert!(waiting > 0, "no forecast was waiting at the kill: {line}");
     assert!(
@@ -826,11 +830,8 @@ fn a_killed_recorder_keeps_what_it_wrote_before_the_kill() {
         .find(|l| l.contains("copied from the cut file"))
         .unwrap_or_else(|| panic!("the restarted recorder did not continue:\n{stderr}"));
     eprintln!("{line}");
-    let copied: u64 = line
-        .split_once("messages=")
-        .and_then(|(_, rest)| rest.split(' ').next())
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no message count in {line:?}"));
+    let copied =
+        log_field(line, "messages").unwrap_or_else(|| panic!("no message count in {line:?}"));
     assert!(copied > 0, "nothing was written before the kill: {line}");
     let mut missing_total = 0;
     for (topic, clean) in &run.clean {

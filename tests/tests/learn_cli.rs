@@ -878,7 +878,10 @@ fn a_run_cut_short_by_a_killed_critic_trains_again_and_ends_as_the_clean_trainin
     // the exported model (the checkpoints' safetensors headers list their tensors in no
     // fixed order, so two clean trainings' files differ too)
     let model = |dir: &Path| std::fs::read(dir.join("model.onnx")).unwrap();
-    assert!(model(&out) == model(&clean), "model.onnx differs from the clean training's");
+    assert!(
+        model(&out) == model(&clean),
+        "model.onnx differs from the clean training's"
+    );
     let left: Vec<_> = std::fs::read_dir(&out)
         .unwrap()
         .filter_map(|e| e.ok()?.file_name().into_string().ok())
