@@ -569,8 +569,11 @@ impl CriticStage {
         };
         let header = *sample.header();
         let id = header.frame.sweep_id;
-        if covered(self.taken_forecasts_through, id) {
-            // the previous process took it (its state says so): a replay of the history
+        // The previous process took it (its state says so): a replay of the history. The
+        // end of the log is taken again all the same, so that the run ends (a predecessor
+        // killed as it finished; the recorder skips the repeated summary).
+        let end_of_log = header.frame.flags & FrameFlags::END_OF_LOG != 0;
+        if covered(self.taken_forecasts_through, id) && !end_of_log {
             tracing::debug!(
                 sweep_id = id,
                 "a forecast the previous process took; skipped"
