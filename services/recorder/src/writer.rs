@@ -499,56 +499,43 @@ impl RecordingWriter {
             done.cut = true;
             return Ok(done);
         }
-        let bad = occ_log::scan::first_bad_record(cut);
-        done.cut = bad.is_some();
-        let readable = bad.map_or(cut, |(at, _)| &cut[..at]);
-        let options = mcap::read::Options::IgnoreEndMagic.into();
-        let mut copy = || -> Result<(), String> {
-            let stream = mcap::MessageStream::new_with_options(readable, options)
-                .map_err(|e| e.to_string())?;
-            for message in stream {
-                let Ok(m) = message else {
-                    done.cut = true;
-                    break;
-                };
-                let Some(channel) = TOPICS.iter().position(|t| *t == m.channel.topic) else {
-                    continue;
-                };
-                let ch = &mut self.channels[channel];
-                let header = mcap::records::MessageHeader {
-                    channel_id: ch.id,
-                    sequence: ch.sequence,
-                    log_time: m.log_time,
-                    publish_time: m.publish_time,
-                };
-                ch.sequence = ch.sequence.wrapping_add(1);
-                self.mcap
-                    .write_to_known_channel(&header, &m.data)
-                    .map_err(|e| e.to_string())?;
-                let until = &mut self.copied_until_ns[channel];
-                *until = Some(until.map_or(m.log_time, |u| u.max(m.log_time)));
-                done.messages += 1;
-                done.newest_log_time_ns = done.newest_log_time_ns.max(Some(m.log_time));
-                let counts = &mut self.counts;
-                match channel {
-                    CH_OCCUPANCY => counts.occupancy += 1,
-                    CH_COST => counts.cost += 1,
-                    CH_FREESPACE => counts.freespace += 1,
-                    CH_PLAN => counts.plans += 1,
-                    CH_METRICS => counts.metrics += 1,
-                    _ => counts.latency += 1,
-                }
+        let (readable, bad) = occ_log::scan::readable_part(cut);
+        let stopped = occ_log::scan::for_each_message(readable, |m| {
+            let Some(channel) = TOPICS.iter().position(|t| *t == m.channel.topic) else {
+                return Ok(());
+            };
+            let ch = &mut self.channels[channel];
+            let header = mcap::records::MessageHeader {
+                channel_id: ch.id,
+                sequence: ch.sequence,
+                log_time: m.log_time,
+                publish_time: m.publish_time,
+            };
+            ch.sequence = ch.sequence.wrapping_add(1);
+            self.mcap
+                .write_to_known_channel(&header, &m.data)
+                .map_err(|e| RecorderError::Continue {
+                    path: self.path.clone(),
+                    copied: done.messages,
+                    reason: e.to_string(),
+                })?;
+            let until = &mut self.copied_until_ns[channel];
+            *until = Some(until.map_or(m.log_time, |u| u.max(m.log_time)));
+            done.messages += 1;
+            done.newest_log_time_ns = done.newest_log_time_ns.max(Some(m.log_time));
+            let counts = &mut self.counts;
+            match channel {
+                CH_OCCUPANCY => counts.occupancy += 1,
+                CH_COST => counts.cost += 1,
+                CH_FREESPACE => counts.freespace += 1,
+                CH_PLAN => counts.plans += 1,
+                CH_METRICS => counts.metrics += 1,
+                _ => counts.latency += 1,
             }
             Ok(())
-        };
-        match occ_log::scan::no_panic(&mut copy) {
-            Ok(Ok(())) => Ok(done),
-            Ok(Err(reason)) | Err(reason) => Err(RecorderError::Continue {
-                path: self.path.clone(),
-                copied: done.messages,
-                reason,
-            }),
-        }
+        })?;
+        done.cut = bad.is_some() || stopped.is_some();
+        Ok(done)
     }
 
     /// Streams every message written from now on to a Foxglove WebSocket server at `addr`

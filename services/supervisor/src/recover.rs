@@ -45,18 +45,17 @@ pub fn recover(input: &std::path::Path, out: &std::path::Path) -> anyhow::Result
         .with_context(|| format!("writing {}", out.display()))?;
     // Stream only up to the first record that cannot be read safely (where the file was
     // cut, or a damaged chunk): mcap's stream trusts a chunk's inner lengths.
-    let bad = occ_log::scan::first_bad_record(&bytes);
-    let bytes = match &bad {
-        Some((at, reason)) => {
-            tracing::warn!("{}: copying up to byte {at}: {reason}", input.display());
-            &bytes[..*at]
-        }
-        None => &bytes[..],
+    let (bytes, bad) = occ_log::scan::readable_part(&bytes);
+    if let Some((at, reason)) = &bad {
+        tracing::warn!("{}: copying up to byte {at}: {reason}", input.display());
+    }
+    let mut done = Recovered {
+        cut: bad.is_some(),
+        ..Recovered::default()
     };
+    // metadata records sit between the chunks, at the top level
     let options = mcap::read::Options::IgnoreEndMagic.into();
-    let copied = occ_log::scan::no_panic(|| -> anyhow::Result<Recovered> {
-        let mut done = Recovered::default();
-        // metadata records sit between the chunks, at the top level
+    let metadata = occ_log::scan::no_panic(|| -> anyhow::Result<bool> {
         for record in mcap::read::LinearReader::new_with_options(bytes, options)? {
             match record {
                 Ok(mcap::records::Record::Metadata(m)) => {
@@ -64,40 +63,29 @@ pub fn recover(input: &std::path::Path, out: &std::path::Path) -> anyhow::Result
                     done.metadata += 1;
                 }
                 Ok(_) => {}
-                Err(_) => {
-                    done.cut = true;
-                    break;
-                }
+                Err(_) => return Ok(true),
             }
         }
-        for message in mcap::MessageStream::new_with_options(bytes, options)? {
-            match message {
-                Ok(m) => {
-                    writer.write(&m)?;
-                    done.messages += 1;
-                }
-                Err(e) => {
-                    tracing::warn!("{}: copy stopped: {e}", input.display());
-                    done.cut = true;
-                    break;
-                }
-            }
-        }
-        done.cut |= bad.is_some();
-        Ok(done)
+        Ok(false)
     });
-    let done = match copied {
-        Ok(Ok(d)) => d,
+    match metadata {
+        Ok(Ok(cut)) => done.cut |= cut,
         Ok(Err(e)) => return Err(e.context(format!("recovering {}", input.display()))),
         Err(reason) => {
-            // the messages written before the panic stay in the copy
             tracing::warn!("{}: copy stopped: {reason}", input.display());
-            Recovered {
-                cut: true,
-                ..Recovered::default()
-            }
+            done.cut = true;
         }
-    };
+    }
+    let stopped = occ_log::scan::for_each_message(bytes, |m| -> anyhow::Result<()> {
+        writer.write(m)?;
+        done.messages += 1;
+        Ok(())
+    })
+    .with_context(|| format!("recovering {}", input.display()))?;
+    if let Some(reason) = stopped {
+        tracing::warn!("{}: copy stopped: {reason}", input.display());
+        done.cut = true;
+    }
     writer
         .finish()
         .with_context(|| format!("finishing {}", out.display()))?;

@@ -103,6 +103,23 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
     let out = std::path::absolute(&args.out)
         .with_context(|| format!("resolving {}", args.out.display()))?;
     let files = TrainFiles::in_dir(&out);
+    // the recording of the latest run, in this worker's --out (not where occ runs, where
+    // the ranks of one machine would write one file)
+    let recorders: Vec<String> = base
+        .nodes()
+        .iter()
+        .filter(|n| n.kind == occ_graph::NodeKind::Recorder)
+        .map(|n| n.name.clone())
+        .collect();
+    for name in &recorders {
+        base.set_node_flag(name, "--out", &files.recording.display().to_string());
+        base.set_node_flag(name, "--existing", "replace");
+    }
+    // A failed stage stops its run (no restart inside it, which would lose what the stage
+    // held), and one worker runs it again from its start: training is deterministic, so
+    // that ends as a run that never failed. A rank of a data-parallel job stops the job
+    // instead (`--resume` continues it exactly).
+    base.set_restart_never();
     let dp = crate::dp::RankArgs::from_train(args)?;
     if files.checkpoint.exists() && !args.resume {
         anyhow::bail!(
@@ -225,19 +242,6 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
             }
             graph.set_ingest_pace(occ_graph::Pace::Lockstep);
             graph.set_ingest_log(std::path::absolute(log).unwrap_or_else(|_| log.clone()));
-            // the recording of the latest run, in this worker's --out (not where occ runs,
-            // where the ranks of one machine would write one file)
-            let recorders: Vec<String> = graph
-                .nodes()
-                .iter()
-                .filter(|n| n.kind == occ_graph::NodeKind::Recorder)
-                .map(|n| n.name.clone())
-                .collect();
-            for name in &recorders {
-                let out = std::path::absolute(&files.recording).unwrap_or(files.recording.clone());
-                graph.set_node_flag(name, "--out", &out.display().to_string());
-                graph.set_node_flag(name, "--existing", "replace");
-            }
             let mut extra = vec![
                 "--checkpoint-out".to_string(),
                 files.checkpoint.display().to_string(),
@@ -260,11 +264,6 @@ pub fn run_train(args: &TrainArgs) -> anyhow::Result<()> {
                 extra.push(bridge.path().display().to_string());
             }
             graph.push_node_args(&forecaster, extra);
-            // A failed stage stops the run (no restart inside it, which would lose what
-            // the stage held), and one worker runs it again from its start: training is
-            // deterministic, so that ends as a run that never failed. A rank of a
-            // data-parallel job stops the job instead (`--resume` continues it exactly).
-            graph.set_restart_never();
             let (start_bytes, start_trained) = (log_offset, trained);
             if dp.is_none() {
                 rounds_files.save_run_start()?;

@@ -412,6 +412,40 @@ pub fn no_panic<T>(f: impl FnOnce() -> T) -> Result<T, String> {
     })
 }
 
+/// The part of an MCAP file that can be read safely, for a file that may be cut short (a
+/// recorder killed) or damaged: `bytes` up to [`first_bad_record`], and why it ends there
+/// (`None`: the whole file).
+pub fn readable_part(bytes: &[u8]) -> (&[u8], Option<(usize, String)>) {
+    match first_bad_record(bytes) {
+        Some((at, reason)) => (&bytes[..at], Some((at, reason))),
+        None => (bytes, None),
+    }
+}
+
+/// Calls `f` on every message of `readable` (a [`readable_part`]) in file order, ignoring
+/// a missing end, with mcap's parser under [`no_panic`]. Returns why it stopped before the
+/// end (`Some`: a message that could not be read), or the first error of `f`.
+pub fn for_each_message<E>(
+    readable: &[u8],
+    mut f: impl FnMut(&mcap::Message<'_>) -> Result<(), E>,
+) -> Result<Option<String>, E> {
+    let options = mcap::read::Options::IgnoreEndMagic.into();
+    let walked = no_panic(|| -> Result<Option<String>, E> {
+        let stream = match mcap::MessageStream::new_with_options(readable, options) {
+            Ok(s) => s,
+            Err(e) => return Ok(Some(e.to_string())),
+        };
+        for message in stream {
+            match message {
+                Ok(m) => f(&m)?,
+                Err(e) => return Ok(Some(e.to_string())),
+            }
+        }
+        Ok(None)
+    });
+    walked.unwrap_or_else(|panicked| Ok(Some(panicked)))
+}
+
 /// One message of a chunk: its channel, log time and where its data lies in
 /// [`ChunkMessages::records`].
 #[derive(Debug, Clone, PartialEq, Eq)]

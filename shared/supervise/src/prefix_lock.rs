@@ -112,7 +112,7 @@ impl RunStateDir {
     /// Makes the directory of `prefix`, removing what an earlier run left there. A
     /// symlink or another user's directory in its place is refused.
     pub fn create(prefix: &str) -> Result<RunStateDir, SuperviseError> {
-        use std::os::unix::fs::{DirBuilderExt as _, MetadataExt as _};
+        use std::os::unix::fs::DirBuilderExt as _;
         let path = run_state_path(prefix);
         let fail = |reason: String| SuperviseError::StateDir {
             path: path.clone(),
@@ -120,18 +120,8 @@ impl RunStateDir {
         };
         match std::fs::symlink_metadata(&path) {
             Ok(meta) => {
-                // SAFETY: getuid has no preconditions and cannot fail.
-                let uid = unsafe { libc::getuid() };
-                if !meta.file_type().is_dir() {
-                    return Err(fail(
-                        "it exists and is not a directory (a symlink is not accepted)".into(),
-                    ));
-                }
-                if meta.uid() != uid {
-                    return Err(fail(format!(
-                        "it is owned by uid {}, not by this user (uid {uid})",
-                        meta.uid()
-                    )));
+                if let Some(reason) = not_own_dir(&meta) {
+                    return Err(fail(reason));
                 }
                 std::fs::remove_dir_all(&path)
                     .map_err(|e| fail(format!("cannot remove an earlier run's: {e}")))?;
@@ -165,6 +155,23 @@ impl Drop for RunStateDir {
     }
 }
 
+/// Why `meta` (of a path not followed through a symlink) is not a directory of this user's,
+/// or `None` when it is.
+fn not_own_dir(meta: &std::fs::Metadata) -> Option<String> {
+    use std::os::unix::fs::MetadataExt as _;
+    if !meta.file_type().is_dir() {
+        return Some("it is not a directory (a symlink is not accepted)".into());
+    }
+    // SAFETY: getuid has no preconditions and cannot fail.
+    let uid = unsafe { libc::getuid() };
+    (meta.uid() != uid).then(|| {
+        format!(
+            "it is owned by uid {}, not by this user (uid {uid})",
+            meta.uid()
+        )
+    })
+}
+
 /// A graph's own transport root (`[transport] root`) must be private to its user: when it
 /// exists it must be a directory owned by this user that neither the group nor others can
 /// write (else another user could plant or replace iceoryx2's files there). iceoryx2 creates
@@ -180,18 +187,8 @@ pub fn check_private_root(root: &std::path::Path) -> Result<(), SuperviseError> 
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
         Err(e) => return Err(unsafe_root(format!("cannot inspect it: {e}"))),
     };
-    if !meta.file_type().is_dir() {
-        return Err(unsafe_root(
-            "it is not a directory (a symlink is not accepted)".into(),
-        ));
-    }
-    // SAFETY: getuid has no preconditions and cannot fail.
-    let uid = unsafe { libc::getuid() };
-    if meta.uid() != uid {
-        return Err(unsafe_root(format!(
-            "it is owned by uid {}, not by this user (uid {uid})",
-            meta.uid()
-        )));
+    if let Some(reason) = not_own_dir(&meta) {
+        return Err(unsafe_root(reason));
     }
     let mode = meta.mode() & 0o777;
     if mode & 0o022 != 0 {
